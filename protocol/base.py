@@ -1,0 +1,107 @@
+"""The message base class, shared field types and the one protocol exception."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Annotated, Any, TypeVar
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    ValidationError,
+    field_validator,
+)
+
+SCHEMA_VERSION = 1
+"""Version of the wire format; a peer speaking another version is refused, not guessed at."""
+
+ID_PATTERN = r"^[A-Za-z0-9_.\-]{1,64}$"
+"""Identifiers double as key-expression chunks, so they exclude '/', wildcards and spaces."""
+
+
+M = TypeVar("M", bound="Message")
+
+
+class ProtocolError(ValueError):
+    """Any message, payload or key that cannot be used; `reason` is short and human."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+def reason_from(err: ValidationError, limit: int = 3) -> str:
+    """Condense a pydantic error into one line: 'field.path: what is wrong; ...'."""
+    parts = []
+    for e in err.errors(include_url=False)[:limit]:
+        where = ".".join(str(p) for p in e["loc"])
+        what = e["msg"].removeprefix("Value error, ")
+        parts.append(f"{where}: {what}" if where else what)
+    more = err.error_count() - limit
+    if more > 0:
+        parts.append(f"and {more} more")
+    return "; ".join(parts)
+
+
+def build(cls: type[M], **fields: Any) -> M:
+    """Construct a message, turning validation failures into a ProtocolError."""
+    try:
+        return cls(**fields)
+    except ValidationError as err:
+        raise ProtocolError(f"invalid {cls.__name__}: {reason_from(err)}") from None
+
+
+Ident = Annotated[str, StringConstraints(pattern=ID_PATTERN)]
+Vec2 = tuple[float, float]
+Vec3 = tuple[float, float, float]
+Unit = Annotated[float, Field(ge=0.0, le=1.0)]
+NonNegFloat = Annotated[float, Field(ge=0.0)]
+PosFloat = Annotated[float, Field(gt=0.0)]
+NonNegInt = Annotated[int, Field(ge=0)]
+PosInt = Annotated[int, Field(ge=1)]
+
+_FROZEN = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class Record(BaseModel):
+    """A frozen, strict value nested inside messages (no header of its own)."""
+
+    model_config = _FROZEN
+
+
+class Message(BaseModel):
+    """Header common to every message; subclasses fix `kind` to a literal tag."""
+
+    model_config = _FROZEN
+
+    kind: str
+    v: int = SCHEMA_VERSION
+    sender: Ident
+    seq: NonNegInt
+    stamp_ns: NonNegInt
+
+    @field_validator("v")
+    @classmethod
+    def _same_version(cls, v: int) -> int:
+        if v != SCHEMA_VERSION:
+            raise ValueError(f"schema version {v} is not supported (expected {SCHEMA_VERSION})")
+        return v
+
+
+@dataclass
+class Stamper:
+    """Fills the header of outgoing messages: one sender id, a gap-free per-publisher seq."""
+
+    sender: str
+    clock: Callable[[], int] = time.time_ns
+    next_seq: int = field(default=0)
+
+    def make(self, cls: type[M], **fields: Any) -> M:
+        """Build and validate a `cls` message with the next header (ProtocolError if invalid)."""
+        msg = build(cls, sender=self.sender, seq=self.next_seq, stamp_ns=self.clock(), **fields)
+        self.next_seq += 1
+        return msg

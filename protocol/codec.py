@@ -1,0 +1,84 @@
+"""JSON encoding and decoding of messages; every failure is one ProtocolError."""
+
+from __future__ import annotations
+
+import json
+from functools import reduce
+from operator import or_
+from typing import Annotated, Any
+
+from pydantic import Field, JsonValue, TypeAdapter, ValidationError
+
+from protocol.base import Message, ProtocolError, reason_from
+from protocol.registry import MESSAGE_TYPES
+
+MAX_JSON_BYTES = 1 << 20
+"""Largest JSON message accepted either way; frames travel in the binary image codec."""
+
+_ANY_MESSAGE: TypeAdapter[Any] = TypeAdapter(
+    Annotated[reduce(or_, MESSAGE_TYPES), Field(discriminator="kind")]
+)
+
+
+def encode(msg: Message) -> bytes:
+    """Compact UTF-8 JSON of a registered message."""
+    if type(msg) not in MESSAGE_TYPES:
+        raise ProtocolError(f"{type(msg).__name__} is not a registered message type")
+    payload = msg.model_dump_json().encode()
+    if len(payload) > MAX_JSON_BYTES:
+        raise ProtocolError(f"{msg.kind} message is {len(payload)} bytes (limit {MAX_JSON_BYTES})")
+    return payload
+
+
+def _describe(expected: tuple[type[Message], ...]) -> str:
+    return " or ".join(cls.__name__ for cls in expected)
+
+
+def decode(
+    payload: bytes | bytearray | memoryview,
+    expected: type[Message] | tuple[type[Message], ...] | None = None,
+) -> Message:
+    """Parse and validate a payload; `expected` restricts which message types are acceptable."""
+    data = bytes(payload)
+    if len(data) > MAX_JSON_BYTES:
+        raise ProtocolError(f"payload is {len(data)} bytes (limit {MAX_JSON_BYTES})")
+    try:
+        msg: Message = _ANY_MESSAGE.validate_json(data, strict=True)
+    except ValidationError as err:
+        raise ProtocolError(_decode_reason(err)) from None
+    wanted = expected if isinstance(expected, tuple) else (expected,) if expected else ()
+    if wanted and not isinstance(msg, wanted):
+        raise ProtocolError(f"expected {_describe(wanted)}, got {msg.kind!r}")
+    return msg
+
+
+def _decode_reason(err: ValidationError) -> str:
+    first = err.errors(include_url=False)[0]
+    kind = first["loc"][0] if first["loc"] else None
+    match first["type"]:
+        case "json_invalid":
+            return f"not valid JSON ({first['msg'].removeprefix('Invalid JSON: ')})"
+        case "union_tag_not_found" | "dict_type" | "model_attributes_type":
+            return "not a message: a JSON object with a 'kind' field is required"
+        case "union_tag_invalid":
+            tag = first.get("ctx", {}).get("tag", "?")
+            return f"unknown message kind {tag!r}"
+    for e in err.errors(include_url=False):
+        if e["loc"][1:] == ("v",):
+            # A peer of another version may differ in every field: its version is the one reason.
+            return f"{kind} message: {e['msg'].removeprefix('Value error, ')}"
+    body = reason_from(err).replace(f"{kind}.", "")
+    return f"invalid {kind} message: {body}"
+
+
+def payload_as_json(payload: bytes | bytearray | memoryview) -> JsonValue:
+    """A payload for logging inside a QueryLog: its JSON value, else its text, else a size note."""
+    data = bytes(payload)
+    try:
+        text = data.decode()
+    except UnicodeDecodeError:
+        return f"<{len(data)} bytes of binary>"
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text

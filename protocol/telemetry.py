@@ -1,0 +1,88 @@
+"""What the manager reports: filter state per iteration, task outcome, and query traffic."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Literal
+
+from pydantic import JsonValue
+
+from protocol.base import Ident, Message, NonNegFloat, NonNegInt, Record, Vec3
+
+
+class EventKind(StrEnum):
+    """Things that happen to the contractor set during a task."""
+
+    JOIN = "join"
+    LEAVE = "leave"
+    TENDER = "tender"
+    AWARD = "award"
+    REFUSE = "refuse"
+    REJECT = "reject"
+    SPARE = "spare"
+    CANCEL = "cancel"
+    FAILURE = "failure"
+    TIMEOUT = "timeout"
+    INNOVATION = "innovation"
+    FAULT = "fault"
+    LATE = "late"
+    NO_CONTRACTORS = "no_contractors"
+
+
+class Event(Record):
+    """One happening, with the unit it concerns (if any) and the manager's iteration."""
+
+    kind: EventKind
+    unit_id: Ident | None = None
+    detail: str = ""
+    iteration: NonNegInt
+
+
+class Telemetry(Message):
+    """The manager's filter state after one iteration; `events` are those since the last one."""
+
+    kind: Literal["telemetry"] = "telemetry"
+    manager_id: Ident
+    task_id: Ident
+    iteration: NonNegInt
+    phase: str
+    xi: Vec3
+    xi_var: tuple[NonNegFloat, NonNegFloat, NonNegFloat]
+    distance_mm: NonNegFloat | None
+    distance_sigma_mm: NonNegFloat | None
+    contractors: tuple[Ident, ...]
+    command_mm: Vec3 | None
+    rejected_messages: NonNegInt
+    late_replies: NonNegInt
+    events: tuple[Event, ...] = ()
+
+
+class TaskResult(Message):
+    """How a task ended; failure is a result with a reason, not an exception."""
+
+    kind: Literal["task_result"] = "task_result"
+    manager_id: Ident
+    task_id: Ident
+    success: bool
+    reason: str
+    iterations: NonNegInt
+    contractors: tuple[Ident, ...]
+    events: tuple[Event, ...]
+
+
+class QueryReply(Record):
+    """One reply to a query: the replying key, whether it was an ok reply, and its payload."""
+
+    key: str
+    ok: bool
+    payload: JsonValue
+
+
+class QueryLog(Message):
+    """A query and its replies, republished by the querier because subscribers never see queries."""
+
+    kind: Literal["query_log"] = "query_log"
+    key: str
+    request: JsonValue
+    replies: tuple[QueryReply, ...]
+    elapsed_ms: NonNegFloat
