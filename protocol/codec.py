@@ -5,11 +5,11 @@ from __future__ import annotations
 import json
 from functools import reduce
 from operator import or_
-from typing import Annotated, Any
+from typing import Annotated, Any, cast
 
 from pydantic import Field, JsonValue, TypeAdapter, ValidationError
 
-from protocol.base import Message, ProtocolError, reason_from
+from protocol.base import M, Message, ProtocolError, reason_from
 from protocol.registry import MESSAGE_TYPES
 
 MAX_JSON_BYTES = 1 << 20
@@ -50,6 +50,11 @@ def decode(
     if wanted and not isinstance(msg, wanted):
         raise ProtocolError(f"expected {_describe(wanted)}, got {msg.kind!r}")
     return msg
+
+
+def decode_as(payload: bytes | bytearray | memoryview, cls: type[M]) -> M:
+    """Decode a payload that must be exactly a `cls` message (typed for callers)."""
+    return cast(M, decode(payload, cls))  # decode has checked the type already
 
 
 def _decode_reason(err: ValidationError) -> str:
