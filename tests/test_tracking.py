@@ -113,7 +113,7 @@ def test_blob_accuracy_with_clutter_noise_and_blur() -> None:
         return noisy(cv2.GaussianBlur(image, (0, 0), 1.2), 8.0, i)
 
     errors = track_errors(lambda: BlobTracker(TOOL_SPEC), make=make)
-    assert rms(errors) < 0.5
+    assert rms(errors) < 0.3
 
 
 def test_blob_accuracy_with_directional_shading() -> None:
@@ -121,7 +121,7 @@ def test_blob_accuracy_with_directional_shading() -> None:
         lambda: BlobTracker(TOOL_SPEC),
         make=lambda centre, i: draw_disc(blank(), centre, 11.0, TOOL_BGR, shading="x"),
     )
-    assert rms(errors) < 0.3
+    assert rms(errors) < 0.2
 
 
 def barrel(image: np.ndarray, k1: float = -0.25) -> tuple[np.ndarray, callable]:
@@ -212,7 +212,7 @@ def test_template_tracker_subpixel_and_lost() -> None:
     template_frame = draw_disc(blank(), (300.0, 200.0), 11.0, TOOL_BGR)
     template = Template.from_bgr(template_frame[184:217, 284:317], anchor=(16.0, 16.0))
     errors = track_errors(lambda: TemplateTracker(template))
-    assert rms(errors) < 0.3
+    assert rms(errors) < 0.15
     track = TemplateTracker(template).update(blank(), predicted=(300.0, 200.0))
     assert track.status == "lost" and "score" in track.reason
 
@@ -225,7 +225,7 @@ def test_template_tracker_in_clutter_and_noise() -> None:
         return noisy(draw_disc(cluttered(i), centre, 11.0, TOOL_BGR), 8.0, i)
 
     errors = track_errors(lambda: TemplateTracker(template), make=make)
-    assert rms(errors) < 0.5
+    assert rms(errors) < 0.2
 
 
 def moving_scene(tool_at: tuple[float, float], seed: int, arm_x: float) -> np.ndarray:
@@ -303,7 +303,7 @@ def test_garbage_images_raise_clear_errors(bad: object) -> None:
         lambda: Template.from_bgr(bad),
     ]
     for call in calls:
-        with pytest.raises(ImageInputError, match="image|before|after|patch"):
+        with pytest.raises(ImageInputError, match=r"image|before|after|patch"):
             call()
 
 
