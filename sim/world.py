@@ -1,0 +1,436 @@
+"""The PyBullet world: Puma arm on a table, a target cube with a real hole, guarded Cartesian moves.
+
+Public API in millimetres in the robot frame (the arm's base frame, which is also PyBullet's world
+frame here, z up, table top at z = 0). PyBullet itself works in metres.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import pybullet as p
+
+from sim.puma import N_JOINTS, TCP_LINK, PumaSpec, forward_kinematics, puma_urdf
+
+TARGET_RGBA = (0.1, 0.25, 0.9, 1.0)
+"""Target cube: saturated blue."""
+RIM_RGBA = (0.95, 0.85, 0.1, 1.0)
+"""A frame of yellow around the hole opening, so the hole centre is the centroid of yellow."""
+TABLE_RGBA = (0.35, 0.3, 0.25, 1.0)
+
+HOME_Q = (0.0, np.pi / 4, -np.pi, 0.0, -np.pi / 4, 0.0)
+"""Elbow-up posture with the peg pointing down; every start pose is reached from here."""
+PEG_DOWN = p.getQuaternionFromEuler((np.pi, 0.0, 0.0))
+MM = 1e-3
+CONTACT_TOLERANCE_MM = 0.05
+
+
+def _vec3(values: tuple[float, float, float] | np.ndarray, what: str) -> np.ndarray:
+    v = np.asarray(values, dtype=float)
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise ValueError(f"{what} must be 3 finite numbers, got {values!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class TargetSpec:
+    """Target cube with a square hole whose inscribed radius is hole_radius_mm."""
+
+    size_mm: float = 60.0
+    hole_radius_mm: float = 8.0
+    hole_depth_mm: float = 30.0
+    rim_width_mm: float = 4.0
+    rim_height_mm: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not 0 < self.hole_radius_mm + self.rim_width_mm < self.size_mm / 2:
+            raise ValueError("TargetSpec: hole plus rim must fit inside the cube")
+        if not 0 < self.rim_height_mm < self.hole_depth_mm < self.size_mm:
+            raise ValueError("TargetSpec: need 0 < rim height < hole depth < cube size")
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Scene, start pose, randomisation and safety envelope (mm, degrees, seconds)."""
+
+    target_xy_mm: tuple[float, float] = (550.0, 100.0)
+    target_yaw_deg: float = 0.0
+    target_jitter_mm: float = 0.0
+    target_yaw_jitter_deg: float = 0.0
+    start_tcp_mm: tuple[float, float, float] = (470.0, -60.0, 240.0)
+    start_jitter_mm: float = 0.0
+    seed: int | None = None
+    target: TargetSpec = field(default_factory=TargetSpec)
+    puma: PumaSpec = field(default_factory=PumaSpec)
+    ik_step_mm: float = 5.0
+    max_command_mm: float = 300.0
+    workspace_lo_mm: tuple[float, float, float] = (200.0, -450.0, 5.0)
+    workspace_hi_mm: tuple[float, float, float] = (850.0, 450.0, 650.0)
+    time_step_s: float = 1 / 240
+    position_gain: float = 0.5
+    settle_steps: int = 120
+    insert_step_mm: float = 0.25
+    gravity: float = 9.81
+
+    def __post_init__(self) -> None:
+        lo = _vec3(self.workspace_lo_mm, "workspace_lo_mm")
+        hi = _vec3(self.workspace_hi_mm, "workspace_hi_mm")
+        if np.any(lo >= hi):
+            raise ValueError("WorldConfig: workspace_lo_mm must be below workspace_hi_mm")
+        _vec3(self.start_tcp_mm, "start_tcp_mm")
+        _vec3((*self.target_xy_mm, 0.0), "target_xy_mm")
+        positive = ("ik_step_mm", "max_command_mm", "time_step_s", "position_gain",
+                    "settle_steps", "insert_step_mm")
+        for name in positive:
+            if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
+                raise ValueError(f"WorldConfig: {name} must be positive")
+        jitters = ("target_jitter_mm", "target_yaw_jitter_deg", "start_jitter_mm")
+        for name in jitters:
+            if not np.isfinite(getattr(self, name)) or getattr(self, name) < 0:
+                raise ValueError(f"WorldConfig: {name} must be >= 0")
+
+
+MoveStatus = Literal["done", "stopped", "refused"]
+
+
+@dataclass(frozen=True)
+class MoveOutcome:
+    """What a move command did: executed displacement and final TCP are the robot's odometry."""
+
+    status: MoveStatus
+    commanded_mm: tuple[float, float, float]
+    executed_mm: tuple[float, float, float]
+    tcp_mm: tuple[float, float, float]
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class InsertOutcome:
+    """Result of a force-guarded downward move; depth is below the cube's top surface."""
+
+    success: bool
+    tip_mm: tuple[float, float, float]
+    depth_mm: float
+    lateral_offset_mm: float
+    max_force_n: float
+    reason: str
+
+
+def _t3(v: np.ndarray) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def _frame_boxes(inner: float, outer: float, z0: float, z1: float) -> list[tuple[np.ndarray, ...]]:
+    """Four boxes (half extents, centre) forming a square frame between two half-widths."""
+    hz, cz, w = (z1 - z0) / 2, (z0 + z1) / 2, (outer - inner) / 2
+    mid = (inner + outer) / 2
+    return [
+        (np.array([outer, w, hz]), np.array([0.0, mid, cz])),
+        (np.array([outer, w, hz]), np.array([0.0, -mid, cz])),
+        (np.array([w, inner, hz]), np.array([mid, 0.0, cz])),
+        (np.array([w, inner, hz]), np.array([-mid, 0.0, cz])),
+    ]
+
+
+def target_boxes(spec: TargetSpec) -> list[tuple[np.ndarray, np.ndarray, bool]]:
+    """Boxes (half extents m, centre m in the cube frame, is_rim) making the cube with its hole."""
+    s, r = spec.size_mm * MM / 2, spec.hole_radius_mm * MM
+    top, rim_w, rim_h = 2 * s, spec.rim_width_mm * MM, spec.rim_height_mm * MM
+    floor = top - spec.hole_depth_mm * MM
+    bottom = [(np.array([s, s, floor / 2]), np.array([0.0, 0.0, floor / 2]))]
+    walls = _frame_boxes(r, s, floor, top - rim_h) + _frame_boxes(r + rim_w, s, top - rim_h, top)
+    rim = _frame_boxes(r, r + rim_w, top - rim_h, top)
+    return [(h, c, False) for h, c in bottom + walls] + [(h, c, True) for h, c in rim]
+
+
+class PybulletWorld:
+    """One DIRECT-mode PyBullet simulation of the cell; not thread-safe."""
+
+    def __init__(self, config: WorldConfig | None = None) -> None:
+        self.config = config or WorldConfig()
+        self.client = p.connect(p.DIRECT)
+        try:
+            self._build()
+            self.reset(self.config.seed)
+        except Exception:
+            p.disconnect(self.client)
+            raise
+
+    def close(self) -> None:
+        if p.isConnected(self.client):
+            p.disconnect(self.client)
+
+    def __enter__(self) -> PybulletWorld:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- construction -------------------------------------------------------------------------
+
+    def _build(self) -> None:
+        cfg, cid = self.config, self.client
+        p.setGravity(0, 0, -cfg.gravity, physicsClientId=cid)
+        p.setTimeStep(cfg.time_step_s, physicsClientId=cid)
+        half = (0.7, 0.7, 0.05)
+        table_col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
+        table_vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=TABLE_RGBA,
+                                        physicsClientId=cid)
+        self.table = p.createMultiBody(0, table_col, table_vis, basePosition=(0.35, 0, -half[2]),
+                                       physicsClientId=cid)
+        self.arm = self._load_arm()
+        self.tcp_link = next(i for i in range(p.getNumJoints(self.arm, physicsClientId=cid))
+                             if p.getJointInfo(self.arm, i, physicsClientId=cid)[12].decode()
+                             == TCP_LINK)
+        self.target = self._build_target()
+
+    def _load_arm(self) -> int:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = os.path.join(tmp, "puma560.urdf")
+            with open(path, "w", encoding="utf-8") as f:
+                f.write(puma_urdf(self.config.puma))
+            # Implicit cylinders: the default convex hull of a URDF cylinder is a coarse polygon.
+            flags = p.URDF_USE_INERTIA_FROM_FILE | p.URDF_USE_IMPLICIT_CYLINDER
+            arm = p.loadURDF(path, useFixedBase=True, flags=flags, physicsClientId=self.client)
+        for link in range(-1, 2):
+            # The base plate and the column stand on the table by construction.
+            p.setCollisionFilterPair(arm, self.table, link, -1, 0, physicsClientId=self.client)
+        return arm
+
+    def _build_target(self) -> int:
+        cid = self.client
+        shapes = []
+        for half, centre, is_rim in target_boxes(self.config.target):
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
+            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half,
+                                      rgbaColor=RIM_RGBA if is_rim else TARGET_RGBA,
+                                      physicsClientId=cid)
+            shapes.append((col, vis, centre))
+        (base_col, base_vis, base_c), links = shapes[0], shapes[1:]
+        n = len(links)
+        # Static multibody of fixed links: one body for contact queries, one colour per box.
+        return p.createMultiBody(
+            baseMass=0, baseCollisionShapeIndex=base_col, baseVisualShapeIndex=base_vis,
+            basePosition=base_c,
+            linkMasses=[0] * n, linkCollisionShapeIndices=[s[0] for s in links],
+            linkVisualShapeIndices=[s[1] for s in links],
+            linkPositions=[s[2] - base_c for s in links], linkOrientations=[(0, 0, 0, 1)] * n,
+            linkInertialFramePositions=[(0, 0, 0)] * n,
+            linkInertialFrameOrientations=[(0, 0, 0, 1)] * n,
+            linkParentIndices=[0] * n, linkJointTypes=[p.JOINT_FIXED] * n,
+            linkJointAxis=[(0, 0, 1)] * n, physicsClientId=cid)
+
+    # ---- state --------------------------------------------------------------------------------
+
+    def reset(self, seed: int | None = None) -> None:
+        """Place target and arm from the config, jittered by a generator seeded with seed."""
+        cfg, cid = self.config, self.client
+        rng = np.random.default_rng(seed)
+        xy = np.asarray(cfg.target_xy_mm) + rng.uniform(-1, 1, 2) * cfg.target_jitter_mm
+        yaw = np.radians(cfg.target_yaw_deg + rng.uniform(-1, 1) * cfg.target_yaw_jitter_deg)
+        start = np.asarray(cfg.start_tcp_mm) + rng.uniform(-1, 1, 3) * cfg.start_jitter_mm
+        self._target_xy_m, self._target_yaw = xy * MM, float(yaw)
+        floor_half = target_boxes(cfg.target)[0][1][2]
+        orn = p.getQuaternionFromEuler((0, 0, yaw))
+        p.resetBasePositionAndOrientation(self.target, (*self._target_xy_m, floor_half), orn,
+                                          physicsClientId=cid)
+        self._set_joints(np.asarray(HOME_Q))
+        if not self._inside_workspace(start):
+            raise ValueError(f"start TCP {start.round(1).tolist()} mm is outside the workspace")
+        self._teleport_to(start * MM)
+
+    def _set_joints(self, q: np.ndarray) -> None:
+        for i in range(N_JOINTS):
+            p.resetJointState(self.arm, i, q[i], 0.0, physicsClientId=self.client)
+        self._command(q)
+
+    def _teleport_to(self, goal_m: np.ndarray) -> None:
+        """Set-up only: walk the IK in 5 mm steps from home to goal, resetting joint states."""
+        here = self._tcp_m()
+        n = max(1, int(np.ceil(np.linalg.norm(goal_m - here) / 0.005)))
+        for k in range(1, n + 1):
+            waypoint = here + (goal_m - here) * k / n
+            for _ in range(20):
+                q = self._ik(waypoint)
+                self._set_joints(q)
+                if np.linalg.norm(self._tcp_m() - waypoint) < 1e-7:
+                    break
+        q = self.joint_angles()
+        if (np.linalg.norm(self._tcp_m() - goal_m) > 1e-5 or np.any(q < self.config.puma.lower_rad)
+                or np.any(q > self.config.puma.upper_rad)):
+            raise ValueError(f"start TCP {(goal_m / MM).round(1).tolist()} mm is not reachable")
+        self._settle(q)
+
+    def joint_angles(self) -> np.ndarray:
+        return np.array([s[0] for s in p.getJointStates(self.arm, range(N_JOINTS),
+                                                        physicsClientId=self.client)])
+
+    def _tcp_m(self) -> np.ndarray:
+        state = p.getLinkState(self.arm, self.tcp_link, computeForwardKinematics=True,
+                               physicsClientId=self.client)
+        return np.asarray(state[4])
+
+    def tcp_mm(self) -> tuple[float, float, float]:
+        """Ground truth TCP (peg tip) in the robot frame."""
+        return _t3(self._tcp_m() / MM)
+
+    def tcp_fk_mm(self) -> tuple[float, float, float]:
+        """TCP from the numpy DH model and the measured joint angles (what a controller knows)."""
+        return _t3(forward_kinematics(self.config.puma, self.joint_angles())[:3, 3] / MM)
+
+    def hole_mm(self) -> tuple[float, float, float]:
+        """Ground truth centre of the hole opening (on the cube's top surface)."""
+        return (float(self._target_xy_m[0] / MM), float(self._target_xy_m[1] / MM),
+                self.config.target.size_mm)
+
+    def outline_mm(self, part: Literal["tool", "target"]) -> np.ndarray:
+        """Corner points (N x 3) of the tool (cube and peg tip) or of the target cube."""
+        if part == "tool":
+            spec = self.config.puma
+            c, r, pl = spec.tool_cube / 2, spec.peg_radius, spec.peg_length
+            local = [(x, y, z) for x in (-c, c) for y in (-c, c) for z in (-pl, -pl - 2 * c)]
+            local += [(x, y, 0.0) for x, y in ((r, 0), (-r, 0), (0, r), (0, -r))]
+            state = p.getLinkState(self.arm, self.tcp_link, computeForwardKinematics=True,
+                                   physicsClientId=self.client)
+            rot = np.reshape(p.getMatrixFromQuaternion(state[5]), (3, 3))
+            return (np.asarray(local) @ rot.T + np.asarray(state[4])) / MM
+        if part == "target":
+            h = self.config.target.size_mm / 2
+            c, s = np.cos(self._target_yaw), np.sin(self._target_yaw)
+            corners = np.array([(x, y) for x in (-h, h) for y in (-h, h)]) @ [[c, s], [-s, c]]
+            xy = corners + self._target_xy_m / MM
+            return np.array([(*v, z) for v in xy for z in (0.0, 2 * h)])
+        raise ValueError(f"outline_mm: part must be 'tool' or 'target', got {part!r}")
+
+    # ---- motion -------------------------------------------------------------------------------
+
+    def _ik(self, goal_m: np.ndarray) -> np.ndarray:
+        q = p.calculateInverseKinematics(self.arm, self.tcp_link, goal_m, PEG_DOWN,
+                                         maxNumIterations=100, residualThreshold=1e-6,
+                                         physicsClientId=self.client)
+        return np.asarray(q[:N_JOINTS])
+
+    def _command(self, q: np.ndarray) -> None:
+        cfg = self.config
+        p.setJointMotorControlArray(self.arm, range(N_JOINTS), p.POSITION_CONTROL,
+                                    targetPositions=q, forces=cfg.puma.max_torque_nm,
+                                    positionGains=[cfg.position_gain] * N_JOINTS,
+                                    physicsClientId=self.client)
+
+    def _settle(self, q: np.ndarray, steps: int | None = None) -> bool:
+        """Drive the joints to q with position control; True when they got there."""
+        self._command(q)
+        for _ in range(steps or self.config.settle_steps):
+            p.stepSimulation(physicsClientId=self.client)
+            if np.max(np.abs(self.joint_angles() - q)) < 2e-6:
+                return True
+        return False
+
+    def _inside_workspace(self, tcp_mm: np.ndarray) -> bool:
+        cfg = self.config
+        return bool(np.all(tcp_mm >= cfg.workspace_lo_mm) and np.all(tcp_mm <= cfg.workspace_hi_mm))
+
+    def _within_limits(self, q: np.ndarray) -> bool:
+        spec = self.config.puma
+        return bool(np.all(q >= spec.lower_rad) and np.all(q <= spec.upper_rad))
+
+    def _refusal(self, displacement_mm: object) -> tuple[np.ndarray | None, str]:
+        try:
+            d = _vec3(displacement_mm, "displacement")  # type: ignore[arg-type]
+        except (ValueError, TypeError) as err:
+            return None, f"refused: {err}"
+        length = float(np.linalg.norm(d))
+        if length > self.config.max_command_mm:
+            return d, (f"refused: command length {length:.1f} mm exceeds the maximum "
+                       f"{self.config.max_command_mm:.1f} mm")
+        goal = np.asarray(self.tcp_mm()) + d
+        if not self._inside_workspace(goal):
+            return d, f"refused: goal {goal.round(1).tolist()} mm is outside the workspace box"
+        return d, ""
+
+    def move(self, displacement_mm: tuple[float, float, float] | np.ndarray) -> MoveOutcome:
+        """Move the TCP by a Cartesian displacement, peg kept pointing down; never raises."""
+        start = np.asarray(self.tcp_mm())
+        d, refusal = self._refusal(displacement_mm)
+        commanded = _t3(d) if d is not None else (float("nan"),) * 3
+        if refusal:
+            return MoveOutcome("refused", commanded, (0.0, 0.0, 0.0), _t3(start), refusal)
+        assert d is not None
+        goal_m = (start + d) * MM
+        n = max(1, int(np.ceil(np.linalg.norm(d) / self.config.ik_step_mm)))
+        reason = ""
+        for k in range(1, n + 1):
+            reason = self._step_towards(start * MM + d * MM * k / n)
+            if reason:
+                break
+        else:
+            # Refine at the goal: the per-step IK starts from a state that lags by micrometres.
+            for _ in range(3):
+                if np.linalg.norm(self._tcp_m() - goal_m) < 1e-6:
+                    break
+                reason = self._step_towards(goal_m)
+        tcp = self._tcp_m() / MM
+        status: MoveStatus = "stopped" if reason else "done"
+        return MoveOutcome(status, commanded, _t3(tcp - start), _t3(tcp), reason)
+
+    def _step_towards(self, waypoint_m: np.ndarray) -> str:
+        q = self._ik(waypoint_m)
+        if not self._within_limits(q):
+            return "stopped: joint limit"
+        if not self._settle(q) and self._contact_force() > 0:
+            return "stopped: blocked by contact"
+        return ""
+
+    def _contact_force(self) -> float:
+        points = p.getContactPoints(self.arm, self.target, physicsClientId=self.client)
+        return float(sum(pt[9] for pt in points))
+
+    def insert(self, max_depth_mm: float, max_force_n: float) -> InsertOutcome:
+        """Force-guarded move straight down by up to max_depth_mm; stops at max_force_n."""
+        if not (np.isfinite(max_depth_mm) and np.isfinite(max_force_n)
+                and max_depth_mm > 0 and max_force_n > 0):
+            return self._insert_outcome(0.0, "refused: depth and force must be positive")
+        start = np.asarray(self.tcp_mm())
+        goal = start - (0.0, 0.0, max_depth_mm)
+        if not self._inside_workspace(goal):
+            return self._insert_outcome(0.0, "refused: insertion would leave the workspace box")
+        n = int(np.ceil(max_depth_mm / self.config.insert_step_mm))
+        peak, reason = 0.0, "reached max depth"
+        for k in range(1, n + 1):
+            q = self._ik((start + (goal - start) * k / n) * MM)
+            if not self._within_limits(q):
+                reason = "stopped: joint limit"
+                break
+            self._command(q)
+            force = 0.0
+            for _ in range(self.config.settle_steps // 4):
+                p.stepSimulation(physicsClientId=self.client)
+                force = self._contact_force()
+                peak = max(peak, force)
+                if force > max_force_n:
+                    break
+            if force > max_force_n:
+                reason = f"stopped: contact force {force:.1f} N"
+                break
+        # Hold where the peg is, so it does not keep pushing after the guarded move.
+        self._command(self.joint_angles())
+        return self._insert_outcome(peak, reason)
+
+    def _insert_outcome(self, peak: float, reason: str) -> InsertOutcome:
+        tip = np.asarray(self.tcp_mm())
+        top = self.config.target.size_mm
+        c, s = np.cos(self._target_yaw), np.sin(self._target_yaw)
+        rel = tip[:2] - self._target_xy_m / MM
+        local = np.array([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]])
+        depth = float(top - tip[2])
+        lateral = float(np.linalg.norm(rel))
+        # The whole peg section must be within the opening; an edge resting on the rim can
+        # dent the top by a fraction of a millimetre without being in the hole.
+        clearance = self.config.target.hole_radius_mm - self.config.puma.peg_radius / MM
+        inside = bool(np.all(np.abs(local) <= clearance + CONTACT_TOLERANCE_MM))
+        success = depth > 0 and inside and not reason.startswith("refused")
+        return InsertOutcome(success, _t3(tip), depth, lateral, peak, reason)
