@@ -64,7 +64,13 @@ PosFloat = Annotated[float, Field(gt=0.0)]
 NonNegInt = Annotated[int, Field(ge=0)]
 PosInt = Annotated[int, Field(ge=1)]
 
-_FROZEN = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+_FROZEN = ConfigDict(
+    extra="forbid",
+    frozen=True,
+    allow_inf_nan=False,
+    # Encoded messages always carry defaulted fields too; the recording schema says so.
+    json_schema_serialization_defaults_required=True,
+)
 
 
 class Record(BaseModel):

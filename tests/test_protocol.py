@@ -1,0 +1,470 @@
+"""The wire protocol: models, JSON codec, image framing, key layout and recording schemas."""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from typing import Any
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import protocol as p
+
+HEADER: dict[str, Any] = {"sender": "unit-1", "seq": 3, "stamp_ns": 1_700_000_000_000_000_000}
+
+SAMPLES: dict[type[p.Message], dict[str, Any]] = {
+    p.UnitDescription: dict(
+        unit_id="unit-1", camera_id="cam1", width=640, height=480, sees_tool=True,
+        sees_target=True, noise_px=1.5, quality=0.8, state="idle",
+    ),
+    p.CallForProposals: dict(
+        conversation_id="conv-1", manager_id="mgr", task_id="task-1", reply_by_ns=10,
+        needs_tool=True, needs_target=False, max_contractors=3,
+    ),
+    p.Propose: dict(
+        conversation_id="conv-1", unit_id="unit-1", camera_id="cam1", quality=0.9,
+        noise_px=None, sees_tool=True, sees_target=True,
+    ),
+    p.Refuse: dict(conversation_id="conv-1", unit_id="unit-2", reason="target not visible"),
+    p.AcceptProposal: dict(
+        conversation_id="conv-1", contract_id="k1", unit_id="unit-1", manager_id="mgr"
+    ),
+    p.RejectProposal: dict(
+        conversation_id="conv-1", unit_id="unit-3", reason="enough bids", keep_as_spare=True
+    ),
+    p.Cancel: dict(contract_id="k1", unit_id="unit-1", reason="innovation test failed"),
+    p.Agree: dict(contract_id="k1", unit_id="unit-1", accepted=True),
+    p.Failure: dict(contract_id="k1", unit_id="unit-1", reason="camera dead"),
+    p.MeasureRequest: dict(
+        contract_id="k1", unit_id="unit-1", newer_than_ns=5, frames=4, timeout_ms=200
+    ),
+    p.Inform: dict(
+        contract_id="k1", unit_id="unit-1", camera_id="cam1", frame_seq=42, capture_ns=7,
+        tool_px=(100.25, 200.5), target_px=(110.0, 190.0), noise_px=0.7, quality=0.95,
+        frames_used=4,
+    ),
+    p.FeatureFrame: dict(
+        camera_id="cam1", frame_seq=1, capture_ns=2, width=640, height=480,
+        tool_px=(1.0, 2.0), target_px=None,
+    ),
+    p.ImageFrame: dict(
+        camera_id="cam1", frame_seq=1, capture_ns=2, width=4, height=2, encoding="bgr8"
+    ),
+    p.MoveCommand: dict(
+        command_id="c1", manager_id="mgr", displacement_mm=(50.0, 0.0, 0.0), test_move=True
+    ),
+    p.MoveResult: dict(
+        command_id="c1", accepted=True, reason="", executed_mm=(49.99, 0.0, 0.01),
+        tcp_mm=(150.0, 250.0, 0.0), settled_ns=99,
+    ),
+    p.InsertCommand: dict(command_id="c2", manager_id="mgr", depth_mm=20.0, max_force_n=15.0),
+    p.InsertResult: dict(
+        command_id="c2", inserted=True, reason="", depth_mm=19.5, tcp_mm=(-50.0, 340.0, 143.0)
+    ),
+    p.Truth: dict(
+        tcp_mm=(1.0, 2.0, 3.0), target_mm=(-50.0, 340.0, 163.0), goal_mm=(-50.0, 340.0, 213.0),
+        peg_inserted=False,
+    ),
+    p.CameraFault: dict(camera_id="cam2", fault="noisy", params={"sigma_px": 5.0}),
+    p.SensorFault: dict(unit_id="unit-2", fault="frozen"),
+    p.Telemetry: dict(
+        manager_id="mgr", task_id="task-1", iteration=7, phase="servo", xi=(0.5, -0.2, 1.0),
+        xi_var=(0.01, 0.02, 0.03), distance_mm=12.5, distance_sigma_mm=1.2,
+        contractors=("unit-1", "unit-2"), command_mm=(1.0, -2.0, 0.5), rejected_messages=1,
+        late_replies=2, events=[{"kind": "award", "unit_id": "unit-1", "iteration": 0}],
+    ),
+    p.TaskResult: dict(
+        manager_id="mgr", task_id="task-1", success=False, reason="no contractors",
+        iterations=0, contractors=(),
+        events=[{"kind": "no_contractors", "detail": "all refused", "iteration": 0}],
+    ),
+    p.QueryLog: dict(
+        key="nf/sensor/*/cfp", request={"kind": "cfp", "seq": 1},
+        replies=[{"key": "nf/sensor/unit-1/cfp", "ok": True, "payload": {"kind": "refuse"}}],
+        elapsed_ms=1.25,
+    ),
+}
+
+
+def sample(cls: type[p.Message], **overrides: Any) -> p.Message:
+    return cls(**{**HEADER, **SAMPLES[cls], **overrides})
+
+
+def raw(cls: type[p.Message], **overrides: Any) -> bytes:
+    """A sample's JSON with fields replaced after encoding, as a hostile peer could send it."""
+    obj = json.loads(p.encode(sample(cls)))
+    obj.update(overrides)
+    return json.dumps(obj).encode()
+
+
+def test_every_registered_type_has_a_sample_and_a_unique_kind() -> None:
+    assert set(SAMPLES) == set(p.MESSAGE_TYPES)
+    assert len(p.BY_KIND) == len(p.MESSAGE_TYPES)
+
+
+@pytest.mark.parametrize("cls", p.MESSAGE_TYPES, ids=lambda c: c.__name__)
+def test_round_trip(cls: type[p.Message]) -> None:
+    msg = sample(cls)
+    payload = p.encode(msg)
+    assert isinstance(payload, bytes)
+    again = p.decode(payload)
+    assert type(again) is cls
+    assert again == msg
+    assert p.decode(payload, cls) == msg
+    assert json.loads(payload)["kind"] == p.kind_of(cls)
+
+
+def test_encoding_is_compact_json() -> None:
+    payload = p.encode(sample(p.Inform))
+    assert b": " not in payload and b", " not in payload
+    assert payload.decode() == json.dumps(json.loads(payload), separators=(",", ":"))
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_floats_are_rejected_when_built(bad: float) -> None:
+    with pytest.raises(p.ProtocolError, match="finite"):
+        p.build(p.Inform, **{**HEADER, **SAMPLES[p.Inform], "tool_px": (1.0, bad)})
+    with pytest.raises(p.ProtocolError, match="finite"):
+        p.build(p.CameraFault, **{**HEADER, **SAMPLES[p.CameraFault], "params": {"s": bad}})
+
+
+@pytest.mark.parametrize("literal", ["NaN", "Infinity", "-Infinity"])
+def test_non_finite_floats_are_rejected_when_decoded(literal: str) -> None:
+    payload = p.encode(sample(p.Propose)).replace(b'"quality":0.9', f'"quality":{literal}'.encode())
+    with pytest.raises(p.ProtocolError, match="quality: Input should be a finite number"):
+        p.decode(payload)
+
+
+def test_wrong_version_names_the_version_alone() -> None:
+    with pytest.raises(p.ProtocolError) as err:
+        p.decode(raw(p.Propose, v=2, quality="garbage"))
+    assert err.value.reason == "propose message: schema version 2 is not supported (expected 1)"
+    with pytest.raises(p.ProtocolError, match="schema version 0"):
+        p.build(p.Truth, **{**HEADER, **SAMPLES[p.Truth], "v": 0})
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason"),
+    [
+        (b'{"kind":"teleport","v":1}', "unknown message kind 'teleport'"),
+        (b'{"v":1,"sender":"a"}', "not a message"),
+        (b"[1,2,3]", "not a message"),
+        (b'"propose"', "not a message"),
+        (b"\xff\xfe\x00garbage", "not valid JSON"),
+        (b"", "not valid JSON"),
+        (b'{"kind":"propose","v":1,"sender":', "not valid JSON"),
+    ],
+)
+def test_undecodable_payloads(payload: bytes, reason: str) -> None:
+    with pytest.raises(p.ProtocolError, match=reason):
+        p.decode(payload)
+
+
+def test_truncated_json_at_every_length_is_a_protocol_error() -> None:
+    payload = p.encode(sample(p.Telemetry))
+    for cut in range(len(payload)):
+        with pytest.raises(p.ProtocolError):
+            p.decode(payload[:cut])
+
+
+@pytest.mark.parametrize(
+    ("overrides", "field"),
+    [
+        ({"seq": -1}, "seq"),
+        ({"seq": "3"}, "seq"),
+        ({"seq": 3.0}, "seq"),
+        ({"sees_tool": 1}, "sees_tool"),
+        ({"sees_tool": "true"}, "sees_tool"),
+        ({"quality": 1.5}, "quality"),
+        ({"quality": "0.5"}, "quality"),
+        ({"unit_id": "a/b"}, "unit_id"),
+        ({"unit_id": "*"}, "unit_id"),
+        ({"sender": ""}, "sender"),
+        ({"surprise": 1}, "surprise"),
+    ],
+)
+def test_wrong_types_and_values_are_named(overrides: dict[str, Any], field: str) -> None:
+    with pytest.raises(p.ProtocolError, match=rf"^invalid propose message: .*{field}"):
+        p.decode(raw(p.Propose, **overrides))
+
+
+def test_missing_field_is_named() -> None:
+    obj = json.loads(p.encode(sample(p.Inform)))
+    del obj["tool_px"]
+    with pytest.raises(p.ProtocolError, match="tool_px: Field required"):
+        p.decode(json.dumps(obj).encode())
+
+
+def test_wrong_vector_length_is_rejected() -> None:
+    with pytest.raises(p.ProtocolError, match="displacement_mm"):
+        p.decode(raw(p.MoveCommand, displacement_mm=[1.0, 2.0]))
+
+
+def test_expected_type_is_enforced() -> None:
+    payload = p.encode(sample(p.Propose))
+    assert isinstance(p.decode(payload, (p.Propose, p.Refuse)), p.Propose)
+    with pytest.raises(p.ProtocolError, match="expected Inform or Failure, got 'propose'"):
+        p.decode(payload, (p.Inform, p.Failure))
+    assert p.decode_as(payload, p.Propose).quality == 0.9
+
+
+def test_oversized_payloads_are_refused_both_ways() -> None:
+    with pytest.raises(p.ProtocolError, match="limit"):
+        p.decode(b" " * (p.MAX_JSON_BYTES + 1))
+    huge = sample(p.Refuse, reason="x" * p.MAX_JSON_BYTES)
+    with pytest.raises(p.ProtocolError, match="limit"):
+        p.encode(huge)
+
+
+def test_messages_are_frozen_and_closed() -> None:
+    msg = sample(p.Propose)
+    with pytest.raises(ValueError, match="frozen"):
+        msg.quality = 0.1  # type: ignore[misc]
+    with pytest.raises(p.ProtocolError, match="extra"):
+        p.build(p.Propose, **{**HEADER, **SAMPLES[p.Propose], "extra_field": 1})
+
+
+def test_agree_must_refer_to_a_contract_or_conversation() -> None:
+    with pytest.raises(p.ProtocolError, match="contract_id or a conversation_id"):
+        p.build(p.Agree, **HEADER, unit_id="u", accepted=False)
+
+
+def test_inform_residual() -> None:
+    inform = sample(p.Inform)
+    assert inform.residual_px == pytest.approx((9.75, -10.5))
+    assert sample(p.Inform, target_px=None).residual_px is None
+
+
+def test_fault_kinds_and_params() -> None:
+    assert {k.value for k in p.FaultKind} >= {"same", "constant", "noisy", "dead", "clear"}
+    with pytest.raises(p.ProtocolError, match="fault: Input should be 'same'"):
+        p.decode(raw(p.CameraFault, fault="unknown_fault"))
+    with pytest.raises(p.ProtocolError, match="names must not be empty"):
+        p.build(p.SensorFault, **HEADER, unit_id="u", fault="noisy", params={" ": 1.0})
+
+
+def test_stamper_counts_only_messages_it_built() -> None:
+    ticks = iter(range(100, 200))
+    stamper = p.Stamper("unit-1", clock=lambda: next(ticks))
+    first = stamper.make(p.Refuse, conversation_id="c", unit_id="unit-1", reason="busy")
+    with pytest.raises(p.ProtocolError, match="conversation_id"):
+        stamper.make(p.Refuse, conversation_id="bad id", unit_id="unit-1", reason="busy")
+    second = stamper.make(p.Refuse, conversation_id="c", unit_id="unit-1", reason="busy")
+    assert (first.seq, second.seq) == (0, 1)
+    assert first.sender == "unit-1" and first.stamp_ns == 100
+    assert second.stamp_ns > first.stamp_ns
+
+
+def test_payload_as_json_for_query_logs() -> None:
+    assert p.payload_as_json(p.encode(sample(p.Refuse)))["kind"] == "refuse"  # type: ignore[index]
+    assert p.payload_as_json(b"plain text") == "plain text"
+    assert p.payload_as_json(b"\xff\x00") == "<2 bytes of binary>"
+
+
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+# The machine is shared: timing is not what these properties are about.
+KINDS = sorted(p.BY_KIND)
+relaxed = settings(deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@relaxed
+@given(x=finite, y=finite, seq=st.integers(min_value=0, max_value=2**63))
+def test_inform_round_trips_any_finite_values(x: float, y: float, seq: int) -> None:
+    msg = sample(p.Inform, tool_px=(x, y), target_px=(y, x), seq=seq)
+    assert p.decode(p.encode(msg)) == msg
+
+
+@relaxed
+@given(st.binary(max_size=256))
+def test_arbitrary_bytes_only_ever_raise_protocol_error(data: bytes) -> None:
+    try:
+        p.decode(data)
+    except p.ProtocolError as err:
+        assert err.reason and "\n" not in err.reason
+
+
+@relaxed
+@given(
+    st.dictionaries(
+        st.sampled_from(["kind", "v", "sender", "seq", "quality", "x"]),
+        st.one_of(st.none(), st.integers(), st.text(max_size=8), finite, st.sampled_from(KINDS)),
+    )
+)
+def test_arbitrary_objects_only_ever_raise_protocol_error(obj: dict[str, Any]) -> None:
+    with pytest.raises(p.ProtocolError):
+        p.decode(json.dumps(obj).encode())
+
+
+# --- image framing -------------------------------------------------------------------------
+
+PNG = b"\x89PNG\r\n\x1a\n" + bytes(range(40))
+JPEG = b"\xff\xd8\xff\xe0" + bytes(range(40))
+
+
+def image_header(**overrides: Any) -> p.ImageFrame:
+    return sample(p.ImageFrame, **overrides)  # type: ignore[return-value]
+
+
+@pytest.mark.parametrize(
+    ("encoding", "data"), [("png", PNG), ("jpeg", JPEG), ("bgr8", bytes(range(24)))]
+)
+def test_image_frame_round_trip(encoding: str, data: bytes) -> None:
+    header = image_header(encoding=encoding)
+    payload = p.encode_image_frame(header, data)
+    got_header, got_data = p.decode_image_frame(payload)
+    assert got_header == header and got_data == data
+
+
+def test_image_frame_truncated_anywhere_is_a_protocol_error() -> None:
+    payload = p.encode_image_frame(image_header(encoding="bgr8"), bytes(24))
+    for cut in range(len(payload)):
+        with pytest.raises(p.ProtocolError):
+            p.decode_image_frame(payload[:cut])
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason"),
+    [
+        (b"NF", "shorter than its prefix"),
+        (b"GIF89a" + bytes(20), "bad magic"),
+        (struct.pack(">4sI", b"NFI1", 1 << 20), "exceeds"),
+        (struct.pack(">4sI", b"NFI1", 5) + b"{}", "truncated"),
+        (struct.pack(">4sI", b"NFI1", 2) + b"{}" + PNG, "not a message"),
+    ],
+)
+def test_garbage_image_payloads(payload: bytes, reason: str) -> None:
+    with pytest.raises(p.ProtocolError, match=reason):
+        p.decode_image_frame(payload)
+
+
+def test_image_frame_header_must_be_an_image_frame() -> None:
+    head = p.encode(sample(p.FeatureFrame))
+    payload = struct.pack(">4sI", b"NFI1", len(head)) + head + PNG
+    with pytest.raises(p.ProtocolError, match="expected ImageFrame, got 'feature_frame'"):
+        p.decode_image_frame(payload)
+
+
+def test_image_data_must_match_its_encoding() -> None:
+    with pytest.raises(p.ProtocolError, match="png signature"):
+        p.encode_image_frame(image_header(encoding="png"), JPEG)
+    with pytest.raises(p.ProtocolError, match="needs 24 bytes, got 23"):
+        p.encode_image_frame(image_header(encoding="bgr8"), bytes(23))
+    with pytest.raises(p.ProtocolError, match="no pixel data"):
+        p.encode_image_frame(image_header(encoding="jpeg"), b"")
+    good = p.encode_image_frame(image_header(encoding="png"), PNG)
+    with pytest.raises(p.ProtocolError, match="png signature"):
+        p.decode_image_frame(good.replace(b"\x89PNG", b"\x89PNX"))
+
+
+# --- keys ----------------------------------------------------------------------------------
+
+
+def test_key_layout() -> None:
+    k = p.Keys()
+    assert k.everything() == "nf/**"
+    assert k.alive("sensor", "unit-1") == "nf/alive/sensor/unit-1"
+    assert k.alive_all() == "nf/alive/**"
+    assert k.alive_role("sensor") == "nf/alive/sensor/*"
+    assert k.cam_frame("cam1") == "nf/cam/cam1/frame"
+    assert k.cam_features("cam1") == "nf/cam/cam1/features"
+    assert k.cam_fault("cam1") == "nf/cam/cam1/fault"
+    assert k.sensor_fault("u") == "nf/sensor/u/fault"
+    assert k.sensor_describe("u") == "nf/sensor/u/describe"
+    assert k.sensor_cfp("u") == "nf/sensor/u/cfp"
+    assert k.sensor_cfp_all() == "nf/sensor/*/cfp"
+    assert k.sensor_contract("u") == "nf/sensor/u/contract"
+    assert k.sensor_measure("u") == "nf/sensor/u/measure"
+    assert k.robot_move() == "nf/robot/move"
+    assert k.robot_insert() == "nf/robot/insert"
+    assert k.sim_truth() == "nf/sim/truth"
+    assert k.manager_telemetry("m") == "nf/manager/m/telemetry"
+    assert k.manager_result("m") == "nf/manager/m/result"
+    assert k.log("m", "cfp") == "nf/log/m/cfp"
+    assert k.log_all() == "nf/log/**"
+    assert p.Keys("lab/cell-2").robot_move() == "lab/cell-2/robot/move"
+
+
+@pytest.mark.parametrize(
+    "bad", ["a/b", "*", "a*", "**", "$x", "#1", "what?", "with space", "", "x" * 65, "tab\t", "é"]
+)
+def test_bad_ids_are_refused(bad: str) -> None:
+    k = p.Keys()
+    with pytest.raises(p.ProtocolError, match="bad"):
+        k.sensor_cfp(bad)
+    with pytest.raises(p.ProtocolError, match="bad"):
+        k.alive(bad, "ok")
+
+
+@pytest.mark.parametrize("root", ["", "/nf", "nf/", "nf//x", "n*f"])
+def test_bad_roots_are_refused(root: str) -> None:
+    with pytest.raises(p.ProtocolError, match="root chunk"):
+        p.Keys(root)
+
+
+def test_trailing_newline_is_not_an_id() -> None:
+    with pytest.raises(p.ProtocolError):
+        p.check_id("unit-1\n")
+
+
+@pytest.mark.parametrize("name", sorted(p.LAYOUT))
+def test_every_key_matches_back_to_its_name(name: str) -> None:
+    k = p.Keys("cell")
+    slots = [c[1:-1] for c in p.LAYOUT[name].split("/") if c.startswith("{")]
+    ids = {slot: f"{slot}-7" for slot in slots}
+    key = "/".join(["cell", *(ids[c[1:-1]] if c.startswith("{") else c
+                             for c in p.LAYOUT[name].split("/"))])
+    assert k.match(key) == (name, ids)
+    assert k.pattern(name).count("*") == len(slots)
+
+
+def test_match_ignores_foreign_keys() -> None:
+    k = p.Keys()
+    assert k.match("other/robot/move") is None
+    assert k.match("nf/robot/dance") is None
+    assert k.match("nf/sensor/*/cfp") is None
+    assert k.parse_alive("nf/alive/manager/m1") == ("manager", "m1")
+    with pytest.raises(p.ProtocolError, match="not a liveliness key"):
+        k.parse_alive("nf/sim/truth")
+    with pytest.raises(p.ProtocolError, match="no key named"):
+        k.pattern("nonsense")
+
+
+# --- schemas -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("cls", p.MESSAGE_TYPES, ids=lambda c: c.__name__)
+def test_schema_is_json_and_names_every_field(cls: type[p.Message]) -> None:
+    name, data = p.schema_for(cls)
+    assert name == f"netfusion.{cls.__name__}" == p.schema_name(p.kind_of(cls))
+    schema = json.loads(data)
+    assert schema["$schema"] == "https://json-schema.org/draft/2020-12/schema"
+    assert schema["type"] == "object" and schema["additionalProperties"] is False
+    assert set(schema["properties"]) == set(cls.model_fields)
+    assert set(schema["required"]) == set(cls.model_fields)  # serialised output has every field
+    assert schema["properties"]["kind"]["const"] == p.kind_of(cls)
+    assert p.schema_for(p.kind_of(cls)) == (name, data)
+
+
+def test_schema_for_unknown_kind() -> None:
+    with pytest.raises(p.ProtocolError, match="unknown message kind"):
+        p.schema_for("teleport")
+    with pytest.raises(p.ProtocolError, match="not a registered"):
+        p.schema_for(p.Message)
+
+
+def test_model_for_key() -> None:
+    k = p.Keys()
+    assert p.model_for_key(k, "nf/cam/cam1/frame") is p.ImageFrame
+    assert p.model_for_key(k, "nf/cam/cam1/features") is p.FeatureFrame
+    assert p.model_for_key(k, "nf/cam/cam1/fault") is p.CameraFault
+    assert p.model_for_key(k, "nf/sensor/u1/fault") is p.SensorFault
+    assert p.model_for_key(k, "nf/sensor/u1/describe") is p.UnitDescription
+    assert p.model_for_key(k, "nf/sim/truth") is p.Truth
+    assert p.model_for_key(k, "nf/manager/m/telemetry") is p.Telemetry
+    assert p.model_for_key(k, "nf/manager/m/result") is p.TaskResult
+    assert p.model_for_key(k, "nf/log/m/cfp") is p.QueryLog
+    assert p.model_for_key(k, "nf/sensor/u1/cfp") is None
+    assert p.model_for_key(k, "elsewhere/sim/truth") is None
