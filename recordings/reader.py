@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import struct
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -19,6 +20,7 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap.records import Channel, Message, Schema
 from mcap.well_known import MessageEncoding
 from mcap.writer import MCAP0_MAGIC, Writer
+from zstandard import ZstdError
 
 from recordings.errors import RecordingError
 
@@ -96,7 +98,7 @@ def read_records(path: str | Path, *, log_time_order: bool = True) -> Iterator[R
             reader = make_reader(stream)
             for schema, channel, message in reader.iter_messages(log_time_order=log_time_order):
                 yield _record(schema, channel, message)
-        except (McapError, ValueError, EOFError) as exc:
+        except (McapError, ValueError, EOFError, struct.error, ZstdError) as exc:
             raise RecordingError(
                 f"{path} is unreadable or truncated ({type(exc).__name__}: {exc}); "
                 "try recover() on it"

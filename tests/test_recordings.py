@@ -163,7 +163,8 @@ def test_missing_and_foreign_files(tmp_path: Path) -> None:
     assert not (tmp_path / "out.mcap").exists()
 
 
-# The child records numbered messages as fast as it can and reports when it has started.
+# The child records numbered messages at ~300/s, far too few to fill a chunk by size: only the
+# timed flush can bring them to disk before the kill.
 _CHILD = """
 import sys, time
 from protocol.base import Stamper
@@ -174,14 +175,11 @@ from recordings.writer import Recorder
 stamper = Stamper("mgr")
 with Recorder(sys.argv[1], flush_interval_s=float(sys.argv[2])) as rec:
     print("started", flush=True)
-    n = 0
     while True:
         msg = stamper.make(MoveCommand, command_id="c", manager_id="m",
                            displacement_mm=(1.0, 2.0, 3.0), test_move=False)
         rec.record("nf/robot/move", encode(msg), log_time_ns=time.time_ns())
-        n += 1
-        if n % 50 == 0:
-            time.sleep(0.001)
+        time.sleep(0.003)
 """
 
 
@@ -207,7 +205,7 @@ def test_sigkilled_recording_is_recovered(tmp_path: Path) -> None:
         list(read_records(src))
     report = recover(src, dst)
     assert not report.complete and report.stopped_by is not None
-    assert report.messages > 100 and report.per_topic == {"nf/robot/move": report.messages}
+    assert report.messages > 150 and report.per_topic == {"nf/robot/move": report.messages}
 
     records = list(read_records(dst, log_time_order=False))
     assert len(records) == report.messages
