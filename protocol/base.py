@@ -34,11 +34,14 @@ class ProtocolError(ValueError):
         self.reason = reason
 
 
-def reason_from(err: ValidationError, limit: int = 3) -> str:
-    """Condense a pydantic error into one line: 'field.path: what is wrong; ...'."""
+def reason_from(err: ValidationError, limit: int = 3, skip_loc: int = 0) -> str:
+    """Condense a pydantic error into one line: 'field.path: what is wrong; ...'.
+
+    `skip_loc` drops leading location parts, such as the union tag a decoder adds.
+    """
     parts = []
     for e in err.errors(include_url=False)[:limit]:
-        where = ".".join(str(p) for p in e["loc"])
+        where = ".".join(str(p) for p in e["loc"][skip_loc:])
         what = e["msg"].removeprefix("Value error, ")
         parts.append(f"{where}: {what}" if where else what)
     more = err.error_count() - limit

@@ -57,6 +57,11 @@ def decode_as(payload: bytes | bytearray | memoryview, cls: type[M]) -> M:
     return cast(M, decode(payload, cls))  # decode has checked the type already
 
 
+def _clip(text: str, limit: int = 40) -> str:
+    # The tag comes from the peer: keep a hostile one from flooding logs.
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
 def _decode_reason(err: ValidationError) -> str:
     first = err.errors(include_url=False)[0]
     kind = first["loc"][0] if first["loc"] else None
@@ -66,14 +71,13 @@ def _decode_reason(err: ValidationError) -> str:
         case "union_tag_not_found" | "dict_type" | "model_attributes_type":
             return "not a message: a JSON object with a 'kind' field is required"
         case "union_tag_invalid":
-            tag = first.get("ctx", {}).get("tag", "?")
-            return f"unknown message kind {tag!r}"
+            tag = str(first.get("ctx", {}).get("tag", "?"))
+            return f"unknown message kind {_clip(tag)!r}"
     for e in err.errors(include_url=False):
         if e["loc"][1:] == ("v",):
             # A peer of another version may differ in every field: its version is the one reason.
             return f"{kind} message: {e['msg'].removeprefix('Value error, ')}"
-    body = reason_from(err).replace(f"{kind}.", "")
-    return f"invalid {kind} message: {body}"
+    return f"invalid {kind} message: {reason_from(err, skip_loc=1)}"
 
 
 def payload_as_json(payload: bytes | bytearray | memoryview) -> JsonValue:

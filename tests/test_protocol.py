@@ -163,6 +163,18 @@ def test_undecodable_payloads(payload: bytes, reason: str) -> None:
         p.decode(payload)
 
 
+def test_unknown_kind_is_clipped_in_the_reason() -> None:
+    with pytest.raises(p.ProtocolError) as err:
+        p.decode(json.dumps({"kind": "k" * 5000}).encode())
+    assert len(err.value.reason) < 80
+
+
+def test_nested_field_paths_are_reported() -> None:
+    bad_event = [{"kind": "award", "iteration": -1}]
+    with pytest.raises(p.ProtocolError, match=r"events\.0\.iteration: Input should be greater"):
+        p.decode(raw(p.Telemetry, events=bad_event))
+
+
 def test_truncated_json_at_every_length_is_a_protocol_error() -> None:
     payload = p.encode(sample(p.Telemetry))
     for cut in range(len(payload)):
@@ -453,6 +465,10 @@ def test_schema_for_unknown_kind() -> None:
         p.schema_for("teleport")
     with pytest.raises(p.ProtocolError, match="not a registered"):
         p.schema_for(p.Message)
+
+
+def test_published_keys_are_in_the_layout() -> None:
+    assert set(p.PUBLISHED) <= set(p.LAYOUT)
 
 
 def test_model_for_key() -> None:
