@@ -97,10 +97,13 @@ def detect_moving_object(
     if cv2.countNonZero(changed) < min_area_px:
         raise MotionDetectionError("nothing moved between the two frames")
 
+    # Colour statistics only from the core of the change: the blurred difference reaches a
+    # few pixels past it, onto unchanged background on both frames.
+    core = cv2.erode(changed, np.ones((5, 5), np.uint8))
     lo = np.array([0, min_saturation, min_value], np.uint8)
     hi = np.array([179, 255, 255], np.uint8)
-    coloured_after = cv2.bitwise_and(changed, cv2.inRange(hsv_after, lo, hi))
-    coloured_before = cv2.bitwise_and(changed, cv2.inRange(hsv_before, lo, hi))
+    coloured_after = cv2.bitwise_and(core, cv2.inRange(hsv_after, lo, hi))
+    coloured_before = cv2.bitwise_and(core, cv2.inRange(hsv_before, lo, hi))
     consistency = np.sqrt(_hue_histogram(hsv_after, coloured_after)
                           * _hue_histogram(hsv_before, coloured_before))
     peak = int(np.argmax(consistency))

@@ -1,6 +1,6 @@
 """Per-frame cost of the trackers at 640x480 against a bare colour conversion of the frame.
 
-Run: python bench/bench_tracking.py [--repeats N]
+Run from the repository root: PYTHONPATH=. python bench/bench_tracking.py [--repeats N]
 """
 
 from __future__ import annotations

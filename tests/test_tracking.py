@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -70,7 +71,8 @@ def draw_disc(
     if shading == "radial":
         shade = 1.0 - 0.35 * np.clip((px**2 + py**2) / radius**2, 0, 1)
     else:
-        shade = 1.0 - 0.35 * np.clip((px + radius) / (2 * radius), 0, 1) + 0 * py
+        along_x = 1.0 - 0.35 * np.clip((px + radius) / (2 * radius), 0, 1)
+        shade = np.broadcast_to(along_x, coverage.shape[:2])
     colour = np.array(bgr, float)[None, None, :] * shade[..., None]
     roi = image[y0:y1, x0:x1].astype(float)
     image[y0:y1, x0:x1] = np.clip(roi * (1 - coverage) + colour * coverage + 0.5, 0, 255)
@@ -86,7 +88,15 @@ def rms(errors: list[float]) -> float:
     return float(np.sqrt(np.mean(np.square(errors))))
 
 
-def track_errors(tracker_for, frames: int = 40, seed: int = 1, make=None) -> list[float]:
+Maker = Callable[[tuple[float, float], int], np.ndarray]
+
+
+def track_errors(
+    tracker_for: Callable[[], BlobTracker | TemplateTracker],
+    frames: int = 40,
+    seed: int = 1,
+    make: Maker | None = None,
+) -> list[float]:
     """Distances between tracked and true centres over random sub-pixel positions."""
     rng = np.random.default_rng(seed)
     errors = []
@@ -108,7 +118,7 @@ def test_blob_subpixel_accuracy_on_clean_frames() -> None:
 
 
 def test_blob_accuracy_with_clutter_noise_and_blur() -> None:
-    def make(centre, i):
+    def make(centre: tuple[float, float], i: int) -> np.ndarray:
         image = draw_disc(cluttered(i), centre, 11.0, TOOL_BGR)
         return noisy(cv2.GaussianBlur(image, (0, 0), 1.2), 8.0, i)
 
@@ -124,7 +134,9 @@ def test_blob_accuracy_with_directional_shading() -> None:
     assert rms(errors) < 0.2
 
 
-def barrel(image: np.ndarray, k1: float = -0.25) -> tuple[np.ndarray, callable]:
+def barrel(
+    image: np.ndarray, k1: float = -0.25
+) -> tuple[np.ndarray, Callable[[tuple[float, float]], tuple[float, float]]]:
     """Strong barrel distortion by remapping; returns the image and the forward point map."""
     h, w = image.shape[:2]
     cx, cy, f = (w - 1) / 2, (h - 1) / 2, float(w)
@@ -221,16 +233,21 @@ def test_template_tracker_in_clutter_and_noise() -> None:
     template_frame = draw_disc(blank(), (300.0, 200.0), 11.0, TOOL_BGR)
     template = Template.from_bgr(template_frame[184:217, 284:317], anchor=(16.0, 16.0))
 
-    def make(centre, i):
+    def make(centre: tuple[float, float], i: int) -> np.ndarray:
         return noisy(draw_disc(cluttered(i), centre, 11.0, TOOL_BGR), 8.0, i)
 
     errors = track_errors(lambda: TemplateTracker(template), make=make)
     assert rms(errors) < 0.2
 
 
-def moving_scene(tool_at: tuple[float, float], seed: int, arm_x: float) -> np.ndarray:
-    """Clutter, a static target, the tool and a grey arm bar that moves with it."""
+def moving_scene(
+    tool_at: tuple[float, float], seed: int, arm_x: float, green_under: bool = False
+) -> np.ndarray:
+    """Clutter, a static target, the tool and a grey arm bar that moves with it; optionally a
+    green board behind the tool's start that the move uncovers."""
     image = cluttered(seed=7)
+    if green_under:
+        cv2.rectangle(image, (395, 120), (445, 240), (40, 170, 40), -1)
     draw_disc(image, (150.0, 330.0), 14.0, TARGET_BGR)
     cv2.rectangle(image, (round(arm_x) - 6, 0), (round(arm_x) + 6, round(tool_at[1]) - 12),
                   (150, 150, 150), -1)
@@ -254,6 +271,15 @@ def test_motion_detection_finds_the_moved_tool(shift: tuple[float, float]) -> No
     assert blob.ok and math.dist(blob.position_px, later) < 0.6 and blob.quality > 0.7
     match = TemplateTracker(learnt.template).update(frame, later)
     assert match.ok and math.dist(match.position_px, later) < 1.0
+
+
+def test_motion_detection_is_not_fooled_by_the_colour_it_uncovers() -> None:
+    # More green is uncovered (behind the tool and the arm) than orange appears.
+    start, moved = (420.0, 210.0), (470.0, 205.0)
+    before = moving_scene(start, seed=1, arm_x=start[0], green_under=True)
+    after = moving_scene(moved, seed=2, arm_x=moved[0], green_under=True)
+    learnt = detect_moving_object(before, after)
+    assert math.dist(learnt.position_px, moved) < 1.0
 
 
 def test_motion_detection_ignores_the_static_target_without_exclusion() -> None:
