@@ -48,9 +48,12 @@ def _reject_constant(name: str) -> float:
     raise ValueError(f"{name} is not valid JSON")
 
 
+_DECODER = json.JSONDecoder(parse_constant=_reject_constant)
+
+
 def _as_json_message(payload: bytes) -> JsonMessage | Undecodable:
     try:
-        obj = json.loads(payload, parse_constant=_reject_constant)
+        obj = _DECODER.decode(payload.decode())
     except (ValueError, RecursionError) as exc:  # JSONDecodeError and UnicodeDecodeError too
         return Undecodable(f"not JSON: {exc}")
     if not isinstance(obj, dict) or not isinstance(obj.get("kind"), str):
