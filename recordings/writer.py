@@ -17,7 +17,7 @@ from google.protobuf.message import Message as ProtobufMessage
 from mcap.well_known import MessageEncoding
 from mcap.writer import CompressionType, Writer
 
-from recordings.classify import ImageFrame, JsonMessage, Undecodable, classify
+from recordings.classify import ImageFrame, JsonMessage, classify
 from recordings.errors import RecordingError
 from recordings.schema_records import (
     RAW_ENCODING,
@@ -204,10 +204,9 @@ class Recorder:
                 return self._write_protobuf(
                     key, _image_message(frame), log_time_ns, publish, frame.frame_seq
                 )
-            case Undecodable():
+            case _:
                 raw = ChannelKey(key, RAW_ENCODING, "")
                 return self._write(raw, None, bytes(payload), log_time_ns, publish, 0)
-        raise AssertionError("classify returned an unknown case")
 
     def record_transform(
         self,

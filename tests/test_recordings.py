@@ -258,3 +258,19 @@ def test_gap_check_is_order_free_and_counts_duplicates() -> None:
     assert gaps.duplicates == (2,)
     with pytest.raises(ValueError, match="non-negative"):
         find_gaps([("t", "s", -1)])
+
+
+def test_raw_bgr8_frames_become_foxglove_raw_images(tmp_path: Path) -> None:
+    path = tmp_path / "raw.mcap"
+    pixels = np.arange(4 * 6 * 3, dtype=np.uint8).reshape(4, 6, 3)
+    header = Stamper("cam1").make(
+        ImageFrame, camera_id="cam1", frame_seq=7, capture_ns=T0, width=6, height=4, encoding="bgr8"
+    )
+    with Recorder(path) as rec:
+        key = rec.record(
+            "nf/cam/cam1/frame", encode_image_frame(header, pixels.tobytes()), log_time_ns=T0
+        )
+    assert key.schema_name == "foxglove.RawImage"
+    (image,) = [r.protobuf() for r in read_records(path) if r.topic == "nf/cam/cam1/frame"]
+    assert (image.width, image.height, image.step, image.encoding) == (6, 4, 18, "bgr8")
+    assert np.array_equal(np.frombuffer(image.data, np.uint8).reshape(4, 6, 3), pixels)
