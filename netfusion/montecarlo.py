@@ -1,0 +1,269 @@
+"""The paper's simulation (section 3), vectorised across runs: every run is a row of one array.
+
+The trajectory of a run does not depend on the termination criterion (a criterion only says
+when to stop), so each (estimator, cameras, defect) is simulated once for the full iteration
+budget and every criterion is read off the same history.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from netfusion.cameras import ParallelCamera, PinholeCamera
+from netfusion.estimators import Estimator
+from netfusion.iteration import iterate, learn
+from netfusion.termination import Criterion, fired
+from netfusion.views import Views
+
+Defect = Literal["none", "same", "constant", "noisy", "noisy-averaged", "dead", "drift"]
+DEFECTS: tuple[Defect, ...] = ("same", "constant", "noisy", "noisy-averaged", "dead", "drift")
+
+
+class MonteCarloConfig(BaseModel):
+    """The simulation set-up of section 3; unreadable values of the paper are marked."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    runs: int = Field(1000, ge=1)
+    seed: int = 0
+    camera_model: Literal["pinhole", "parallel"] = "pinhole"
+    camera_distance_mm: float = Field(2000.0, gt=0)
+    focal_mm: float = Field(20.0, gt=0)
+    px_per_mm: float = Field(70.0, gt=0)
+    noise_var_px2: float = Field(5.0, ge=0, description="variance of tool and target positions")
+    test_move_mm: float = Field(50.0, gt=0)
+    distance_mm: float = Field(300.0, gt=0, description="start-goal distance (reconstructed)")
+    goal_spread_mm: float = Field(50.0, ge=0, description="goals uniform in a cube of this half-size")
+    max_iterations: int = Field(200, ge=1)
+    max_step_mm: float = Field(1000.0, gt=0)
+    defect_noise_var_px2: float = Field(500.0, ge=0, description="variance of a noisy camera")
+    averaged_frames: int = Field(25, ge=1, description="frames averaged per test move (defect d)")
+    drift_px: float = Field(0.5, description="image drift per observation of a drifting camera")
+
+
+def paper_cameras(config: MonteCarloConfig, count: int) -> list[PinholeCamera | ParallelCamera]:
+    """Cameras seeing the xz-, yz- and (third) xy-plane from about 2 m."""
+    r = config.camera_distance_mm
+    poses = [((0.0, -r, 0.0), (0.0, 0.0, 1.0)), ((r, 0.0, 0.0), (0.0, 0.0, 1.0)), ((0.0, 0.0, r), (0, 1, 0))]
+    cams = [
+        PinholeCamera.looking_at(
+            np.array(eye), np.zeros(3), up, focal_mm=config.focal_mm, px_per_mm=config.px_per_mm
+        )
+        for eye, up in poses[:count]
+    ]
+    if config.camera_model == "parallel":
+        return [c.affine(np.zeros(3)) for c in cams]
+    return cams
+
+
+@dataclass(frozen=True)
+class Trajectories:
+    """Per update k = 0..K (k corrections executed before it): metrics (N, K+1) and end points."""
+
+    distance_mm: np.ndarray
+    error_mm: np.ndarray  # (N, K+1, 3) tool minus goal
+    image_motion_px: np.ndarray
+    move_mm: np.ndarray
+    estimate_mm: np.ndarray
+    sigma_mm: np.ndarray
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What a criterion made of a set of trajectories."""
+
+    terminated: np.ndarray  # (N,) bool: fired before the iteration limit
+    iterations: np.ndarray  # (N,) corrections executed
+    error_mm: np.ndarray  # (N, 3) final tool minus goal
+
+    @property
+    def distance_mm(self) -> np.ndarray:
+        return np.linalg.norm(self.error_mm, axis=-1)
+
+
+class _Eyes:
+    """The cameras with noise and one defective view, as the sensor units would report them."""
+
+    def __init__(self, config: MonteCarloConfig, cams: list, defect: Defect, rng: np.random.Generator):
+        self.config, self.cams, self.defect, self.rng = config, cams, defect, rng
+        self.count = 0
+        self.seen = np.ones(len(cams), dtype=bool)
+        if defect == "dead":
+            self.seen[0] = False
+
+    def __call__(self, m: np.ndarray, g: np.ndarray, *, test_move: bool) -> tuple[np.ndarray, np.ndarray]:
+        c = self.config
+        tool = np.stack([cam.project(m) for cam in self.cams], axis=1)
+        target = np.stack([cam.project(g) for cam in self.cams], axis=1)
+        var = np.full(len(self.cams), c.noise_var_px2)
+        if self.defect in ("noisy", "noisy-averaged"):
+            var[0] = c.defect_noise_var_px2
+            if self.defect == "noisy-averaged" and test_move:
+                var[0] /= c.averaged_frames
+        sd = np.sqrt(var)[None, :, None]
+        tool = tool + sd * self.rng.standard_normal(tool.shape)
+        target = target + sd * self.rng.standard_normal(target.shape)
+        if self.defect == "same":
+            tool[:, 0] = target[:, 0] = (320.0, 240.0)
+        elif self.defect == "constant":
+            tool[:, 0], target[:, 0] = (300.0, 240.0), (340.0, 250.0)
+        elif self.defect == "drift":
+            shift = c.drift_px * self.count
+            tool[:, 0, 0] += shift
+            target[:, 0, 0] += shift
+        self.count += 1
+        return tool, target
+
+
+def simulate(
+    estimator: Estimator,
+    config: MonteCarloConfig,
+    *,
+    cameras: int,
+    defect: Defect = "none",
+    seed: int | None = None,
+) -> Trajectories:
+    """Run `config.runs` tasks at once for the full iteration budget."""
+    rng = np.random.default_rng(config.seed if seed is None else seed)
+    N, K = config.runs, config.max_iterations
+    D = config.test_move_mm * np.eye(3)
+    cams = paper_cameras(config, cameras)
+    eyes = _Eyes(config, cams, defect, rng)
+    seen = np.broadcast_to(eyes.seen, (N, cameras))
+    goal = rng.uniform(-config.goal_spread_mm, config.goal_spread_mm, (N, 3))
+    direction = rng.standard_normal((N, 3))
+    m = goal + config.distance_mm * direction / np.linalg.norm(direction, axis=1, keepdims=True)
+
+    views = Views.empty((N,), cameras)
+    tool, target = eyes(m, goal, test_move=True)
+    views = views.observe_target(target, seen)
+    for i in range(3):
+        m = m + D[:, i]
+        prev = tool
+        tool, target = eyes(m, goal, test_move=True)
+        moved = np.broadcast_to(np.eye(3)[i], (N, 3))
+        views = learn(estimator, views, moved_xi=moved, image_motion=tool - prev, seen=seen, test_move=True)
+        views = views.observe_target(target, seen)
+
+    state = estimator.initial((N,))
+    shape = (N, K + 1)
+    out = {k: np.full(shape, np.nan) for k in ("image_motion_px", "move_mm", "estimate_mm", "sigma_mm")}
+    error = np.empty((N, K + 1, 3))
+    moved_xi: np.ndarray | None = None
+    motion: np.ndarray | None = None
+    zero_goal = np.zeros(3)
+    for k in range(K + 1):
+        it = iterate(
+            estimator,
+            state,
+            views,
+            D=D,
+            tool_px=tool,
+            target_px=target,
+            usable=views.usable(seen),
+            moved_xi=moved_xi,
+            image_motion=motion,
+            goal_offset_xi=zero_goal,
+            max_step_mm=config.max_step_mm,
+        )
+        state, views = it.filter, it.views
+        error[:, k] = m - goal
+        out["image_motion_px"][:, k] = it.image_motion_px
+        out["estimate_mm"][:, k] = it.estimate_mm
+        out["sigma_mm"][:, k] = it.sigma_mm
+        if k == K:
+            break
+        step = it.command_mm
+        out["move_mm"][:, k + 1] = np.linalg.norm(step, axis=-1)
+        m = m + step
+        moved_xi = step / config.test_move_mm
+        prev = tool
+        tool, target = eyes(m, goal, test_move=False)
+        motion = tool - prev
+        views = learn(estimator, views, moved_xi=moved_xi, image_motion=motion, seen=seen, test_move=False)
+        views = views.observe_target(target, seen)
+    return Trajectories(distance_mm=np.linalg.norm(error, axis=-1), error_mm=error, **out)
+
+
+def evaluate(trajectories: Trajectories, criterion: Criterion) -> Outcome:
+    """First update at which the criterion fires, per run; the iteration limit otherwise."""
+    t = trajectories
+    K = t.distance_mm.shape[1] - 1
+    hit = fired(
+        criterion,
+        image_motion_px=t.image_motion_px,
+        move_mm=t.move_mm,
+        estimate_mm=t.estimate_mm,
+        sigma_mm=t.sigma_mm,
+    )[:, : min(K, criterion.max_iterations) + 1]
+    terminated = hit.any(axis=1)
+    k = np.where(terminated, hit.argmax(axis=1), min(K, criterion.max_iterations))
+    rows = np.arange(len(k))
+    return Outcome(terminated=terminated, iterations=k, error_mm=t.error_mm[rows, k])
+
+
+@dataclass(frozen=True)
+class Row:
+    """One figure of the tables; `paper_*` hold the paper's own value where it gives one."""
+
+    estimator: str
+    cameras: int
+    criterion: str
+    defect: str
+    runs: int
+    terminated: int
+    mean_iterations: float
+    mean_distance_mm: float
+    mean_distance_at_limit_mm: float | None
+    sd_distance_mm: float
+    paper_terminated: int | None = None
+    paper_mean_iterations: float | None = None
+    paper_mean_distance_mm: float | None = None
+
+
+def summarise(
+    outcome: Outcome, *, estimator: str, cameras: int, criterion: str, defect: str
+) -> Row:
+    d = outcome.distance_mm
+    done = outcome.terminated
+    return Row(
+        estimator=estimator,
+        cameras=cameras,
+        criterion=criterion,
+        defect=defect,
+        runs=len(d),
+        terminated=int(done.sum()),
+        mean_iterations=float(outcome.iterations.mean()),
+        mean_distance_mm=float(d[done].mean()) if done.any() else float("nan"),
+        mean_distance_at_limit_mm=float(d[~done].mean()) if (~done).any() else None,
+        sd_distance_mm=float(d.std()),
+    )
+
+
+def sweep(
+    estimators: dict[str, Estimator],
+    config: MonteCarloConfig,
+    *,
+    cameras: Iterable[int],
+    criteria: dict[str, Criterion],
+    defects: Iterable[Defect] = ("none",),
+    progress: Callable[[str], None] | None = None,
+) -> tuple[list[Row], dict[tuple[str, int, str, str], Outcome]]:
+    """Every (estimator, cameras, defect), each simulated once, read with every criterion."""
+    rows: list[Row] = []
+    outcomes: dict[tuple[str, int, str, str], Outcome] = {}
+    for name, est in estimators.items():
+        for J in cameras:
+            for defect in defects:
+                traj = simulate(est, config, cameras=J, defect=defect)
+                for crit_name, crit in criteria.items():
+                    o = evaluate(traj, crit)
+                    outcomes[(name, J, crit_name, defect)] = o
+                    rows.append(summarise(o, estimator=name, cameras=J, criterion=crit_name, defect=defect))
+                if progress:
+                    progress(f"{name} {J} cameras {defect}")
+    return rows, outcomes
