@@ -15,6 +15,7 @@ import numpy as np
 import pybullet as p
 
 from sim.puma import N_JOINTS, TCP_LINK, PumaSpec, forward_kinematics, puma_urdf
+from sim.render import Backend, attach_renderer
 
 TARGET_RGBA = (0.1, 0.25, 0.9, 1.0)
 """Target cube: saturated blue."""
@@ -75,6 +76,7 @@ class WorldConfig:
     settle_steps: int = 120
     insert_step_mm: float = 0.25
     gravity: float = 9.81
+    renderer: Literal["auto", "egl", "tiny"] = "auto"
 
     def __post_init__(self) -> None:
         lo = _vec3(self.workspace_lo_mm, "workspace_lo_mm")
@@ -154,6 +156,7 @@ class PybulletWorld:
         self.config = config or WorldConfig()
         self.client = p.connect(p.DIRECT)
         try:
+            self.render_backend: Backend = attach_renderer(self.client, self.config.renderer)
             self._build()
             self.reset(self.config.seed)
         except Exception:
