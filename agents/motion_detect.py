@@ -1,9 +1,10 @@
 """Find the tool from motion: the one coloured object that moved between two frames.
 
 Differencing alone cannot tell the object from the background it uncovered: both sit in
-the changed region of each frame. What sets the object apart is that its colour is in the
-changed region of *both* frames (the background uncovered in one frame and the background
-covered in the other are different places), so the hue present in both is the object's.
+the changed region of each frame. Two things set the object apart: its colour is in the
+changed region of *both* frames (a cluttered background uncovered in one frame and covered
+in the other differs), and that colour is much denser in the change than in the unchanged
+rest of the frame (a uniform background, uncovered and covered alike, is everywhere).
 """
 
 from __future__ import annotations
@@ -15,7 +16,9 @@ import numpy as np
 
 from agents.tracking import ColourSpec, ImageInputError, Template, validate_image
 
-HUE_BINS = 36  # 5 degrees of OpenCV hue (0..179) each
+HUE_BINS = 36  # 5 units of OpenCV hue (0..179) each
+SAT_BINS = 8  # 32 units of saturation each: a dull table and a vivid tool of one hue differ
+MAX_OBJECT_FRACTION = 0.25  # a "tool" bigger than this share of the frame is background
 
 
 class MotionDetectionError(ValueError):
@@ -63,10 +66,11 @@ def _exclusion_mask(
     )
 
 
-def _hue_histogram(hsv: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    hist = cv2.calcHist([hsv], [0], mask, [HUE_BINS], [0, 180]).reshape(-1)
+def _colour_histogram(hsv: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Hue x saturation counts of the masked pixels."""
+    hist = cv2.calcHist([hsv], [0, 1], mask, [HUE_BINS, SAT_BINS], [0, 180, 0, 256])
     # Circular smoothing so a hue split across two bins still forms one peak.
-    return hist + 0.5 * (np.roll(hist, 1) + np.roll(hist, -1))
+    return hist + 0.5 * (np.roll(hist, 1, axis=0) + np.roll(hist, -1, axis=0))
 
 
 def detect_moving_object(
@@ -78,6 +82,7 @@ def detect_moving_object(
     min_area_px: int = 30,
     min_saturation: int = 60,
     min_value: int = 40,
+    min_density_ratio: float = 4.0,
 ) -> LearntObject:
     """Find the coloured object that moved from `before` to `after` and learn its appearance.
 
@@ -102,18 +107,33 @@ def detect_moving_object(
     core = cv2.erode(changed, np.ones((5, 5), np.uint8))
     lo = np.array([0, min_saturation, min_value], np.uint8)
     hi = np.array([179, 255, 255], np.uint8)
-    coloured_after = cv2.bitwise_and(core, cv2.inRange(hsv_after, lo, hi))
+    colourful_after = cv2.inRange(hsv_after, lo, hi)
+    coloured_after = cv2.bitwise_and(core, colourful_after)
     coloured_before = cv2.bitwise_and(core, cv2.inRange(hsv_before, lo, hi))
-    consistency = np.sqrt(_hue_histogram(hsv_after, coloured_after)
-                          * _hue_histogram(hsv_before, coloured_before))
-    peak = int(np.argmax(consistency))
-    if consistency[peak] < min_area_px:
+    both = np.sqrt(_colour_histogram(hsv_after, coloured_after)
+                   * _colour_histogram(hsv_before, coloured_before))
+    if float(both.max()) < min_area_px:
         raise MotionDetectionError("no coloured object is in the changed region of both frames")
+    # A uniform background (the table) is both uncovered and covered by the arm, so it is
+    # in the change of both frames too; unlike the tool it is as common in the unchanged rest.
+    # Rank the hues by how much denser they are in the change than in the rest.
+    unchanged = cv2.bitwise_and(cv2.bitwise_not(cv2.dilate(changed, np.ones((9, 9), np.uint8))),
+                                cv2.bitwise_not(excluded))
+    still = _colour_histogram(hsv_after, cv2.bitwise_and(unchanged, colourful_after))
+    density_ratio = (both / max(1, cv2.countNonZero(core))) / (
+        (still + 1.0) / max(1, cv2.countNonZero(unchanged)))
+    density_ratio[both < min_area_px] = 0.0
+    peak = np.unravel_index(int(np.argmax(density_ratio)), density_ratio.shape)
+    if density_ratio[peak] < min_density_ratio:
+        raise MotionDetectionError("the only colours that moved are as common in the static "
+                                   "background")
 
-    bin_width = 180 // HUE_BINS
-    offset = (hsv_after[:, :, 0].astype(np.int16) - (peak * bin_width + bin_width // 2) + 90) \
-        % 180 - 90
-    seeds = (coloured_after > 0) & (np.abs(offset) <= bin_width)
+    hue_width, sat_width = 180 // HUE_BINS, 256 // SAT_BINS
+    hue_offset = (hsv_after[:, :, 0].astype(np.int16) - (peak[0] * hue_width + hue_width // 2)
+                  + 90) % 180 - 90
+    sat_offset = hsv_after[:, :, 1].astype(np.int16) - (peak[1] * sat_width + sat_width // 2)
+    seeds = (coloured_after > 0) & (np.abs(hue_offset) <= hue_width) \
+        & (np.abs(sat_offset) <= sat_width)
     spec = ColourSpec.from_hsv_samples(hsv_after[seeds], min_sat=min_saturation)
 
     # The object may overlap its old place, where nothing changed: take the whole blob of
@@ -128,6 +148,8 @@ def detect_moving_object(
     area = float(stats[best, cv2.CC_STAT_AREA])
     if seed_counts[best] == 0 or area < min_area_px:
         raise MotionDetectionError(f"the moving blob is too small ({area:.0f} px)")
+    if area > MAX_OBJECT_FRACTION * before.shape[0] * before.shape[1]:
+        raise MotionDetectionError(f"the moving colour covers {area:.0f} px: background, no tool")
     x, y, w, h = (int(v) for v in stats[best, :4])
     cx, cy = (float(v) for v in centroids[best])
     return LearntObject(

@@ -282,6 +282,30 @@ def test_motion_detection_is_not_fooled_by_the_colour_it_uncovers() -> None:
     assert math.dist(learnt.position_px, moved) < 1.0
 
 
+def table_scene(tool_at: tuple[float, float], arm: bool = True, seed: int = 0) -> np.ndarray:
+    """A uniform brown table (saturated enough to count as colour), a wide grey arm, a red tool."""
+    image = blank((64, 77, 89))
+    x, y = round(tool_at[0]), round(tool_at[1])
+    if arm:
+        cv2.rectangle(image, (x - 20, 0), (x + 20, y - 10), (140, 140, 150), -1)
+    draw_disc(image, tool_at, 10.0, (30, 30, 230))
+    return noisy(image, 3.0, seed)
+
+
+def test_motion_detection_on_a_uniform_coloured_table() -> None:
+    # The arm uncovers and covers far more table than there is tool.
+    before = table_scene((300.0, 260.0), seed=1)
+    after = table_scene((345.5, 250.5), seed=2)
+    learnt = detect_moving_object(before, after)
+    assert math.dist(learnt.position_px, (345.5, 250.5)) < 1.0
+    only_arm = table_scene((345.5, 250.5), seed=2)
+    cv2.circle(only_arm, (345, 250), 14, (64, 77, 89), -1)
+    bare_before = table_scene((300.0, 260.0), seed=1)
+    cv2.circle(bare_before, (300, 260), 14, (64, 77, 89), -1)
+    with pytest.raises(MotionDetectionError, match="background"):
+        detect_moving_object(bare_before, only_arm)
+
+
 def test_motion_detection_ignores_the_static_target_without_exclusion() -> None:
     before = moving_scene((420.0, 210.0), seed=1, arm_x=420.0)
     after = moving_scene((450.0, 200.0), seed=2, arm_x=450.0)
