@@ -1,0 +1,57 @@
+"""`netfusion <verb>`: one module per verb, imported only when its verb runs.
+
+Exit codes: 0 success, 1 the task or check failed, 2 bad usage or configuration,
+3 a runtime failure of the cell (a process died, the network was unreachable), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from netfusion.errors import ConfigError
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_RUNTIME, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+
+# verb -> (module under netfusion.cli, one-line summary)
+VERBS: dict[str, tuple[str, str]] = {
+    "montecarlo": ("montecarlo", "reproduce the paper's simulation tables (vectorised, no network)"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="netfusion",
+        description=(
+            "Uncalibrated multi-camera visual control of a robot arm by a self-configuring "
+            "network of agents over Eclipse Zenoh."
+        ),
+        epilog="Run `netfusion VERB --help` for what each verb does and its options.",
+    )
+    sub = parser.add_subparsers(dest="verb", metavar="VERB")
+    for verb, (module, summary) in VERBS.items():
+        p = sub.add_parser(verb, help=summary, description=summary)
+        importlib.import_module(f"netfusion.cli.{module}").add_arguments(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.verb is None:
+        parser.print_help()
+        return EXIT_USAGE
+    module = importlib.import_module(f"netfusion.cli.{VERBS[args.verb][0]}")
+    try:
+        return int(module.run(args))
+    except ConfigError as e:
+        print(f"netfusion {args.verb}: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"netfusion {args.verb}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

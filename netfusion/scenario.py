@@ -1,0 +1,159 @@
+"""Scenario files: the cell to run (cameras, robot, target, noise, faults, estimator, termination).
+
+A scenario is YAML or TOML validated by pydantic; errors name the file and the field.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from netfusion.errors import ConfigError
+from netfusion.servo import ServoConfig
+
+Vec3 = tuple[float, float, float]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class CameraSpec(_Model):
+    """One camera: pose by look-at, intrinsics, and what it can see."""
+
+    id: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+    eye_mm: Vec3
+    look_at_mm: Vec3 = (0.0, 0.0, 0.0)
+    up: Vec3 = (0.0, 0.0, 1.0)
+    width: int = Field(640, ge=16, le=8192)
+    height: int = Field(480, ge=16, le=8192)
+    focal_mm: float = Field(20.0, gt=0)
+    px_per_mm: float = Field(70.0, gt=0)
+    fov_deg: float | None = Field(None, gt=1, lt=179, description="vertical field of view (rendered)")
+    k1: float = 0.0
+    k2: float = 0.0
+    blur_px: float = Field(0.0, ge=0)
+    noise_px: float = Field(2.236, ge=0, description="1-sigma of each tracked image position")
+    sees_target: bool = True
+
+
+class RobotSpec(_Model):
+    start_mm: Vec3 = (150.0, 250.0, 0.0)
+    max_step_mm: float = Field(250.0, gt=0, description="longest single move the robot accepts")
+    workspace_min_mm: Vec3 = (-600.0, -600.0, -400.0)
+    workspace_max_mm: Vec3 = (600.0, 800.0, 600.0)
+    max_rate_hz: float = Field(50.0, gt=0, description="most move commands accepted per second")
+
+    @model_validator(mode="after")
+    def _inside(self) -> RobotSpec:
+        lo, hi = self.workspace_min_mm, self.workspace_max_mm
+        if any(a >= b for a, b in zip(lo, hi, strict=True)):
+            raise ValueError("workspace_min_mm must be below workspace_max_mm on every axis")
+        if any(not a <= s <= b for a, s, b in zip(lo, self.start_mm, hi, strict=True)):
+            raise ValueError("start_mm lies outside the workspace")
+        return self
+
+
+class TargetSpec(_Model):
+    position_mm: Vec3 = (-50.0, 340.0, 163.0)
+
+
+class ScriptedFault(_Model):
+    """A fault applied when the manager reaches an iteration (reproducible runs)."""
+
+    camera: str
+    fault: str
+    at_iteration: int = Field(0, ge=0)
+    level: Literal["camera", "sensor"] = "camera"
+    params: dict[str, float] = Field(default_factory=dict)
+
+
+class ContractSpec(_Model):
+    """Contract Net parameters of the manager."""
+
+    max_contractors: int = Field(3, ge=2)
+    bid_timeout_ms: int = Field(300, ge=10)
+    award_timeout_ms: int = Field(300, ge=10)
+    measure_timeout_ms: int = Field(1000, ge=10)
+    move_timeout_ms: int = Field(5000, ge=10)
+    retender_interval_ms: int = Field(500, ge=10)
+    max_measure_failures: int = Field(2, ge=1)
+    task_deadline_s: float = Field(120.0, gt=0)
+
+
+class Scenario(_Model):
+    name: str = "default"
+    backend: Literal["kinematic", "pybullet"] = "kinematic"
+    seed: int = 0
+    cameras: tuple[CameraSpec, ...]
+    robot: RobotSpec = RobotSpec()
+    target: TargetSpec = TargetSpec()
+    servo: ServoConfig = ServoConfig()
+    contracts: ContractSpec = ContractSpec()
+    faults: tuple[ScriptedFault, ...] = ()
+    insert_peg: bool = Field(False, description="finish with a force-guarded insertion (pybullet)")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Scenario:
+        ids = [c.id for c in self.cameras]
+        if len(ids) != len(set(ids)):
+            raise ValueError(f"camera ids must be unique, got {ids}")
+        unknown = {f.camera for f in self.faults} - set(ids)
+        if unknown:
+            raise ValueError(f"faults name unknown cameras: {sorted(unknown)}")
+        return self
+
+
+def _format(error: ValidationError, source: str) -> str:
+    lines = [f"{source}: invalid scenario"]
+    for e in error.errors():
+        where = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        lines.append(f"  {where}: {e['msg']}")
+    return "\n".join(lines)
+
+
+def parse_scenario(data: object, source: str = "<scenario>") -> Scenario:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: a scenario must be a mapping of fields")
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(_format(e, source)) from None
+
+
+def load_scenario(path: str | Path | None = None) -> Scenario:
+    """Load a scenario file (.yaml, .yml or .toml), or the shipped default when `path` is None."""
+    if path is None:
+        return shipped_scenario("default")
+    p = Path(path)
+    if not p.is_file():
+        names = ", ".join(shipped_names())
+        if (resources.files("netfusion.scenarios") / f"{p.name}.yaml").is_file():
+            return shipped_scenario(p.name)
+        raise ConfigError(f"{p}: no such scenario file (shipped scenarios: {names})")
+    text = p.read_text(encoding="utf-8")
+    try:
+        data = tomllib.loads(text) if p.suffix == ".toml" else yaml.safe_load(text)
+    except (yaml.YAMLError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"{p}: cannot parse: {e}") from None
+    return parse_scenario(data, str(p))
+
+
+def shipped_names() -> list[str]:
+    return sorted(
+        f.name.removesuffix(".yaml")
+        for f in resources.files("netfusion.scenarios").iterdir()
+        if f.name.endswith(".yaml")
+    )
+
+
+def shipped_scenario(name: str) -> Scenario:
+    f = resources.files("netfusion.scenarios") / f"{name}.yaml"
+    if not f.is_file():
+        raise ConfigError(f"no shipped scenario {name!r} (have: {', '.join(shipped_names())})")
+    return parse_scenario(yaml.safe_load(f.read_text(encoding="utf-8")), f"scenario {name!r}")
