@@ -31,7 +31,7 @@ class PumaSpec:
     link_radius: float = 0.05
     flange_offset: float = 0.05625
     """Wrist centre to tool flange along the last axis (the DH table puts frame 6 at the wrist)."""
-    tool_cube: float = 0.03
+    tool_cube: float = 0.035
     peg_radius: float = 0.006
     peg_length: float = 0.045
     tool_mass_kg: float = 0.2
@@ -166,7 +166,7 @@ def puma_urdf(spec: PumaSpec | None = None) -> str:
     # The tool link is DH frame 6: the last DH row's fixed part, then flange, cube, and peg.
     f, c, pl = spec.flange_offset, spec.tool_cube, spec.peg_length
     tool = (
-        _shape(_cylinder(0.6 * spec.link_radius, f), (0, 0, f / 2), (0, 0, 0), "arm")
+        _shape(_cylinder(0.4 * spec.link_radius, f), (0, 0, f / 2), (0, 0, 0), "arm")
         + _shape(_box((c, c, c)), (0, 0, f + c / 2), (0, 0, 0), "tool")
         + _shape(_cylinder(spec.peg_radius, pl), (0, 0, f + c + pl / 2), (0, 0, 0), "tool")
     )

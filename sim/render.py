@@ -21,7 +21,7 @@ from sim.image_faults import PixelBox, gaussian_blur, noisy, radial_distort
 MM = 1e-3
 Backend = Literal["egl", "tiny"]
 TINY_SHIFT_PX = (0.5, -0.5)
-"""Measured: TinyRenderer draws the scene this far (right, up) of the matrices' projection."""
+"""Measured: TinyRenderer draws the scene this far off the matrices' projection (columns, rows)."""
 LIGHT_DIRECTION = (0.4, -0.3, 1.0)
 
 
@@ -35,7 +35,7 @@ class CameraConfig:
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)
     width: int = 640
     height: int = 480
-    fov_deg: float = 30.0
+    fov_deg: float = 32.0
     """Vertical field of view."""
     k1: float = 0.0
     k2: float = 0.0
@@ -80,7 +80,7 @@ def orbit_camera(name: str, centre_mm: tuple[float, float, float], distance_mm: 
     return CameraConfig(name, tuple(eye.tolist()), centre_mm, **options)  # type: ignore[arg-type]
 
 
-SCENE_CENTRE_MM = (520.0, 30.0, 120.0)
+SCENE_CENTRE_MM = (520.0, 30.0, 150.0)
 """Between the default start pose and the default target."""
 
 
@@ -100,7 +100,7 @@ def six_cameras() -> list[CameraConfig]:
     return [
         *default_cameras(),
         orbit_camera("cam3", c, 1400.0, -85.0, 50.0, fov_deg=40.0, k1=-0.35, k2=0.08),
-        orbit_camera("cam4", c, 1600.0, 40.0, 60.0, blur_sigma_px=3.0),
+        orbit_camera("cam4", c, 1600.0, 40.0, 45.0, blur_sigma_px=3.0),
         orbit_camera("cam5", c, 1550.0, -20.0, 12.0, noise_sigma=4.0),
     ]
 
