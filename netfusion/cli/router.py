@@ -1,0 +1,40 @@
+"""`netfusion router`: the cell's Zenoh router, run until SIGTERM or SIGINT."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from agents.zenoh_session import (
+    add_network_arguments,
+    install_signal_handlers,
+    network_from_args,
+    open_session,
+)
+from netfusion.cli import EXIT_OK
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_network_arguments(parser)
+    parser.add_argument(
+        "--credentials-file",
+        type=Path,
+        metavar="FILE",
+        help="accept only clients whose user:password is a line of FILE",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    net = network_from_args(args)
+    if args.credentials_file is not None:
+        net = net.model_copy(update={"credentials_file": args.credentials_file})
+    stop = install_signal_handlers()
+    with open_session(net, mode="router") as session:
+        print(
+            f"netfusion router: listening on {', '.join(net.listen)} "
+            f"(zid {session.zid()}, root {net.root!r})",
+            flush=True,
+        )
+        stop.wait()
+    print("netfusion router: stopped", flush=True)
+    return EXIT_OK
