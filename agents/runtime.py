@@ -1,0 +1,132 @@
+"""What every agent does with Zenoh: stamp and publish messages, decode what arrives (rejecting
+bad input with a logged, counted reason), answer queries, ask queries and log them for the recorder.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import zenoh
+
+from protocol import Keys, Message, ProtocolError, QueryLog, QueryReply, Stamper
+from protocol.codec import decode, encode, payload_as_json
+
+M = TypeVar("M", bound=Message)
+
+
+class AgentIO:
+    """One agent's Zenoh endpoints: its id, its key layout, its message counters."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, role: str, agent_id: str) -> None:
+        self.session, self.keys, self.role, self.id = session, keys, role, agent_id
+        self.stamper = Stamper(agent_id)
+        self.log = logging.getLogger(f"netfusion.{role}.{agent_id}")
+        self.rejected = 0
+        self._lock = threading.Lock()
+        self._declared: list[Any] = []
+
+    # --- outgoing ---------------------------------------------------------------------------
+    def make(self, cls: type[M], **fields: Any) -> M:
+        with self._lock:
+            return self.stamper.make(cls, **fields)
+
+    def publish(self, key: str, cls: type[M], **fields: Any) -> M:
+        msg = self.make(cls, **fields)
+        self.session.put(key, encode(msg))
+        return msg
+
+    def reply(self, query: zenoh.Query, cls: type[M], **fields: Any) -> M:
+        msg = self.make(cls, **fields)
+        query.reply(query.key_expr, encode(msg))
+        return msg
+
+    # --- incoming ---------------------------------------------------------------------------
+    def decode(self, payload: zenoh.ZBytes | bytes | None, expected: Any, where: str) -> Any:
+        """The message (of a type in `expected`), or None after logging and counting why not."""
+        try:
+            raw = payload if isinstance(payload, bytes) else (payload.to_bytes() if payload else b"")
+            return decode(raw, expected)
+        except ProtocolError as e:
+            with self._lock:
+                self.rejected += 1
+            self.log.warning("rejected message on %s: %s", where, e.reason)
+            return None
+
+    def declare(self, entity: Any) -> Any:
+        self._declared.append(entity)
+        return entity
+
+    def subscribe(self, key: str, cls: type[M], handle: Callable[[M], None]) -> None:
+        def on_sample(sample: zenoh.Sample) -> None:
+            msg = self.decode(sample.payload, cls, str(sample.key_expr))
+            if msg is not None:
+                _guarded(self.log, handle, msg)
+
+        self.declare(self.session.declare_subscriber(key, on_sample))
+
+    def serve(self, key: str, cls: type[M], handle: Callable[[zenoh.Query, M], None]) -> None:
+        """Answer queries on `key`; a request that does not decode gets an error reply."""
+
+        def on_query(query: zenoh.Query) -> None:
+            msg = self.decode(query.payload, cls, str(query.key_expr))
+            if msg is None:
+                query.reply_err(b"rejected: malformed request")
+                return
+            _guarded(self.log, handle, query, msg)
+
+        self.declare(self.session.declare_queryable(key, on_query))
+
+    def ask(
+        self, key: str, request: Message, replies: Any, *, timeout_s: float, topic: str
+    ) -> list[tuple[str, Any]]:
+        """Query `key`; return (replying key, message) for every reply that decodes, and publish a
+        QueryLog so the recorder sees the exchange."""
+        t0 = time.perf_counter()
+        payload = encode(request)
+        got: list[tuple[str, Any]] = []
+        log: list[QueryReply] = []
+        for reply in self.session.get(key, payload=payload, timeout=timeout_s):
+            if reply.ok is not None:
+                raw = reply.ok.payload.to_bytes()
+                where = str(reply.ok.key_expr)
+                msg = self.decode(raw, replies, where)
+                if msg is not None:
+                    got.append((where, msg))
+                log.append(QueryReply(key=where, ok=True, payload=payload_as_json(raw)))
+            else:
+                raw = reply.err.payload.to_bytes()
+                log.append(QueryReply(key=key, ok=False, payload=payload_as_json(raw)))
+        elapsed = (time.perf_counter() - t0) * 1e3
+        self._log_query(key, payload, log, elapsed, topic)
+        return got
+
+    def _log_query(self, key: str, payload: bytes, replies: list[QueryReply], ms: float, topic: str) -> None:
+        try:
+            msg = self.make(
+                QueryLog, key=key, request=payload_as_json(payload), replies=tuple(replies), elapsed_ms=ms
+            )
+            self.session.put(self.keys.log(self.id, topic), encode(msg))
+        except ProtocolError as e:
+            self.log.warning("could not log query on %s: %s", key, e.reason)
+
+    def close(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:  # closing goes on whatever one entity says
+                self.log.debug("undeclare failed", exc_info=True)
+        self._declared.clear()
+
+
+def _guarded(log: logging.Logger, handle: Callable[..., None], *args: Any) -> None:
+    """A handler's bug must not take down the agent: log it and go on."""
+    try:
+        handle(*args)
+    except ProtocolError as e:
+        log.warning("could not answer: %s", e.reason)
+    except Exception:
+        log.exception("handler failed")

@@ -1,0 +1,110 @@
+"""The sim process: owns the world, publishes camera frames, executes robot moves, takes faults.
+
+Ground truth goes on its own key (`sim/truth`), for evaluation and recording only.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from agents.runtime import AgentIO
+from agents.zenoh_session import NetworkConfig, open_session
+from netfusion.scenario import Scenario
+from protocol import CameraFault, FeatureFrame, MoveCommand, MoveResult, Truth
+from sim.feature_faults import FEATURE_FAULTS
+from sim.kinematic import KinematicWorld
+
+
+class SimAgent:
+    """Moves messages between Zenoh and a kinematic world."""
+
+    def __init__(self, io: AgentIO, world: KinematicWorld) -> None:
+        self.io, self.world = io, world
+        self.lock = threading.Lock()
+        self.frame_seq = dict.fromkeys(world.cameras, 0)
+        self.moves = 0
+
+    def start(self) -> None:
+        k = self.io.keys
+        self.io.serve(k.robot_move(), MoveCommand, self.on_move)
+        self.io.subscribe(k.pattern("cam_fault"), CameraFault, self.on_fault)
+        self.io.declare(self.io.session.liveliness().declare_token(k.alive("sim", self.io.id)))
+
+    def on_move(self, query, cmd: MoveCommand) -> None:
+        with self.lock:
+            ex = self.world.move(cmd.displacement_mm, now_s=time.monotonic())
+            self.moves += ex.accepted
+        if not ex.accepted:
+            self.io.log.warning("move %s %s", cmd.command_id, ex.reason)
+        self.io.reply(
+            query,
+            MoveResult,
+            command_id=cmd.command_id,
+            accepted=ex.accepted,
+            reason=ex.reason,
+            executed_mm=ex.executed_mm,
+            tcp_mm=ex.tcp_mm,
+            settled_ns=time.time_ns(),
+        )
+        self.publish_frames()
+        self.publish_truth()
+
+    def on_fault(self, fault: CameraFault) -> None:
+        kind = str(fault.fault)
+        if kind not in FEATURE_FAULTS or fault.camera_id not in self.world.cameras:
+            self.io.log.warning("ignored fault %s for camera %s", kind, fault.camera_id)
+            return
+        with self.lock:
+            self.world.set_fault(fault.camera_id, kind, dict(fault.params))
+        self.io.log.info("camera %s: fault %s %s", fault.camera_id, kind, dict(fault.params))
+
+    def publish_frames(self) -> None:
+        for cam, spec in self.world.specs.items():
+            with self.lock:
+                f = self.world.observe(cam)
+                seq = self.frame_seq[cam]
+                self.frame_seq[cam] += 1
+            if f is None:
+                continue
+            self.io.publish(
+                self.io.keys.cam_features(cam),
+                FeatureFrame,
+                camera_id=cam,
+                frame_seq=seq,
+                capture_ns=time.time_ns(),
+                width=spec.width,
+                height=spec.height,
+                tool_px=f.tool_px,
+                target_px=f.target_px,
+            )
+
+    def publish_truth(self) -> None:
+        w = self.world
+        with self.lock:
+            tcp, target, goal = tuple(w.tcp), tuple(w.target), tuple(w.goal_mm)
+        self.io.publish(
+            self.io.keys.sim_truth(), Truth, tcp_mm=tcp, target_mm=target, goal_mm=goal, peg_inserted=False
+        )
+
+
+def run_sim(
+    scenario: Scenario,
+    net: NetworkConfig,
+    stop: threading.Event,
+    *,
+    agent_id: str = "sim",
+    frame_rate_hz: float = 20.0,
+) -> int:
+    """Serve the world until `stop` is set."""
+    with open_session(net) as session:
+        io = AgentIO(session, net.keys, "sim", agent_id)
+        agent = SimAgent(io, KinematicWorld(scenario))
+        agent.start()
+        try:
+            while not stop.wait(1.0 / frame_rate_hz):
+                agent.publish_frames()
+                agent.publish_truth()
+        finally:
+            io.close()
+    return 0
