@@ -28,21 +28,36 @@ class MonteCarloConfig(BaseModel):
     """The simulation set-up of section 3; unreadable values of the paper are marked."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
-    runs: int = Field(1000, ge=1)
-    seed: int = 0
-    camera_model: Literal["pinhole", "parallel"] = "pinhole"
-    camera_distance_mm: float = Field(2000.0, gt=0)
-    focal_mm: float = Field(20.0, gt=0)
-    px_per_mm: float = Field(70.0, gt=0)
-    noise_var_px2: float = Field(5.0, ge=0, description="variance of tool and target positions")
-    test_move_mm: float = Field(50.0, gt=0)
+    runs: int = Field(1000, ge=1, description="runs per configuration (paper: 1000)")
+    seed: int = Field(0, description="seed of the random generator (netfusion)")
+    camera_model: Literal["pinhole", "parallel"] = Field(
+        "pinhole", description="how images are made (paper: pinhole; the method assumes parallel)"
+    )
+    camera_distance_mm: float = Field(2000.0, gt=0, description="camera to scene (paper: about 2 m)")
+    focal_mm: float = Field(20.0, gt=0, description="focal length (paper: 20 mm)")
+    px_per_mm: float = Field(70.0, gt=0, description="sensor scaling (paper: 70 px/mm)")
+    noise_var_px2: float = Field(
+        5.0, ge=0, description="variance of tool and target image positions (paper: 5 px^2)"
+    )
+    test_move_mm: float = Field(50.0, gt=0, description="length of each test move (paper: 50 mm)")
     distance_mm: float = Field(300.0, gt=0, description="start-goal distance (reconstructed)")
-    goal_spread_mm: float = Field(50.0, ge=0, description="goals uniform in a cube of this half-size")
-    max_iterations: int = Field(200, ge=1)
-    max_step_mm: float = Field(1000.0, gt=0)
-    defect_noise_var_px2: float = Field(500.0, ge=0, description="variance of a noisy camera")
-    averaged_frames: int = Field(25, ge=1, description="frames averaged per test move (defect d)")
-    drift_px: float = Field(0.5, description="image drift per observation of a drifting camera")
+    goal_spread_mm: float = Field(
+        50.0, ge=0, description="goals uniform in a cube of this half-size (reconstructed)"
+    )
+    max_iterations: int = Field(200, ge=1, description="iteration limit (paper: 200)")
+    max_step_mm: float = Field(1000.0, gt=0, description="longest correction (netfusion)")
+    workspace_mm: float = Field(
+        1000.0, gt=0, description="half-size of the cube the robot can reach (netfusion)"
+    )
+    defect_noise_var_px2: float = Field(
+        500.0, ge=0, description="variance of a noisy camera, defects c, d (reconstructed)"
+    )
+    averaged_frames: int = Field(
+        25, ge=1, description="frames averaged per test move, defect d (reconstructed)"
+    )
+    drift_px: float = Field(
+        0.5, description="image drift per observation of a drifting camera (netfusion)"
+    )
 
 
 def paper_cameras(config: MonteCarloConfig, count: int) -> list[PinholeCamera | ParallelCamera]:
@@ -70,6 +85,7 @@ class Trajectories:
     move_mm: np.ndarray
     estimate_mm: np.ndarray
     sigma_mm: np.ndarray
+    blocked: np.ndarray  # (N, K+1) bool: the tool stands at the workspace limit
 
 
 @dataclass(frozen=True)
@@ -79,6 +95,7 @@ class Outcome:
     terminated: np.ndarray  # (N,) bool: fired before the iteration limit
     iterations: np.ndarray  # (N,) corrections executed
     error_mm: np.ndarray  # (N, 3) final tool minus goal
+    blocked: np.ndarray  # (N,) bool: ended at the workspace limit (the run diverged)
 
     @property
     def distance_mm(self) -> np.ndarray:
@@ -153,6 +170,7 @@ def simulate(
     shape = (N, K + 1)
     out = {k: np.full(shape, np.nan) for k in ("image_motion_px", "move_mm", "estimate_mm", "sigma_mm")}
     error = np.empty((N, K + 1, 3))
+    blocked = np.zeros((N, K + 1), dtype=bool)
     moved_xi: np.ndarray | None = None
     motion: np.ndarray | None = None
     zero_goal = np.zeros(3)
@@ -172,21 +190,26 @@ def simulate(
         )
         state, views = it.filter, it.views
         error[:, k] = m - goal
+        blocked[:, k] = np.any(np.abs(m) >= config.workspace_mm, axis=-1)
         out["image_motion_px"][:, k] = it.image_motion_px
         out["estimate_mm"][:, k] = it.estimate_mm
         out["sigma_mm"][:, k] = it.sigma_mm
         if k == K:
             break
-        step = it.command_mm
+        # The robot stops at its workspace (which keeps the tool in front of every camera) and
+        # reports what it executed, as a real robot's odometry would.
+        reached = np.clip(m + it.command_mm, -config.workspace_mm, config.workspace_mm)
+        step, m = reached - m, reached
         out["move_mm"][:, k + 1] = np.linalg.norm(step, axis=-1)
-        m = m + step
         moved_xi = step / config.test_move_mm
         prev = tool
         tool, target = eyes(m, goal, test_move=False)
         motion = tool - prev
         views = learn(estimator, views, moved_xi=moved_xi, image_motion=motion, seen=seen, test_move=False)
         views = views.observe_target(target, seen)
-    return Trajectories(distance_mm=np.linalg.norm(error, axis=-1), error_mm=error, **out)
+    return Trajectories(
+        distance_mm=np.linalg.norm(error, axis=-1), error_mm=error, blocked=blocked, **out
+    )
 
 
 def evaluate(trajectories: Trajectories, criterion: Criterion) -> Outcome:
@@ -203,7 +226,9 @@ def evaluate(trajectories: Trajectories, criterion: Criterion) -> Outcome:
     terminated = hit.any(axis=1)
     k = np.where(terminated, hit.argmax(axis=1), min(K, criterion.max_iterations))
     rows = np.arange(len(k))
-    return Outcome(terminated=terminated, iterations=k, error_mm=t.error_mm[rows, k])
+    return Outcome(
+        terminated=terminated, iterations=k, error_mm=t.error_mm[rows, k], blocked=t.blocked[rows, k]
+    )
 
 
 @dataclass(frozen=True)
@@ -220,6 +245,7 @@ class Row:
     mean_distance_mm: float
     mean_distance_at_limit_mm: float | None
     sd_distance_mm: float
+    blocked: int
     paper_terminated: int | None = None
     paper_mean_iterations: float | None = None
     paper_mean_distance_mm: float | None = None
@@ -241,6 +267,7 @@ def summarise(
         mean_distance_mm=float(d[done].mean()) if done.any() else float("nan"),
         mean_distance_at_limit_mm=float(d[~done].mean()) if (~done).any() else None,
         sd_distance_mm=float(d.std()),
+        blocked=int(outcome.blocked.sum()),
     )
 
 
