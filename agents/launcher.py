@@ -1,0 +1,230 @@
+"""Start netfusion processes and reap them: a router plus agents, never a process left behind.
+
+Processes are started with subprocess (forking after a Zenoh session is open hangs the child)
+and tracked by PID; every one is signalled by its PID alone.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Self
+
+from agents.zenoh_session import NetworkConfig
+
+_PROJECT_ROOT = Path(__file__).resolve().parent.parent
+"""Folder holding the top-level packages, put on the children's PYTHONPATH."""
+
+
+class CellError(RuntimeError):
+    """A process of the cell could not be started or did not come up."""
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port nobody listens on right now (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind((host, 0))
+        return int(sock.getsockname()[1])
+
+
+def tcp_address(endpoint: str) -> tuple[str, int]:
+    """(host, port) of a 'tcp/host:port' endpoint."""
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.rpartition(":")
+    if proto != "tcp" or not host or not port.isdigit():
+        raise ValueError(f"{endpoint!r} is not a tcp/host:port endpoint")
+    return host.strip("[]"), int(port)
+
+
+def child_environment(env: Mapping[str, str] | None = None) -> dict[str, str]:
+    """This process's environment plus `env`, with the project importable by `python -m`."""
+    merged = {**os.environ, **(env or {})}
+    paths = [str(_PROJECT_ROOT), *filter(None, merged.get("PYTHONPATH", "").split(os.pathsep))]
+    merged["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
+    return merged
+
+
+def spawn(
+    argv: Sequence[str],
+    *,
+    env: Mapping[str, str] | None = None,
+    log_path: str | Path | None = None,
+) -> subprocess.Popen[bytes]:
+    """Run `netfusion *argv` as a new process (own session, so a terminal's Ctrl-C is ours).
+
+    With `log_path`, its stdout and stderr go to that file; otherwise they are inherited.
+    """
+    command = [sys.executable, "-m", "netfusion.cli", *argv]
+    log: IO[bytes] | None = None
+    if log_path is not None:
+        log = Path(log_path).open("ab")  # noqa: SIM115 -- the child holds it; closed below
+    try:
+        return subprocess.Popen(
+            command,
+            env=child_environment(env),
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT if log is not None else None,
+            start_new_session=True,
+        )
+    finally:
+        if log is not None:
+            log.close()  # the child has its own descriptor now
+
+
+def wait_listening(
+    host: str, port: int, timeout_s: float, process: subprocess.Popen[bytes] | None = None
+) -> None:
+    """Return once host:port accepts TCP connections; CellError at the timeout or if `process` dies."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if process is not None and process.poll() is not None:
+            raise CellError(f"process {process.pid} exited with {process.returncode} before listening")
+        try:
+            with socket.create_connection((host, port), timeout=0.2):
+                return
+        except OSError:
+            if time.monotonic() >= deadline:
+                raise CellError(f"nothing listens on {host}:{port} after {timeout_s:g} s") from None
+            time.sleep(0.02)
+
+
+def terminate(process: subprocess.Popen[bytes], grace_s: float) -> int:
+    """SIGTERM by PID, wait up to `grace_s`, then SIGKILL; returns the exit code."""
+    if process.poll() is None:
+        os.kill(process.pid, signal.SIGTERM)
+        try:
+            return process.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            os.kill(process.pid, signal.SIGKILL)
+    return process.wait()
+
+
+class Cell:
+    """A router on a free (or given) port and named agent processes around it.
+
+    Agents learn the router's endpoint and the key root from the environment
+    (`NETFUSION_CONNECT`, `NETFUSION_ROOT`); flags in their argv still win. Leaving the
+    `with` block, also on an exception, SIGTERMs every process (agents first, router last),
+    waits `grace_s` and SIGKILLs what is left.
+    """
+
+    ROUTER = "router"
+
+    def __init__(
+        self,
+        agents: Mapping[str, Sequence[str]] | None = None,
+        *,
+        root: str = "nf",
+        port: int | None = None,
+        log_dir: str | Path | None = None,
+        env: Mapping[str, str] | None = None,
+        router_timeout_s: float = 15.0,
+        grace_s: float = 5.0,
+    ) -> None:
+        self.port = free_tcp_port() if port is None else port
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.net = NetworkConfig(connect=[self.endpoint], listen=[self.endpoint], root=root)
+        self._agents = dict(agents or {})
+        self._log_dir = None if log_dir is None else Path(log_dir)
+        self._env = {
+            **(env or {}),
+            "NETFUSION_CONNECT": self.endpoint,
+            "NETFUSION_LISTEN": self.endpoint,
+            "NETFUSION_ROOT": root,
+        }
+        self._router_timeout_s = router_timeout_s
+        self._grace_s = grace_s
+        self._processes: dict[str, subprocess.Popen[bytes]] = {}
+
+    def __enter__(self) -> Self:
+        try:
+            router = self.start(self.ROUTER, ["router"])
+            try:
+                wait_listening("127.0.0.1", self.port, self._router_timeout_s, router)
+            except CellError as exc:
+                raise CellError(f"router did not come up: {exc}{self._log_tail(self.ROUTER)}") from None
+            for name, argv in self._agents.items():
+                self.start(name, argv)
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    @property
+    def names(self) -> list[str]:
+        """Every process name started so far, in start order."""
+        return list(self._processes)
+
+    def process(self, name: str) -> subprocess.Popen[bytes]:
+        """The process started under `name` (KeyError if none)."""
+        return self._processes[name]
+
+    def log_path(self, name: str) -> Path | None:
+        """Where the output of `name` goes, when the cell has a log folder."""
+        return None if self._log_dir is None else self._log_dir / f"{name}.log"
+
+    def _log_tail(self, name: str, lines: int = 5) -> str:
+        path = self.log_path(name)
+        if path is None or not path.is_file():
+            return ""
+        tail = path.read_text(errors="replace").splitlines()[-lines:]
+        return "".join(f"\n  {name}: {line}" for line in tail)
+
+    def start(self, name: str, argv: Sequence[str]) -> subprocess.Popen[bytes]:
+        """Start (or restart, once the old one has ended) process `name` running `netfusion *argv`."""
+        old = self._processes.get(name)
+        if old is not None and old.poll() is None:
+            raise CellError(f"{name} is still running (pid {old.pid})")
+        if self._log_dir is not None:
+            self._log_dir.mkdir(parents=True, exist_ok=True)
+        process = spawn(argv, env=self._env, log_path=self.log_path(name))
+        self._processes[name] = process
+        return process
+
+    def stop(self, name: str) -> int:
+        """SIGTERM `name`, SIGKILL it after the grace period; its exit code."""
+        return terminate(self._processes[name], self._grace_s)
+
+    def kill(self, name: str) -> int:
+        """SIGKILL `name` by its PID; its exit code."""
+        process = self._processes[name]
+        if process.poll() is None:
+            os.kill(process.pid, signal.SIGKILL)
+        return process.wait()
+
+    def close(self) -> None:
+        """End every process, agents before the router: SIGTERM, wait, SIGKILL (idempotent)."""
+        agents = [p for n, p in self._processes.items() if n != self.ROUTER]
+        _end_together(agents, self._grace_s)
+        if self.ROUTER in self._processes:
+            _end_together([self._processes[self.ROUTER]], self._grace_s)
+
+
+def _end_together(processes: Sequence[subprocess.Popen[bytes]], grace_s: float) -> None:
+    """SIGTERM all by PID at once so they wind down in parallel, then SIGKILL the stragglers."""
+    running = [p for p in processes if p.poll() is None]
+    for process in running:
+        os.kill(process.pid, signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    for process in running:
+        try:
+            process.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            os.kill(process.pid, signal.SIGKILL)
+            process.wait()
