@@ -9,7 +9,7 @@ from __future__ import annotations
 import re
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from netfusion.errors import ConfigError
 
@@ -47,7 +47,11 @@ def parse_criterion(text: str, *, max_iterations: int = 200) -> Criterion:
             raise ConfigError(f"criterion {part!r}: the estimate criterion is in mm")
         key = "estimate_mm" if est else ("d2_px" if unit == "px" else "d3_mm")
         fields[key] = float(value)
-    return Criterion(max_iterations=max_iterations, **fields)
+    try:
+        return Criterion(max_iterations=max_iterations, **fields)
+    except ValidationError as e:
+        problems = "; ".join(f"{'.'.join(map(str, err['loc']))}: {err['msg']}" for err in e.errors())
+        raise ConfigError(f"termination criterion {text!r}: {problems}") from None
 
 
 PAPER_CRITERIA = ("2px", "5px", "3mm", "5mm", "5px|5mm")
