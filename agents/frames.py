@@ -1,0 +1,94 @@
+"""A sensor unit's recent frames and the measurement it makes from them (pure decisions)."""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Seen:
+    """What one frame showed: tracked positions (None where the object was not found)."""
+
+    frame_seq: int
+    capture_ns: int
+    tool_px: tuple[float, float] | None
+    target_px: tuple[float, float] | None
+
+
+@dataclass(frozen=True)
+class Measurement:
+    frame_seq: int
+    capture_ns: int
+    tool_px: tuple[float, float]
+    target_px: tuple[float, float] | None
+    frames_used: int
+
+
+FROZEN_AFTER = 5  # identical consecutive frames that mean the input froze
+
+
+def measure(frames: list[Seen], *, want: int, needs_target: bool) -> Measurement | str:
+    """Average the newest `want` frames; a reason string where no honest measurement exists."""
+    if not frames:
+        return "no frame newer than the request arrived in time"
+    use = frames[-want:]
+    tools = [f.tool_px for f in use if f.tool_px is not None]
+    targets = [f.target_px for f in use if f.target_px is not None]
+    if not tools:
+        return "lost track of the tool"
+    if needs_target and not targets:
+        return "lost track of the target"
+    last = use[-1]
+    return Measurement(
+        frame_seq=last.frame_seq,
+        capture_ns=last.capture_ns,
+        tool_px=_mean(tools),
+        target_px=_mean(targets) if targets else None,
+        frames_used=len(use),
+    )
+
+
+def frozen(frames: list[Seen]) -> bool:
+    """Bit-identical positions over several frames: a noisy sensor never repeats itself exactly."""
+    tail = frames[-FROZEN_AFTER:]
+    if len(tail) < FROZEN_AFTER:
+        return False
+    return all((f.tool_px, f.target_px) == (tail[0].tool_px, tail[0].target_px) for f in tail)
+
+
+def _mean(points: list[tuple[float, float]]) -> tuple[float, float]:
+    m = np.mean(np.asarray(points, dtype=float), axis=0)
+    return float(m[0]), float(m[1])
+
+
+class FrameBuffer:
+    """The last frames of one camera; waiters are woken when a new one arrives."""
+
+    def __init__(self, size: int = 64) -> None:
+        self._frames: deque[Seen] = deque(maxlen=size)
+        self._cond = threading.Condition()
+
+    def add(self, seen: Seen) -> None:
+        with self._cond:
+            if self._frames and seen.capture_ns <= self._frames[-1].capture_ns:
+                return  # a replayed or reordered frame is older than what we have
+            self._frames.append(seen)
+            self._cond.notify_all()
+
+    def recent(self, count: int) -> list[Seen]:
+        with self._cond:
+            return list(self._frames)[-count:]
+
+    def wait_newer(self, newer_than_ns: int, count: int, timeout_s: float) -> list[Seen]:
+        """Up to `count` frames captured after `newer_than_ns`, waiting at most `timeout_s`."""
+
+        def fresh() -> list[Seen]:
+            return [f for f in self._frames if f.capture_ns > newer_than_ns]
+
+        with self._cond:
+            self._cond.wait_for(lambda: len(fresh()) >= count, timeout=timeout_s)
+            return fresh()[-count:]
