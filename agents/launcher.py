@@ -82,11 +82,13 @@ def spawn(
 def wait_listening(
     host: str, port: int, timeout_s: float, process: subprocess.Popen[bytes] | None = None
 ) -> None:
-    """Return once host:port accepts TCP connections; CellError at the timeout or if `process` dies."""
+    """Return once host:port accepts TCP; CellError at the timeout or if `process` dies."""
     deadline = time.monotonic() + timeout_s
     while True:
         if process is not None and process.poll() is not None:
-            raise CellError(f"process {process.pid} exited with {process.returncode} before listening")
+            raise CellError(
+                f"process {process.pid} exited with {process.returncode} before listening"
+            )
         try:
             with socket.create_connection((host, port), timeout=0.2):
                 return
@@ -150,7 +152,9 @@ class Cell:
             try:
                 wait_listening("127.0.0.1", self.port, self._router_timeout_s, router)
             except CellError as exc:
-                raise CellError(f"router did not come up: {exc}{self._log_tail(self.ROUTER)}") from None
+                raise CellError(
+                    f"router did not come up: {exc}{self._log_tail(self.ROUTER)}"
+                ) from None
             for name, argv in self._agents.items():
                 self.start(name, argv)
         except BaseException:
@@ -187,7 +191,7 @@ class Cell:
         return "".join(f"\n  {name}: {line}" for line in tail)
 
     def start(self, name: str, argv: Sequence[str]) -> subprocess.Popen[bytes]:
-        """Start (or restart, once the old one has ended) process `name` running `netfusion *argv`."""
+        """Start (or restart, once the old one ended) process `name` running `netfusion *argv`."""
         old = self._processes.get(name)
         if old is not None and old.poll() is None:
             raise CellError(f"{name} is still running (pid {old.pid})")

@@ -76,16 +76,24 @@ def add_network_arguments(parser: argparse.ArgumentParser) -> None:
     """Add --connect/--listen/--root/--zenoh-config to a verb's parser."""
     group = parser.add_argument_group("network")
     group.add_argument(
-        "--connect", action="append", metavar="ENDPOINT",
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
         help=f"router endpoint to connect to, repeatable (default {DEFAULT_ENDPOINT})",
     )
     group.add_argument(
-        "--listen", action="append", metavar="ENDPOINT",
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
         help=f"endpoint a router listens on, repeatable (default {DEFAULT_ENDPOINT})",
     )
-    group.add_argument("--root", metavar="ROOT", help="key-expression root of the cell (default nf)")
     group.add_argument(
-        "--zenoh-config", type=Path, metavar="FILE",
+        "--root", metavar="ROOT", help="key-expression root of the cell (default nf)"
+    )
+    group.add_argument(
+        "--zenoh-config",
+        type=Path,
+        metavar="FILE",
         help="Zenoh configuration file (JSON5 or YAML) used as the base of the session",
     )
 
