@@ -1,0 +1,81 @@
+"""Pieces both Contract Net roles share: task needs, derived ids and the per-step outbox."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+from protocol.base import Message, build
+from protocol.keys import check_id
+from protocol.telemetry import Event, EventKind
+
+M = TypeVar("M", bound=Message)
+
+MAX_ID_LEN = 64
+_HASH_LEN = 16
+
+
+@dataclass(frozen=True)
+class Needs:
+    """What a tendered job needs a camera to see."""
+
+    tool: bool = True
+    target: bool = True
+
+    def describe(self) -> str:
+        """Human words for the needs, as used in reasons."""
+        parts = [name for name, wanted in (("tool", self.tool), ("target", self.target)) if wanted]
+        return " and ".join(parts) or "nothing"
+
+
+BOTH = Needs()
+"""The usual job: the camera must see the tool and the target."""
+
+
+def derive_id(*parts: str) -> str:
+    """Join `parts` into one identifier; an over-long one is cut and made unique by a hash.
+
+    The result depends on the parts alone, so a replayed run names its rounds identically.
+    """
+    joined = ".".join(parts)
+    if len(joined) <= MAX_ID_LEN:
+        return check_id(joined, "derived id")
+    digest = hashlib.blake2s(joined.encode(), digest_size=_HASH_LEN // 2).hexdigest()
+    return check_id(f"{joined[: MAX_ID_LEN - _HASH_LEN - 1]}.{digest}", "derived id")
+
+
+def ms_to_ns(ms: float, what: str) -> int:
+    """A positive, finite duration in ms as integer ns; ValueError names `what` otherwise."""
+    if not isinstance(ms, int | float) or isinstance(ms, bool) or not 0 < ms < float("inf"):
+        raise ValueError(f"{what} must be a positive finite number of ms, got {ms!r}")
+    return round(ms * 1_000_000)
+
+
+class Outbox:
+    """Messages and events one transition produces; owned by that transition alone.
+
+    Headers come from the state's own gap-free `seq` and the `now_ns` the caller passed in,
+    so a transition stays a pure function of its inputs.
+    """
+
+    def __init__(self, sender: str, seq: int, now_ns: int, iteration: int = 0) -> None:
+        self.sender = sender
+        self.seq = seq
+        self.now_ns = now_ns
+        self.iteration = iteration
+        self.messages: list[Message] = []
+        self.events: list[Event] = []
+
+    def send(self, cls: type[M], **fields: Any) -> M:
+        """Build a message with the next header and queue it (ProtocolError if invalid)."""
+        msg = build(cls, sender=self.sender, seq=self.seq, stamp_ns=self.now_ns, **fields)
+        self.seq += 1
+        self.messages.append(msg)
+        return msg
+
+    def log(self, kind: EventKind, unit_id: str | None = None, detail: str = "") -> None:
+        """Record an event for the manager's telemetry."""
+        self.events.append(
+            Event(kind=kind, unit_id=unit_id, detail=detail, iteration=self.iteration)
+        )

@@ -1,0 +1,42 @@
+"""The Contract Net (FIPA SC00029H) as pure state machines: one import for both roles.
+
+Initiator (manager): `ContractBook` with `TenderTerms`, transitions returning a `Step`.
+Responder (sensor unit): `ContractSide` with its current `Ability`.
+Bid evaluation: the `Evaluator` strategy, `QualityFirst` by default.
+"""
+
+from agents.cnp_common import BOTH, Needs, derive_id
+from agents.cnp_evaluator import QUALITY_FIRST, Evaluator, QualityFirst, Ranking, shortfall
+from agents.cnp_initiator import (
+    MISFIT_REASON,
+    Contract,
+    ContractBook,
+    ContractStatus,
+    Round,
+    RoundResult,
+    Step,
+    TenderTerms,
+)
+from agents.cnp_responder import Ability, ContractSide, Held
+
+__all__ = [
+    "BOTH",
+    "MISFIT_REASON",
+    "QUALITY_FIRST",
+    "Ability",
+    "Contract",
+    "ContractBook",
+    "ContractSide",
+    "ContractStatus",
+    "Evaluator",
+    "Held",
+    "Needs",
+    "QualityFirst",
+    "Ranking",
+    "Round",
+    "RoundResult",
+    "Step",
+    "TenderTerms",
+    "derive_id",
+    "shortfall",
+]
