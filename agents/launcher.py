@@ -51,23 +51,27 @@ def child_environment(env: Mapping[str, str] | None = None) -> dict[str, str]:
     return merged
 
 
-def spawn(
-    argv: Sequence[str],
+def netfusion_command(argv: Sequence[str]) -> list[str]:
+    """The command line of `netfusion *argv` under this interpreter."""
+    return [sys.executable, "-m", "netfusion.cli", *argv]
+
+
+def spawn_command(
+    command: Sequence[str],
     *,
     env: Mapping[str, str] | None = None,
     log_path: str | Path | None = None,
 ) -> subprocess.Popen[bytes]:
-    """Run `netfusion *argv` as a new process (own session, so a terminal's Ctrl-C is ours).
+    """Run `command` as a new process (own session, so a terminal's Ctrl-C is ours alone).
 
     With `log_path`, its stdout and stderr go to that file; otherwise they are inherited.
     """
-    command = [sys.executable, "-m", "netfusion.cli", *argv]
     log: IO[bytes] | None = None
     if log_path is not None:
         log = Path(log_path).open("ab")  # noqa: SIM115 -- the child holds it; closed below
     try:
         return subprocess.Popen(
-            command,
+            list(command),
             env=child_environment(env),
             stdin=subprocess.DEVNULL,
             stdout=log,
@@ -77,6 +81,16 @@ def spawn(
     finally:
         if log is not None:
             log.close()  # the child has its own descriptor now
+
+
+def spawn(
+    argv: Sequence[str],
+    *,
+    env: Mapping[str, str] | None = None,
+    log_path: str | Path | None = None,
+) -> subprocess.Popen[bytes]:
+    """Run `netfusion *argv` as a new process (see `spawn_command`)."""
+    return spawn_command(netfusion_command(argv), env=env, log_path=log_path)
 
 
 def wait_listening(
@@ -109,7 +123,96 @@ def terminate(process: subprocess.Popen[bytes], grace_s: float) -> int:
     return process.wait()
 
 
-class Cell:
+def network_environment(net: NetworkConfig) -> dict[str, str]:
+    """Environment variables that point a child's `network_from_args` at `net`."""
+    return {
+        "NETFUSION_CONNECT": ",".join(net.connect),
+        "NETFUSION_LISTEN": ",".join(net.listen),
+        "NETFUSION_ROOT": net.root,
+    }
+
+
+class Processes:
+    """Named child processes, tracked by PID; `close` (or leaving `with`) ends them all."""
+
+    def __init__(
+        self,
+        *,
+        env: Mapping[str, str] | None = None,
+        log_dir: str | Path | None = None,
+        grace_s: float = 5.0,
+    ) -> None:
+        self.env = dict(env or {})
+        self._log_dir = None if log_dir is None else Path(log_dir)
+        self._grace_s = grace_s
+        self._processes: dict[str, subprocess.Popen[bytes]] = {}
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    @property
+    def names(self) -> list[str]:
+        """Every process name started so far, in start order."""
+        return list(self._processes)
+
+    def process(self, name: str) -> subprocess.Popen[bytes]:
+        """The process started under `name` (KeyError if none)."""
+        return self._processes[name]
+
+    def log_path(self, name: str) -> Path | None:
+        """Where the output of `name` goes, when there is a log folder."""
+        return None if self._log_dir is None else self._log_dir / f"{name}.log"
+
+    def log_tail(self, name: str, lines: int = 5) -> str:
+        """The last lines of the output of `name`, indented, for error messages."""
+        path = self.log_path(name)
+        if path is None or not path.is_file():
+            return ""
+        tail = path.read_text(errors="replace").splitlines()[-lines:]
+        return "".join(f"\n  {name}: {line}" for line in tail)
+
+    def start(self, name: str, argv: Sequence[str]) -> subprocess.Popen[bytes]:
+        """Start (or restart, once the old one ended) process `name` running `netfusion *argv`."""
+        return self.start_command(name, netfusion_command(argv))
+
+    def start_command(self, name: str, command: Sequence[str]) -> subprocess.Popen[bytes]:
+        """Start process `name` running any `command` (with the project importable)."""
+        old = self._processes.get(name)
+        if old is not None and old.poll() is None:
+            raise CellError(f"{name} is still running (pid {old.pid})")
+        if self._log_dir is not None:
+            self._log_dir.mkdir(parents=True, exist_ok=True)
+        process = spawn_command(command, env=self.env, log_path=self.log_path(name))
+        self._processes[name] = process
+        return process
+
+    def stop(self, name: str) -> int:
+        """SIGTERM `name`, SIGKILL it after the grace period; its exit code."""
+        return terminate(self._processes[name], self._grace_s)
+
+    def kill(self, name: str) -> int:
+        """SIGKILL `name` by its PID; its exit code."""
+        process = self._processes[name]
+        if process.poll() is None:
+            os.kill(process.pid, signal.SIGKILL)
+        return process.wait()
+
+    def close(self, last: Sequence[str] = ()) -> None:
+        """End every process, those named in `last` after the others (idempotent)."""
+        first = [p for n, p in self._processes.items() if n not in last]
+        _end_together(first, self._grace_s)
+        _end_together([self._processes[n] for n in last if n in self._processes], self._grace_s)
+
+
+class Cell(Processes):
     """A router on a free (or given) port and named agent processes around it.
 
     Agents learn the router's endpoint and the key root from the environment
@@ -134,17 +237,11 @@ class Cell:
         self.port = free_tcp_port() if port is None else port
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.net = NetworkConfig(connect=[self.endpoint], listen=[self.endpoint], root=root)
+        super().__init__(
+            env={**(env or {}), **network_environment(self.net)}, log_dir=log_dir, grace_s=grace_s
+        )
         self._agents = dict(agents or {})
-        self._log_dir = None if log_dir is None else Path(log_dir)
-        self._env = {
-            **(env or {}),
-            "NETFUSION_CONNECT": self.endpoint,
-            "NETFUSION_LISTEN": self.endpoint,
-            "NETFUSION_ROOT": root,
-        }
         self._router_timeout_s = router_timeout_s
-        self._grace_s = grace_s
-        self._processes: dict[str, subprocess.Popen[bytes]] = {}
 
     def __enter__(self) -> Self:
         try:
@@ -152,9 +249,8 @@ class Cell:
             try:
                 wait_listening("127.0.0.1", self.port, self._router_timeout_s, router)
             except CellError as exc:
-                raise CellError(
-                    f"router did not come up: {exc}{self._log_tail(self.ROUTER)}"
-                ) from None
+                tail = self.log_tail(self.ROUTER)
+                raise CellError(f"router did not come up: {exc}{tail}") from None
             for name, argv in self._agents.items():
                 self.start(name, argv)
         except BaseException:
@@ -162,62 +258,9 @@ class Cell:
             raise
         return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
-
-    @property
-    def names(self) -> list[str]:
-        """Every process name started so far, in start order."""
-        return list(self._processes)
-
-    def process(self, name: str) -> subprocess.Popen[bytes]:
-        """The process started under `name` (KeyError if none)."""
-        return self._processes[name]
-
-    def log_path(self, name: str) -> Path | None:
-        """Where the output of `name` goes, when the cell has a log folder."""
-        return None if self._log_dir is None else self._log_dir / f"{name}.log"
-
-    def _log_tail(self, name: str, lines: int = 5) -> str:
-        path = self.log_path(name)
-        if path is None or not path.is_file():
-            return ""
-        tail = path.read_text(errors="replace").splitlines()[-lines:]
-        return "".join(f"\n  {name}: {line}" for line in tail)
-
-    def start(self, name: str, argv: Sequence[str]) -> subprocess.Popen[bytes]:
-        """Start (or restart, once the old one ended) process `name` running `netfusion *argv`."""
-        old = self._processes.get(name)
-        if old is not None and old.poll() is None:
-            raise CellError(f"{name} is still running (pid {old.pid})")
-        if self._log_dir is not None:
-            self._log_dir.mkdir(parents=True, exist_ok=True)
-        process = spawn(argv, env=self._env, log_path=self.log_path(name))
-        self._processes[name] = process
-        return process
-
-    def stop(self, name: str) -> int:
-        """SIGTERM `name`, SIGKILL it after the grace period; its exit code."""
-        return terminate(self._processes[name], self._grace_s)
-
-    def kill(self, name: str) -> int:
-        """SIGKILL `name` by its PID; its exit code."""
-        process = self._processes[name]
-        if process.poll() is None:
-            os.kill(process.pid, signal.SIGKILL)
-        return process.wait()
-
-    def close(self) -> None:
-        """End every process, agents before the router: SIGTERM, wait, SIGKILL (idempotent)."""
-        agents = [p for n, p in self._processes.items() if n != self.ROUTER]
-        _end_together(agents, self._grace_s)
-        if self.ROUTER in self._processes:
-            _end_together([self._processes[self.ROUTER]], self._grace_s)
+    def close(self, last: Sequence[str] = ()) -> None:
+        """End every process, agents before the router (idempotent)."""
+        super().close([*last, self.ROUTER])
 
 
 def _end_together(processes: Sequence[subprocess.Popen[bytes]], grace_s: float) -> None:

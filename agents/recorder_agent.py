@@ -20,9 +20,9 @@ import zenoh
 from agents.zenoh_session import NetworkConfig, open_session
 from protocol import Event, EventKind, Keys, ProtocolError
 from recordings import Recorder, RecordingError
+from recordings.replay import LIVELINESS_TOPIC
 
-LIVELINESS_TOPIC = "liveliness"
-"""Joins and leaves go to `<root>/log/<recorder id>/liveliness` as JSON `Event` records."""
+# Joins and leaves go to `<root>/log/<recorder id>/liveliness` as JSON `Event` records.
 
 log = logging.getLogger("netfusion.recorder")
 
