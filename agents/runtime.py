@@ -83,26 +83,33 @@ class AgentIO:
     def ask(
         self, key: str, request: Message, replies: Any, *, timeout_s: float, topic: str
     ) -> list[tuple[str, Any]]:
-        """Query `key`; return (replying key, message) for every reply that decodes, and publish a
-        QueryLog so the recorder sees the exchange."""
+        """Query `key`; (replying key, message) for every reply that decodes."""
+        return self.ask_many([(key, request)], replies, timeout_s=timeout_s, topic=topic)[0]
+
+    def ask_many(
+        self, requests: list[tuple[str, Message]], replies: Any, *, timeout_s: float, topic: str
+    ) -> list[list[tuple[str, Any]]]:
+        """Send every query at once, then collect each one's replies; each exchange is
+        published as a QueryLog so the recorder sees it (subscribers never see queries)."""
         t0 = time.perf_counter()
-        payload = encode(request)
-        got: list[tuple[str, Any]] = []
-        log: list[QueryReply] = []
-        for reply in self.session.get(key, payload=payload, timeout=timeout_s):
-            if reply.ok is not None:
-                raw = reply.ok.payload.to_bytes()
-                where = str(reply.ok.key_expr)
-                msg = self.decode(raw, replies, where)
-                if msg is not None:
+        pending = []
+        for key, request in requests:
+            payload = encode(request)
+            pending.append((key, payload, self.session.get(key, payload=payload, timeout=timeout_s)))
+        answers: list[list[tuple[str, Any]]] = []
+        for key, payload, handler in pending:
+            got: list[tuple[str, Any]] = []
+            log: list[QueryReply] = []
+            for reply in handler:
+                sample = reply.ok if reply.ok is not None else reply.err
+                raw = sample.payload.to_bytes()
+                where = str(reply.ok.key_expr) if reply.ok is not None else key
+                log.append(QueryReply(key=where, ok=reply.ok is not None, payload=payload_as_json(raw)))
+                if reply.ok is not None and (msg := self.decode(raw, replies, where)) is not None:
                     got.append((where, msg))
-                log.append(QueryReply(key=where, ok=True, payload=payload_as_json(raw)))
-            else:
-                raw = reply.err.payload.to_bytes()
-                log.append(QueryReply(key=key, ok=False, payload=payload_as_json(raw)))
-        elapsed = (time.perf_counter() - t0) * 1e3
-        self._log_query(key, payload, log, elapsed, topic)
-        return got
+            self._log_query(key, payload, log, (time.perf_counter() - t0) * 1e3, topic)
+            answers.append(got)
+        return answers
 
     def _log_query(self, key: str, payload: bytes, replies: list[QueryReply], ms: float, topic: str) -> None:
         try:

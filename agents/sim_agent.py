@@ -11,7 +11,15 @@ import time
 from agents.runtime import AgentIO
 from agents.zenoh_session import NetworkConfig, open_session
 from netfusion.scenario import Scenario
-from protocol import CameraFault, FeatureFrame, MoveCommand, MoveResult, Truth
+from protocol import (
+    CameraFault,
+    FeatureFrame,
+    InsertCommand,
+    InsertResult,
+    MoveCommand,
+    MoveResult,
+    Truth,
+)
 from sim.feature_faults import FEATURE_FAULTS
 from sim.kinematic import KinematicWorld
 
@@ -23,18 +31,23 @@ class SimAgent:
         self.io, self.world = io, world
         self.lock = threading.Lock()
         self.frame_seq = dict.fromkeys(world.cameras, 0)
-        self.moves = 0
+        self.corrections = 0
+        self.inserted = False
+        self._script(0)
 
     def start(self) -> None:
         k = self.io.keys
         self.io.serve(k.robot_move(), MoveCommand, self.on_move)
+        self.io.serve(k.robot_insert(), InsertCommand, self.on_insert)
         self.io.subscribe(k.pattern("cam_fault"), CameraFault, self.on_fault)
         self.io.declare(self.io.session.liveliness().declare_token(k.alive("sim", self.io.id)))
 
     def on_move(self, query, cmd: MoveCommand) -> None:
         with self.lock:
             ex = self.world.move(cmd.displacement_mm, now_s=time.monotonic())
-            self.moves += ex.accepted
+            if ex.accepted and not cmd.test_move:
+                self.corrections += 1
+                self._script(self.corrections)
         if not ex.accepted:
             self.io.log.warning("move %s %s", cmd.command_id, ex.reason)
         self.io.reply(
@@ -48,6 +61,29 @@ class SimAgent:
             settled_ns=time.time_ns(),
         )
         self.publish_frames()
+        self.publish_truth()
+
+    def _script(self, corrections: int) -> None:
+        """Apply the scenario's scripted faults due after this many corrections."""
+        for f in self.world.scenario.faults:
+            if f.at_iteration == corrections:
+                self.world.set_fault(f.camera, f.fault, dict(f.params))
+                self.io.log.info("scripted fault %s on %s at %d", f.fault, f.camera, corrections)
+
+    def on_insert(self, query, cmd: InsertCommand) -> None:
+        with self.lock:
+            inserted, reason, _ = self.world.insert()
+            self.inserted = inserted
+            tcp = tuple(self.world.tcp)
+        self.io.reply(
+            query,
+            InsertResult,
+            command_id=cmd.command_id,
+            inserted=inserted,
+            reason=reason,
+            depth_mm=cmd.depth_mm if inserted else 0.0,
+            tcp_mm=tcp,
+        )
         self.publish_truth()
 
     def on_fault(self, fault: CameraFault) -> None:
@@ -84,7 +120,12 @@ class SimAgent:
         with self.lock:
             tcp, target, goal = tuple(w.tcp), tuple(w.target), tuple(w.goal_mm)
         self.io.publish(
-            self.io.keys.sim_truth(), Truth, tcp_mm=tcp, target_mm=target, goal_mm=goal, peg_inserted=False
+            self.io.keys.sim_truth(),
+            Truth,
+            tcp_mm=tcp,
+            target_mm=target,
+            goal_mm=goal,
+            peg_inserted=self.inserted,
         )
 
 

@@ -47,7 +47,7 @@ class RobotSpec(_Model):
     max_step_mm: float = Field(250.0, gt=0, description="longest single move the robot accepts")
     workspace_min_mm: Vec3 = (-600.0, -600.0, -400.0)
     workspace_max_mm: Vec3 = (600.0, 800.0, 600.0)
-    max_rate_hz: float = Field(50.0, gt=0, description="most move commands accepted per second")
+    max_rate_hz: float = Field(200.0, gt=0, description="most move commands accepted per second")
 
     @model_validator(mode="after")
     def _inside(self) -> RobotSpec:
@@ -68,8 +68,7 @@ class ScriptedFault(_Model):
 
     camera: str
     fault: str
-    at_iteration: int = Field(0, ge=0)
-    level: Literal["camera", "sensor"] = "camera"
+    at_iteration: int = Field(0, ge=0, description="applied after this many corrections")
     params: dict[str, float] = Field(default_factory=dict)
 
 
@@ -81,9 +80,18 @@ class ContractSpec(_Model):
     award_timeout_ms: int = Field(300, ge=10)
     measure_timeout_ms: int = Field(1000, ge=10)
     move_timeout_ms: int = Field(5000, ge=10)
+    min_move_interval_ms: float = Field(10.0, ge=0, description="the manager's pace limit")
     retender_interval_ms: int = Field(500, ge=10)
     max_measure_failures: int = Field(2, ge=1)
+    staffing_timeout_s: float = Field(10.0, gt=0, description="how long to wait for two contractors")
     task_deadline_s: float = Field(120.0, gt=0)
+
+
+class MeasurementSpec(_Model):
+    """How many frames a sensor unit averages per measurement."""
+
+    frames: int = Field(1, ge=1, le=100)
+    test_move_frames: int = Field(1, ge=1, le=100, description="more frames make test moves exact")
 
 
 class Scenario(_Model):
@@ -95,8 +103,16 @@ class Scenario(_Model):
     target: TargetSpec = TargetSpec()
     servo: ServoConfig = ServoConfig()
     contracts: ContractSpec = ContractSpec()
+    measurement: MeasurementSpec = MeasurementSpec()
     faults: tuple[ScriptedFault, ...] = ()
-    insert_peg: bool = Field(False, description="finish with a force-guarded insertion (pybullet)")
+    insert_peg: bool = Field(False, description="finish with a force-guarded insertion")
+    insert_depth_mm: float = Field(80.0, gt=0)
+    insert_force_n: float = Field(20.0, gt=0)
+
+    def frames_for(self, phase: str) -> int:
+        """Frames to average in a servo phase: the test moves may ask for more."""
+        m = self.measurement
+        return m.test_move_frames if phase == "test" else m.frames
 
     @model_validator(mode="after")
     def _consistent(self) -> Scenario:

@@ -72,6 +72,14 @@ class KinematicWorld:
         self._last_move_s = now_s
         return Executed(True, "", _t3(d), _t3(self.tcp))
 
+    def insert(self, *, clearance_mm: float = 2.0) -> tuple[bool, str, float]:
+        """Kinematic stand-in for the guarded insertion: the peg enters where it is laterally
+        within the hole's clearance of the hole's axis; (inserted, reason, lateral offset mm)."""
+        offset = float(np.linalg.norm(self.tcp[:2] - self.target[:2]))
+        if offset <= clearance_mm:
+            return True, f"peg inserted ({offset:.2f} mm off the hole axis)", offset
+        return False, f"peg hit the top: {offset:.2f} mm off the hole axis", offset
+
     def set_fault(self, camera_id: str, kind: str, params: dict[str, float]) -> None:
         if camera_id not in self.faults:
             raise KeyError(f"no camera {camera_id!r}")

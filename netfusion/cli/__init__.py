@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
+import os
 import sys
 
 from netfusion.errors import ConfigError
@@ -20,6 +22,8 @@ VERBS: dict[str, tuple[str, str]] = {
     "record": ("record", "record every message of the cell to MCAP, or recover a cut recording"),
     "replay": ("replay", "publish a recording back onto Zenoh at its pace, or --check it offline"),
     "sim": ("sim", "run the simulated world: robot, target and cameras (kinematic or PyBullet)"),
+    "sensor": ("sensor", "run a sensor-unit agent for one camera: it tracks, bids and measures"),
+    "manager": ("manager", "run the manager (fusion unit): Contract Net, test moves, fusion, moves"),
     "montecarlo": ("montecarlo", "reproduce the paper's simulation tables (vectorised, no network)"),
 }
 
@@ -46,6 +50,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.verb is None:
         parser.print_help()
         return EXIT_USAGE
+    logging.basicConfig(
+        level=os.environ.get("NETFUSION_LOG", "INFO").upper(),
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
     module = importlib.import_module(f"netfusion.cli.{VERBS[args.verb][0]}")
     try:
         return int(module.run(args))

@@ -1,0 +1,355 @@
+"""The manager (the paper's fusion unit): tenders contracts, fuses, commands the robot.
+
+All decisions are made by pure parts: `FusionServo` (test moves, fusion, termination) and
+`ContractBook` (Contract Net). This shell only moves their messages over Zenoh, on one thread.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from agents.cnp_initiator import ContractBook, ContractStatus, Step, TenderTerms
+from agents.runtime import AgentIO
+from agents.zenoh_session import NetworkConfig, open_session
+from netfusion.scenario import Scenario
+from netfusion.servo import Done, FusionServo, Move, Observation
+from protocol import (
+    AcceptProposal,
+    Agree,
+    CallForProposals,
+    Cancel,
+    Event,
+    EventKind,
+    Failure,
+    Inform,
+    InsertCommand,
+    InsertResult,
+    MeasureRequest,
+    MoveCommand,
+    MoveResult,
+    Propose,
+    Refuse,
+    RejectProposal,
+    TaskResult,
+    Telemetry,
+)
+
+MIN_CONTRACTORS = 2  # the fusion equation needs two views
+
+
+@dataclass
+class Outcome:
+    success: bool
+    reason: str
+    iterations: int
+    contractors: tuple[str, ...] = ()
+    events: list[Event] = field(default_factory=list)
+
+
+class ManagerAgent:
+    """One task: tender, test moves, fuse and move until the servo is done or the task fails."""
+
+    def __init__(self, io: AgentIO, scenario: Scenario, *, task_id: str, stop: threading.Event) -> None:
+        self.io, self.scenario, self.stop = io, scenario, stop
+        c = scenario.contracts
+        self.terms = c
+        self.servo = FusionServo(scenario.servo)
+        self.book = ContractBook(
+            TenderTerms(
+                manager_id=io.id,
+                task_id=task_id,
+                max_contractors=c.max_contractors,
+                agree_ms=float(c.award_timeout_ms),
+                max_failures=c.max_measure_failures,
+            )
+        )
+        self.task_id = task_id
+        self.presence: queue.Queue[tuple[str, bool]] = queue.Queue()
+        self.alive: set[str] = set()
+        self.events: list[Event] = []
+        self.unsent_events: list[Event] = []
+        self.settled_ns = 0
+        self.executed: tuple[float, float, float] | None = None
+        self.last_tender = -np.inf
+        self.last_move = -np.inf
+        self.misfits_reported: set[str] = set()
+
+    # --- plumbing ---------------------------------------------------------------------------
+    def start(self) -> None:
+        k = self.io.keys
+        self.io.declare(
+            self.io.session.liveliness().declare_subscriber(
+                k.alive_role("sensor"), self._on_presence, history=True
+            )
+        )
+        self.io.declare(self.io.session.liveliness().declare_token(k.alive("manager", self.io.id)))
+
+    def _on_presence(self, sample: zenoh.Sample) -> None:
+        unit = str(sample.key_expr).rsplit("/", 1)[-1]
+        self.presence.put((unit, sample.kind == zenoh.SampleKind.PUT))
+
+    def _note(self, *events: Event) -> None:
+        self.events.extend(events)
+        self.unsent_events.extend(events)
+
+    def _event(self, kind: EventKind, unit: str | None, detail: str) -> None:
+        self._note(Event(kind=kind, unit_id=unit, detail=detail, iteration=self.servo.iteration))
+
+    def apply(self, step: Step) -> None:
+        """Take a Contract Net transition: keep the book, log events, deliver its messages."""
+        self.book = step.book
+        self._note(*step.events)
+        for msg in step.messages:
+            if isinstance(msg, AcceptProposal | RejectProposal | Cancel):
+                self._deliver(msg)
+
+    def _deliver(self, msg: AcceptProposal | RejectProposal | Cancel) -> None:
+        if msg.unit_id not in self.alive:
+            return  # a vanished unit cannot hear it; its contract is already gone here
+        answers = self.io.ask(
+            self.io.keys.sensor_contract(msg.unit_id),
+            msg,
+            Agree,
+            timeout_s=self.terms.award_timeout_ms / 1000,
+            topic="contract",
+        )
+        if isinstance(msg, AcceptProposal):
+            for _, agree in answers:
+                self.apply(self.book.on_agree(agree, time.time_ns()))
+
+    # --- Contract Net -----------------------------------------------------------------------
+    def _presence(self) -> None:
+        while True:
+            try:
+                unit, up = self.presence.get_nowait()
+            except queue.Empty:
+                return
+            now = time.time_ns()
+            if up:
+                self.alive.add(unit)
+                self.apply(self.book.on_unit_joined(unit, now))
+            else:
+                self.alive.discard(unit)
+                self.apply(self.book.on_unit_lost(unit, now))
+
+    def _staff(self) -> None:
+        """Fill open places: remembered spares first, then a new round (not too often)."""
+        self.apply(self.book.expire(time.time_ns()))
+        if not self.book.needs_tender():
+            return
+        if self.book.spares:
+            self.apply(self.book.award_spares(time.time_ns()))
+        since = time.monotonic() - self.last_tender
+        if self.book.needs_tender() and since * 1000 >= self.terms.retender_interval_ms:
+            self._tender()
+
+    def _tender(self) -> None:
+        self.last_tender = time.monotonic()
+        step = self.book.open_round(time.time_ns(), self.terms.bid_timeout_ms)
+        self.apply(step)
+        cfp = next(m for m in step.messages if isinstance(m, CallForProposals))
+        replies = self.io.ask(
+            self.io.keys.sensor_cfp_all(),
+            cfp,
+            (Propose, Refuse),
+            timeout_s=self.terms.bid_timeout_ms / 1000,
+            topic="cfp",
+        )
+        for _, reply in replies:
+            self.apply(self.book.on_reply(reply, time.time_ns()))
+        self.apply(self.book.close_round(time.time_ns()))
+
+    def _active(self) -> dict[str, tuple[str, str]]:
+        """unit -> (contract id, camera id) of the active contracts."""
+        return {
+            u: (c.contract_id, c.camera_id)
+            for u, c in self.book.contracts.items()
+            if c.status is ContractStatus.ACTIVE
+        }
+
+    # --- measuring, fusing, moving ----------------------------------------------------------
+    def _measure(self, frames: int) -> dict[str, Observation]:
+        active = self._active()
+        timeout_ms = self.terms.measure_timeout_ms
+        requests = []
+        for unit, (contract, _) in active.items():
+            req = self.io.make(
+                MeasureRequest,
+                contract_id=contract,
+                unit_id=unit,
+                newer_than_ns=self.settled_ns,
+                frames=frames,
+                timeout_ms=timeout_ms,
+            )
+            requests.append((self.io.keys.sensor_measure(unit), req))
+        answers = self.io.ask_many(requests, (Inform, Failure), timeout_s=timeout_ms / 1000, topic="measure")
+        observations: dict[str, Observation] = {}
+        for (unit, (_, camera)), got in zip(active.items(), answers, strict=True):
+            now = time.time_ns()
+            informs = [m for _, m in got if isinstance(m, Inform)]
+            if informs and informs[0].target_px is not None:
+                m = informs[0]
+                observations[camera] = Observation(m.tool_px, m.target_px, m.noise_px)
+                self.apply(self.book.on_measure_ok(unit))
+                continue
+            why = next((m.reason for _, m in got if isinstance(m, Failure)), None)
+            why = why or ("no target in the measurement" if informs else f"no reply in {timeout_ms} ms")
+            self.apply(self.book.on_measure_failure(unit, why, now))
+        return observations
+
+    def _drop_misfits(self) -> None:
+        for unit, (_, camera) in self._active().items():
+            if camera in self.servo.faulty and unit not in self.misfits_reported:
+                self.misfits_reported.add(unit)
+                self.apply(self.book.on_misfit(unit, time.time_ns()))
+
+    def _move(self, move: Move) -> MoveResult | str:
+        wait = self.last_move + self.terms.min_move_interval_ms / 1000 - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        self.last_move = time.monotonic()
+        cmd = self.io.make(
+            MoveCommand,
+            command_id=f"{self.io.id}.m{self.servo.iteration}.{self.io.stamper.next_seq}",
+            manager_id=self.io.id,
+            displacement_mm=move.displacement_mm,
+            test_move=move.kind == "test",
+        )
+        got = self.io.ask(
+            self.io.keys.robot_move(),
+            cmd,
+            MoveResult,
+            timeout_s=self.terms.move_timeout_ms / 1000,
+            topic="move",
+        )
+        if not got:
+            return f"the robot did not answer within {self.terms.move_timeout_ms} ms"
+        result = got[0][1]
+        if not result.accepted:
+            return f"the robot refused the move: {result.reason}"
+        return result
+
+    def _telemetry(self, move: Move | None) -> None:
+        f = self.servo.estimate
+        est, sigma = self.servo.estimate_mm
+        xi = (0.0, 0.0, 0.0) if f is None else tuple(map(float, f.xi))
+        var = (0.0, 0.0, 0.0) if f is None else tuple(float(max(v, 0.0)) for v in np.diag(f.P))
+        self.io.publish(
+            self.io.keys.manager_telemetry(self.io.id),
+            Telemetry,
+            manager_id=self.io.id,
+            task_id=self.task_id,
+            iteration=self.servo.iteration,
+            phase=self.servo.phase,
+            xi=xi,
+            xi_var=var,
+            distance_mm=None if np.isnan(est) else float(est),
+            distance_sigma_mm=None if np.isnan(sigma) else float(sigma),
+            contractors=tuple(self._active()),
+            command_mm=None if move is None else move.displacement_mm,
+            rejected_messages=self.io.rejected + self.book.malformed_replies,
+            late_replies=self.book.late_replies,
+            events=tuple(self.unsent_events),
+        )
+        self.unsent_events.clear()
+
+    def run(self) -> Outcome:
+        deadline = time.monotonic() + self.terms.task_deadline_s
+        short_since: float | None = None
+        while not self.stop.is_set():
+            if time.monotonic() > deadline:
+                return self._end(False, f"task deadline of {self.terms.task_deadline_s:g} s passed")
+            self.book = self.book.at_iteration(self.servo.iteration)
+            self._presence()
+            self._staff()
+            if len(self._active()) < MIN_CONTRACTORS:
+                short_since = short_since or time.monotonic()
+                if time.monotonic() - short_since > self.terms.staffing_timeout_s:
+                    return self._end(False, f"fewer than two usable cameras: {self._staffing()}")
+                self.stop.wait(0.05)
+                continue
+            short_since = None
+            frames = self.scenario.frames_for(self.servo.phase)
+            observations = self._measure(frames)
+            if len(observations) < MIN_CONTRACTORS:
+                continue  # failures are counted; measure again (frames newer than the last move)
+            command = self.servo.step(observations, executed_mm=self.executed)
+            self.executed = None
+            self._drop_misfits()
+            if isinstance(command, Done):
+                self._telemetry(None)
+                if not command.converged:
+                    return self._end(False, command.reason)
+                return self._finish(command)
+            result = self._move(command)
+            self._telemetry(command)
+            if isinstance(result, str):
+                return self._end(False, result)
+            self.settled_ns, self.executed = result.settled_ns, result.executed_mm
+        return self._end(False, "stopped")
+
+    def _staffing(self) -> str:
+        alive = ", ".join(sorted(self.alive)) or "none"
+        return f"{len(self._active())} contracted, units alive: {alive}"
+
+    def _finish(self, done: Done) -> Outcome:
+        if not self.scenario.insert_peg:
+            return self._end(True, done.reason)
+        cmd = self.io.make(
+            InsertCommand,
+            command_id=f"{self.io.id}.insert",
+            manager_id=self.io.id,
+            depth_mm=self.scenario.insert_depth_mm,
+            max_force_n=self.scenario.insert_force_n,
+        )
+        got = self.io.ask(
+            self.io.keys.robot_insert(),
+            cmd,
+            InsertResult,
+            timeout_s=self.terms.move_timeout_ms / 1000,
+            topic="insert",
+        )
+        if not got:
+            return self._end(False, f"{done.reason}; the robot did not answer the insertion")
+        r = got[0][1]
+        self._event(EventKind.AWARD if r.inserted else EventKind.FAILURE, None, f"insert: {r.reason}")
+        return self._end(r.inserted, f"{done.reason}; insertion: {r.reason}")
+
+    def _end(self, success: bool, reason: str) -> Outcome:
+        out = Outcome(success, reason, self.servo.iteration, tuple(self._active()), list(self.events))
+        self.io.publish(
+            self.io.keys.manager_result(self.io.id),
+            TaskResult,
+            manager_id=self.io.id,
+            task_id=self.task_id,
+            success=success,
+            reason=reason,
+            iterations=out.iterations,
+            contractors=out.contractors,
+            events=tuple(self.events),
+        )
+        for unit in list(self._active()):
+            self.apply(self.book.cancel(unit, "task ended", time.time_ns()))
+        return out
+
+
+def run_manager(
+    scenario: Scenario, net: NetworkConfig, stop: threading.Event, *, manager_id: str, task_id: str
+) -> int:
+    """Run one task; exit code 0 on success, 1 on a failed task."""
+    with open_session(net) as session:
+        io = AgentIO(session, net.keys, "manager", manager_id)
+        agent = ManagerAgent(io, scenario, task_id=task_id, stop=stop)
+        agent.start()
+        try:
+            outcome = agent.run()
+        finally:
+            io.close()
+    io.log.info("task %s: %s (%s)", task_id, "success" if outcome.success else "failed", outcome.reason)
+    return 0 if outcome.success else 1

@@ -1,0 +1,26 @@
+"""`netfusion manager`: the fusion unit; tenders contracts and drives the robot to the target."""
+
+from __future__ import annotations
+
+import argparse
+
+from netfusion.scenario import load_scenario
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from agents.zenoh_session import add_network_arguments
+
+    parser.add_argument("--scenario", metavar="FILE|NAME", help="scenario file or shipped name")
+    parser.add_argument("--id", default="manager", help="manager id (default manager)")
+    parser.add_argument("--task", default="task-1", help="task id (default task-1)")
+    add_network_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    from agents.manager_agent import run_manager
+    from agents.zenoh_session import install_signal_handlers, network_from_args
+
+    stop = install_signal_handlers()
+    return run_manager(
+        load_scenario(args.scenario), network_from_args(args), stop, manager_id=args.id, task_id=args.task
+    )
