@@ -90,10 +90,10 @@ class ContractSide:
         return replace(self, ability=ability)
 
     def on_cfp(self, cfp: CallForProposals, now_ns: int) -> tuple[ContractSide, Propose | Refuse]:
-        """Propose if able and free, else refuse with the reason."""
+        """Propose if able and not contracted to another manager, else refuse with the reason."""
         out = self._outbox(now_ns)
         needs = Needs(tool=cfp.needs_tool, target=cfp.needs_target)
-        why = self._busy() or self.ability.cannot_serve(needs)
+        why = self._busy(cfp.manager_id) or self.ability.cannot_serve(needs)
         if why:
             reply = out.send(
                 Refuse, conversation_id=cfp.conversation_id, unit_id=self.unit_id, reason=why
@@ -189,9 +189,17 @@ class ContractSide:
         )
         return replace(self, seq=out.seq), agree
 
-    def _busy(self) -> str | None:
+    def on_manager_lost(self, manager_id: str) -> ContractSide:
+        """The manager's liveliness is gone: a contract with it is void."""
         held = self.contract
-        if held is None:
+        if held is None or held.manager_id != manager_id:
+            return self
+        return replace(self, contract=None)
+
+    def _busy(self, manager_id: str) -> str | None:
+        # The own manager may bid anew: if it still held the contract it would ignore the bid.
+        held = self.contract
+        if held is None or held.manager_id == manager_id:
             return None
         return f"already contracted ({held.contract_id} for {held.manager_id})"
 
