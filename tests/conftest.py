@@ -1,0 +1,65 @@
+"""Shared fixtures for network tests: a fresh port and key root, a real router, reaped children."""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from agents.launcher import (
+    Processes,
+    free_tcp_port,
+    network_environment,
+    tcp_address,
+    terminate,
+    wait_listening,
+)
+from agents.launcher import spawn as spawn_process
+from agents.zenoh_session import NetworkConfig, open_session, wait_connected
+
+
+@pytest.fixture
+def tcp_port() -> int:
+    return free_tcp_port()
+
+
+@pytest.fixture
+def key_root() -> str:
+    """A root of its own per test, so a stray process of another test is never heard."""
+    return f"nf-{uuid.uuid4().hex[:8]}"
+
+
+@pytest.fixture
+def net(tcp_port: int, key_root: str) -> NetworkConfig:
+    endpoint = f"tcp/127.0.0.1:{tcp_port}"
+    return NetworkConfig(connect=[endpoint], listen=[endpoint], root=key_root)
+
+
+@pytest.fixture
+def router(net: NetworkConfig, tmp_path: Path) -> Iterator[str]:
+    """A real `netfusion router` process on the test's port; yields its endpoint."""
+    log = tmp_path / "router.log"
+    process = spawn_process(["router", "--listen", net.listen[0]], log_path=log)
+    try:
+        wait_listening(*tcp_address(net.listen[0]), 15.0, process)
+        yield net.listen[0]
+    finally:
+        terminate(process, grace_s=5.0)
+
+
+@pytest.fixture
+def agents(net: NetworkConfig, router: str, tmp_path: Path) -> Iterator[Processes]:
+    """Start agent processes pointed at the router; every one is reaped at teardown."""
+    with Processes(env=network_environment(net), log_dir=tmp_path / "logs") as processes:
+        yield processes
+
+
+@pytest.fixture
+def session(net: NetworkConfig, router: str) -> Iterator[zenoh.Session]:
+    """A client session of the test process, connected to the router, always closed."""
+    with open_session(net) as opened:
+        assert wait_connected(opened, 10.0), "client did not reach the router"
+        yield opened
