@@ -192,25 +192,26 @@ def run(args: argparse.Namespace) -> int:
     estimators = _estimators(args)
     cameras = _cameras(args.cameras)
     defects = _defects(args.defects)
-    names = list(dict.fromkeys([*_split(args.criteria), args.own_criterion]))
+    extra = [args.own_criterion] if "netfusion" in estimators else []
+    names = list(dict.fromkeys([*_split(args.criteria), *extra]))
     if not names:
         raise ConfigError("--criteria: give at least one termination criterion")
     criteria = {n: parse_criterion(n, max_iterations=config.max_iterations) for n in names}
     own = {e: (args.own_criterion if e == "netfusion" else OWN_CRITERION[e]) for e in estimators}
-    if "paper" in own and own["paper"] not in criteria:
-        criteria[own["paper"]] = parse_criterion(own["paper"], max_iterations=config.max_iterations)
+    own_criteria = {c: parse_criterion(c, max_iterations=config.max_iterations) for c in own.values()}
+    if args.plot:  # the figures show each estimator with its own criterion
+        criteria = criteria | own_criteria
     passes = len(estimators) * (len(cameras) + len(defects) + (3 not in cameras and bool(defects)))
     progress = _progress(passes, not args.no_progress)
 
     started = time.perf_counter()
     rows, outcomes = sweep(estimators, config, cameras=cameras, criteria=criteria, progress=progress)
     if defects:
-        wanted = {c: criteria[c] for c in dict.fromkeys(own.values())}
         more_rows, more = sweep(
             estimators,
             config,
             cameras=[3],
-            criteria=wanted,
+            criteria=own_criteria,
             defects=[*(["none"] if 3 not in cameras else []), *defects],
             progress=progress,
         )
