@@ -8,6 +8,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import zenoh
@@ -16,6 +17,22 @@ from protocol import Keys, Message, ProtocolError, QueryLog, QueryReply, Stamper
 from protocol.codec import decode, encode, payload_as_json
 
 M = TypeVar("M", bound=Message)
+
+
+@dataclass(frozen=True)
+class Request:
+    """A query being answered; replies go out on the queryable's own (concrete) key, so that
+    replies of several units to one wildcard query stay distinct."""
+
+    query: zenoh.Query
+    key: str
+
+    def answer(self, msg: Message) -> None:
+        self.query.reply(self.key, encode(msg))
+
+    def close(self) -> None:
+        """Finish the query now (a reply sent later from another thread needs this)."""
+        self.query.drop()
 
 
 class AgentIO:
@@ -39,9 +56,9 @@ class AgentIO:
         self.session.put(key, encode(msg))
         return msg
 
-    def reply(self, query: zenoh.Query, cls: type[M], **fields: Any) -> M:
+    def reply(self, request: Request, cls: type[M], **fields: Any) -> M:
         msg = self.make(cls, **fields)
-        query.reply(query.key_expr, encode(msg))
+        request.answer(msg)
         return msg
 
     # --- incoming ---------------------------------------------------------------------------
@@ -68,15 +85,20 @@ class AgentIO:
 
         self.declare(self.session.declare_subscriber(key, on_sample))
 
-    def serve(self, key: str, cls: type[M], handle: Callable[[zenoh.Query, M], None]) -> None:
-        """Answer queries on `key`; a request that does not decode gets an error reply."""
+    def serve(self, key: str, cls: Any, handle: Callable[[Request, Any], None]) -> None:
+        """Answer queries on `key`; a request that does not decode gets an error reply.
+        With `cls` None the handler gets no message (a query that carries no payload)."""
 
         def on_query(query: zenoh.Query) -> None:
+            request = Request(query, key)
+            if cls is None:
+                _guarded(self.log, handle, request, None)
+                return
             msg = self.decode(query.payload, cls, str(query.key_expr))
             if msg is None:
                 query.reply_err(b"rejected: malformed request")
                 return
-            _guarded(self.log, handle, query, msg)
+            _guarded(self.log, handle, request, msg)
 
         self.declare(self.session.declare_queryable(key, on_query))
 
@@ -95,7 +117,10 @@ class AgentIO:
         pending = []
         for key, request in requests:
             payload = encode(request)
-            pending.append((key, payload, self.session.get(key, payload=payload, timeout=timeout_s)))
+            handler = self.session.get(
+                key, payload=payload, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE
+            )
+            pending.append((key, payload, handler))
         answers: list[list[tuple[str, Any]]] = []
         for key, payload, handler in pending:
             got: list[tuple[str, Any]] = []

@@ -11,11 +11,10 @@ import threading
 import time
 
 import numpy as np
-import zenoh
 
 from agents.cnp_responder import Ability, ContractSide
 from agents.frames import FrameBuffer, Measurement, Seen, frozen, measure
-from agents.runtime import AgentIO
+from agents.runtime import AgentIO, Request
 from agents.tracking import PositionNoise, Track
 from agents.zenoh_session import NetworkConfig, open_session
 from netfusion.scenario import CameraSpec
@@ -30,7 +29,6 @@ from protocol import (
     SensorFault,
     UnitDescription,
 )
-from protocol.codec import encode
 from protocol.contract_net import Failure
 from sim.feature_faults import FEATURE_FAULTS, FeatureFault, apply_fault
 
@@ -48,7 +46,7 @@ class SensorAgent:
         self.fault = FeatureFault()
         self.rng = np.random.default_rng()
         self.lock = threading.Lock()
-        self.jobs: queue.Queue[tuple[zenoh.Query, MeasureRequest] | None] = queue.Queue()
+        self.jobs: queue.Queue[tuple[Request, MeasureRequest] | None] = queue.Queue()
         self.worker = threading.Thread(target=self._work, name="measure", daemon=True)
 
     def start(self) -> None:
@@ -56,11 +54,9 @@ class SensorAgent:
         self.io.subscribe(k.cam_features(self.spec.id), FeatureFrame, self.on_features)
         self.io.subscribe(k.sensor_fault(uid), SensorFault, self.on_fault)
         self.io.serve(k.sensor_cfp(uid), CallForProposals, self.on_cfp)
-        self.io.serve(
-            k.sensor_contract(uid), (AcceptProposal, RejectProposal, Cancel), self.on_contract
-        )
+        self.io.serve(k.sensor_contract(uid), (AcceptProposal, RejectProposal, Cancel), self.on_contract)
         self.io.serve(k.sensor_measure(uid), MeasureRequest, self.on_measure)
-        self.io.declare(self.io.session.declare_queryable(k.sensor_describe(uid), self.on_describe))
+        self.io.serve(k.sensor_describe(uid), None, self.on_describe)
         self.worker.start()
         self.io.declare(self.io.session.liveliness().declare_token(k.alive("sensor", uid)))
 
@@ -106,12 +102,12 @@ class SensorAgent:
         self.io.log.info("measurement fault %s %s", kind, dict(fault.params))
 
     # --- Contract Net -----------------------------------------------------------------------
-    def on_describe(self, query: zenoh.Query) -> None:
+    def on_describe(self, request: Request, _: None) -> None:
         with self.lock:
             side = self.side
         a = side.ability
         self.io.reply(
-            query,
+            request,
             UnitDescription,
             unit_id=self.io.id,
             camera_id=self.spec.id,
@@ -125,37 +121,35 @@ class SensorAgent:
             contract_id=side.contract.contract_id if side.contract else None,
         )
 
-    def on_cfp(self, query: zenoh.Query, cfp: CallForProposals) -> None:
+    def on_cfp(self, request: Request, cfp: CallForProposals) -> None:
         with self.lock:
             self.side, reply = self.side.on_cfp(cfp, time.time_ns())
-        query.reply(query.key_expr, encode(reply))
+        request.answer(reply)
 
-    def on_contract(
-        self, query: zenoh.Query, request: AcceptProposal | RejectProposal | Cancel
-    ) -> None:
+    def on_contract(self, request: Request, msg: AcceptProposal | RejectProposal | Cancel) -> None:
         with self.lock:
-            self.side, agree = self.side.on_request(request, time.time_ns())
-        query.reply(query.key_expr, encode(agree))
+            self.side, agree = self.side.on_request(msg, time.time_ns())
+        request.answer(agree)
 
-    def on_measure(self, query: zenoh.Query, request: MeasureRequest) -> None:
+    def on_measure(self, request: Request, msg: MeasureRequest) -> None:
         with self.lock:
-            self.side, failure = self.side.screen_measure(request, time.time_ns())
+            self.side, failure = self.side.screen_measure(msg, time.time_ns())
         if failure is not None:
-            query.reply(query.key_expr, encode(failure))
+            request.answer(failure)
             return
-        self.jobs.put((query, request))  # waiting for a frame must not block Zenoh's thread
+        self.jobs.put((request, msg))  # waiting for a frame must not block Zenoh's thread
 
     def _work(self) -> None:
         while (job := self.jobs.get()) is not None:
-            query, request = job
+            request, msg = job
             try:
-                self._answer(query, request)
+                self._answer(request, msg)
             except Exception:
                 self.io.log.exception("measurement failed")
             finally:
-                query.drop()
+                request.close()
 
-    def _answer(self, query: zenoh.Query, request: MeasureRequest) -> None:
+    def _answer(self, query: Request, request: MeasureRequest) -> None:
         wait_s = 0.8 * request.timeout_ms / 1000.0
         frames = self.frames.wait_newer(request.newer_than_ns, request.frames, wait_s)
         result: Measurement | str = measure(frames, want=request.frames, needs_target=True)
@@ -166,11 +160,9 @@ class SensorAgent:
                 with self.lock:
                     self.side, failure = self.side.report_failure(result, time.time_ns())
                 if failure is not None:
-                    query.reply(query.key_expr, encode(failure))
+                    query.answer(failure)
                     return
-            self.io.reply(
-                query, Failure, contract_id=request.contract_id, unit_id=self.io.id, reason=result
-            )
+            self.io.reply(query, Failure, contract_id=request.contract_id, unit_id=self.io.id, reason=result)
             return
         with self.lock:
             faulty = apply_fault(self.fault, _arr(result.tool_px), _arr(result.target_px), self.rng)

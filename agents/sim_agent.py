@@ -8,7 +8,7 @@ from __future__ import annotations
 import threading
 import time
 
-from agents.runtime import AgentIO
+from agents.runtime import AgentIO, Request
 from agents.zenoh_session import NetworkConfig, open_session
 from netfusion.scenario import Scenario
 from protocol import (
@@ -42,7 +42,7 @@ class SimAgent:
         self.io.subscribe(k.pattern("cam_fault"), CameraFault, self.on_fault)
         self.io.declare(self.io.session.liveliness().declare_token(k.alive("sim", self.io.id)))
 
-    def on_move(self, query, cmd: MoveCommand) -> None:
+    def on_move(self, query: Request, cmd: MoveCommand) -> None:
         with self.lock:
             ex = self.world.move(cmd.displacement_mm, now_s=time.monotonic())
             if ex.accepted and not cmd.test_move:
@@ -70,7 +70,7 @@ class SimAgent:
                 self.world.set_fault(f.camera, f.fault, dict(f.params))
                 self.io.log.info("scripted fault %s on %s at %d", f.fault, f.camera, corrections)
 
-    def on_insert(self, query, cmd: InsertCommand) -> None:
+    def on_insert(self, query: Request, cmd: InsertCommand) -> None:
         with self.lock:
             inserted, reason, _ = self.world.insert()
             self.inserted = inserted

@@ -18,6 +18,7 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_RUNTIME, EXIT_INTERRUPTED = 0, 1, 2, 3, 1
 
 # verb -> (module under netfusion.cli, one-line summary)
 VERBS: dict[str, tuple[str, str]] = {
+    "up": ("up", "start a whole cell (router, recorder, sim, sensor units, manager) and run the task"),
     "router": ("router", "run the cell's Zenoh router until SIGTERM or SIGINT"),
     "record": ("record", "record every message of the cell to MCAP, or recover a cut recording"),
     "replay": ("replay", "publish a recording back onto Zenoh at its pace, or --check it offline"),

@@ -1,0 +1,181 @@
+"""Run one whole cell as separate processes and watch it: the shell behind `netfusion up`.
+
+The effective scenario is written into the run folder and every process reads that file, so a
+run can be repeated from its folder alone.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import socket
+import subprocess
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+import zenoh
+
+from agents.launcher import Cell, free_tcp_port
+from agents.zenoh_session import open_session, wait_connected
+from netfusion.scenario import Scenario
+from protocol import TaskResult, Telemetry, Truth
+from protocol.base import ProtocolError
+from protocol.codec import decode
+
+DEFAULT_PORT = 7447
+
+
+@dataclass
+class CellOutcome:
+    """What `netfusion up --json` writes."""
+
+    success: bool
+    reason: str
+    iterations: int
+    final_distance_mm: float | None
+    wall_time_s: float
+    contractors: list[dict[str, object]] = field(default_factory=list)
+    events: list[dict[str, object]] = field(default_factory=list)
+    recording: str | None = None
+    run_dir: str = ""
+    exit_codes: dict[str, int | None] = field(default_factory=dict)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2)
+
+
+class Watcher:
+    """Collects telemetry, the result and ground truth published by the cell."""
+
+    def __init__(self, on_telemetry: Callable[[Telemetry], None] | None = None) -> None:
+        self.on_telemetry = on_telemetry
+        self.result: TaskResult | None = None
+        self.truth: Truth | None = None
+        self.contractors: list[dict[str, object]] = []
+        self.alive: set[str] = set()
+        self.done = threading.Event()
+        self.lock = threading.Lock()
+
+    def sample(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes(), (Telemetry, TaskResult, Truth))
+        except ProtocolError:
+            return
+        with self.lock:
+            if isinstance(msg, Truth):
+                self.truth = msg
+            elif isinstance(msg, Telemetry):
+                if not self.contractors or self.contractors[-1]["ids"] != list(msg.contractors):
+                    self.contractors.append({"iteration": msg.iteration, "ids": list(msg.contractors)})
+                if self.on_telemetry:
+                    self.on_telemetry(msg)
+            else:
+                self.result = msg
+                self.done.set()
+
+    def presence(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            key = str(sample.key_expr)
+            (self.alive.add if sample.kind == zenoh.SampleKind.PUT else self.alive.discard)(key)
+
+
+def write_scenario(scenario: Scenario, run_dir: Path) -> Path:
+    path = run_dir / "scenario.yaml"
+    path.write_text(yaml.safe_dump(scenario.model_dump(mode="json"), sort_keys=False), encoding="utf-8")
+    return path
+
+
+def pick_port(port: int | None) -> int:
+    """The requested port, else the embedded default when it is free, else any free port."""
+    if port is not None:
+        return port
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", DEFAULT_PORT))
+            return DEFAULT_PORT
+        except OSError:
+            return free_tcp_port()
+
+
+def run_cell(
+    scenario: Scenario,
+    run_dir: Path,
+    *,
+    port: int | None = None,
+    root: str = "nf",
+    record: bool = True,
+    timeout_s: float | None = None,
+    on_telemetry: Callable[[Telemetry], None] | None = None,
+    during: Callable[[Cell, Watcher], None] | None = None,
+) -> CellOutcome:
+    """Start router, recorder, sim, one sensor unit per camera and the manager; wait for the
+    task's result; end every process (the recorder last, so the recording is complete)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    scenario_file = str(write_scenario(scenario, run_dir))
+    recording = run_dir / "recording.mcap" if record else None
+    watcher = Watcher(on_telemetry)
+    t0 = time.monotonic()
+    limit = timeout_s or scenario.contracts.task_deadline_s + 30.0
+    exit_codes: dict[str, int | None] = {}
+    with Cell({}, root=root, port=pick_port(port), log_dir=run_dir / "logs") as cell:
+        k = cell.net.keys
+        with open_session(cell.net) as session:
+            wait_connected(session, 10.0)
+            subs = [
+                session.declare_subscriber(k.pattern("manager_telemetry"), watcher.sample),
+                session.declare_subscriber(k.pattern("manager_result"), watcher.sample),
+                session.declare_subscriber(k.sim_truth(), watcher.sample),
+                session.liveliness().declare_subscriber(k.alive_all(), watcher.presence, history=True),
+            ]
+            if recording is not None:
+                cell.start("recorder", ["record", "--out", str(recording), "--overwrite"])
+                _await(watcher, k.alive("recorder", "recorder"), 15.0)
+            cell.start("sim", ["sim", "--scenario", scenario_file])
+            for cam in scenario.cameras:
+                cell.start(f"sensor-{cam.id}", ["sensor", cam.id, "--scenario", scenario_file])
+            cell.start("manager", ["manager", "--scenario", scenario_file])
+            if during is not None:
+                during(cell, watcher)
+            finished = watcher.done.wait(limit)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                cell.process("manager").wait(5.0)  # let it cancel its contracts
+            for name in cell.names:
+                if name not in ("recorder", Cell.ROUTER):
+                    exit_codes[name] = cell.stop(name)
+            if "recorder" in cell.names:
+                exit_codes["recorder"] = cell.stop("recorder")
+            for s in subs:
+                s.undeclare()
+    result, truth = watcher.result, watcher.truth
+    distance = None
+    if truth is not None:
+        distance = float(np.linalg.norm(np.subtract(truth.tcp_mm, truth.goal_mm)))
+    if result is None:
+        reason = f"no task result within {limit:g} s" if not finished else "no task result"
+        success, iterations, events = False, 0, []
+    else:
+        reason, success, iterations = result.reason, result.success, result.iterations
+        events = [e.model_dump(mode="json") for e in result.events]
+    return CellOutcome(
+        success=success,
+        reason=reason,
+        iterations=iterations,
+        final_distance_mm=distance,
+        wall_time_s=time.monotonic() - t0,
+        contractors=watcher.contractors,
+        events=events,
+        recording=None if recording is None else str(recording),
+        run_dir=str(run_dir),
+        exit_codes=exit_codes,
+    )
+
+
+def _await(watcher: Watcher, key: str, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while key not in watcher.alive and time.monotonic() < deadline:
+        time.sleep(0.02)
