@@ -25,6 +25,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "sim": ("sim", "run the simulated world: robot, target and cameras (kinematic or PyBullet)"),
     "sensor": ("sensor", "run a sensor-unit agent for one camera: it tracks, bids and measures"),
     "manager": ("manager", "run the manager (fusion unit): Contract Net, test moves, fusion, moves"),
+    "inject": ("inject", "inject a camera or sensor fault into a running cell (or clear it)"),
     "montecarlo": ("montecarlo", "reproduce the paper's simulation tables (vectorised, no network)"),
 }
 
