@@ -106,8 +106,11 @@ class PaperEstimator:
         F = views.projections()
         H, z = fusion_equation(F, goal_residual(tool_px, target_px, F, goal_offset_xi), usable)
         xi, P = kalman.predict(state.xi, state.P, self.config.q * np.eye(3))
-        R = self.config.r * np.eye(H.shape[-2])
-        xi, P = kalman.update(xi, P, H, z, R)
+        # R = r I is block-diagonal, so the stacked update equals the sum of per-view information
+        # (tests check the two forms agree); its 3x3 inverses are closed-form, unlike a 2J x 2J solve.
+        F_used, z_used = H.reshape(F.shape), z.reshape(F.shape[:-1])
+        I_j, i_j = kalman.information_contribution(F_used, z_used, self.config.r * np.eye(2))
+        xi, P = kalman.information_update(xi, P, I_j.sum(axis=-3), i_j.sum(axis=-2))
         return FilterState(xi, P), views, StepReport(used=usable, nis=np.zeros(usable.shape))
 
 

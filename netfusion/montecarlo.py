@@ -105,17 +105,25 @@ class Outcome:
 class _Eyes:
     """The cameras with noise and one defective view, as the sensor units would report them."""
 
-    def __init__(self, config: MonteCarloConfig, cams: list, defect: Defect, rng: np.random.Generator):
+    def __init__(
+        self,
+        config: MonteCarloConfig,
+        cams: list,
+        defect: Defect,
+        rng: np.random.Generator,
+        goal_mm: np.ndarray,
+    ):
         self.config, self.cams, self.defect, self.rng = config, cams, defect, rng
         self.count = 0
+        self.goal_px = np.stack([cam.project(goal_mm) for cam in cams], axis=1)  # the goal stays put
         self.seen = np.ones(len(cams), dtype=bool)
         if defect == "dead":
             self.seen[0] = False
 
-    def __call__(self, m: np.ndarray, g: np.ndarray, *, test_move: bool) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(self, m: np.ndarray, *, test_move: bool) -> tuple[np.ndarray, np.ndarray]:
         c = self.config
         tool = np.stack([cam.project(m) for cam in self.cams], axis=1)
-        target = np.stack([cam.project(g) for cam in self.cams], axis=1)
+        target = self.goal_px
         var = np.full(len(self.cams), c.noise_var_px2)
         if self.defect in ("noisy", "noisy-averaged"):
             var[0] = c.defect_noise_var_px2
@@ -149,19 +157,19 @@ def simulate(
     N, K = config.runs, config.max_iterations
     D = config.test_move_mm * np.eye(3)
     cams = paper_cameras(config, cameras)
-    eyes = _Eyes(config, cams, defect, rng)
-    seen = np.broadcast_to(eyes.seen, (N, cameras))
     goal = rng.uniform(-config.goal_spread_mm, config.goal_spread_mm, (N, 3))
     direction = rng.standard_normal((N, 3))
     m = goal + config.distance_mm * direction / np.linalg.norm(direction, axis=1, keepdims=True)
+    eyes = _Eyes(config, cams, defect, rng, goal)
+    seen = np.broadcast_to(eyes.seen, (N, cameras))
 
     views = Views.empty((N,), cameras)
-    tool, target = eyes(m, goal, test_move=True)
+    tool, target = eyes(m, test_move=True)
     views = views.observe_target(target, seen)
     for i in range(3):
         m = m + D[:, i]
         prev = tool
-        tool, target = eyes(m, goal, test_move=True)
+        tool, target = eyes(m, test_move=True)
         moved = np.broadcast_to(np.eye(3)[i], (N, 3))
         views = learn(estimator, views, moved_xi=moved, image_motion=tool - prev, seen=seen, test_move=True)
         views = views.observe_target(target, seen)
@@ -203,7 +211,7 @@ def simulate(
         out["move_mm"][:, k + 1] = np.linalg.norm(step, axis=-1)
         moved_xi = step / config.test_move_mm
         prev = tool
-        tool, target = eyes(m, goal, test_move=False)
+        tool, target = eyes(m, test_move=False)
         motion = tool - prev
         views = learn(estimator, views, moved_xi=moved_xi, image_motion=motion, seen=seen, test_move=False)
         views = views.observe_target(target, seen)

@@ -9,10 +9,13 @@ first three samples (unit coefficients), and every later move known from odometr
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 
 from netfusion.smallmatrix import inv, positive_definite_above
+
+LEARNT_EIGENVALUE = 0.5  # in test-move units: about one test move's worth of motion each way
 
 
 @dataclass(frozen=True)
@@ -44,14 +47,25 @@ class Views:
 
     def projections(self) -> np.ndarray:
         """F_j (..., J, 2, 3); zero for a view that has not learnt enough motion to be determined."""
-        ok = self.learnt()
+        return self._projections
+
+    def learnt(self, min_eigenvalue: float = LEARNT_EIGENVALUE) -> np.ndarray:
+        """Views whose projections are determined: moves spanning 3D, about a test move's worth each way."""
+        if min_eigenvalue == LEARNT_EIGENVALUE:
+            return self._learnt
+        return positive_definite_above(self.info, min_eigenvalue)
+
+    # The fusion asks for these several times per iteration of the same (immutable) state.
+    @cached_property
+    def _learnt(self) -> np.ndarray:
+        return positive_definite_above(self.info, LEARNT_EIGENVALUE)
+
+    @cached_property
+    def _projections(self) -> np.ndarray:
+        ok = self._learnt
         safe = np.where(ok[..., None, None], self.info, np.eye(3))
         Ft = inv(safe) @ self.moments
         return np.where(ok[..., None, None], np.swapaxes(Ft, -1, -2), 0.0)
-
-    def learnt(self, min_eigenvalue: float = 0.5) -> np.ndarray:
-        """Views whose projections are determined: moves spanning 3D, about a test move's worth each way."""
-        return positive_definite_above(self.info, min_eigenvalue)
 
     def usable(self, seen: np.ndarray) -> np.ndarray:
         """Views that enter the fusion now: seen, with determined projections, not declared faulty."""
