@@ -28,6 +28,9 @@ class Measurement:
     frames_used: int
 
 
+TOOL_UNKNOWN = "tool not found yet: it is found from its motion"
+"""The reason a unit gives before it has seen the tool move; the manager then moves the robot."""
+
 FROZEN_AFTER = 5  # identical consecutive frames that mean the input froze
 
 

@@ -15,6 +15,7 @@ import numpy as np
 import zenoh
 
 from agents.cnp_initiator import ContractBook, ContractStatus, Step, TenderTerms
+from agents.frames import TOOL_UNKNOWN
 from agents.runtime import AgentIO
 from agents.zenoh_session import NetworkConfig, open_session
 from netfusion.scenario import Scenario
@@ -27,6 +28,7 @@ from protocol import (
     Event,
     EventKind,
     Failure,
+    FusionStep,
     Inform,
     InsertCommand,
     InsertResult,
@@ -37,10 +39,13 @@ from protocol import (
     Refuse,
     RejectProposal,
     TaskResult,
+    TaskStart,
     Telemetry,
+    ViewObservation,
 )
 
 MIN_CONTRACTORS = 2  # the fusion equation needs two views
+MAX_REVEALS = 3  # moves that show the tool to units that have not found it
 
 
 @dataclass
@@ -79,6 +84,8 @@ class ManagerAgent:
         self.last_tender = -np.inf
         self.last_move = -np.inf
         self.misfits_reported: set[str] = set()
+        self.steps = 0
+        self.reveals = 0
 
     # --- plumbing ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -174,7 +181,7 @@ class ManagerAgent:
         }
 
     # --- measuring, fusing, moving ----------------------------------------------------------
-    def _measure(self, frames: int) -> dict[str, Observation]:
+    def _measure(self, frames: int) -> tuple[dict[str, Observation], list[str]]:
         active = self._active()
         timeout_ms = self.terms.measure_timeout_ms
         requests = []
@@ -190,6 +197,7 @@ class ManagerAgent:
             requests.append((self.io.keys.sensor_measure(unit), req))
         answers = self.io.ask_many(requests, (Inform, Failure), timeout_s=timeout_ms / 1000, topic="measure")
         observations: dict[str, Observation] = {}
+        failures: list[str] = []
         for (unit, (_, camera)), got in zip(active.items(), answers, strict=True):
             now = time.time_ns()
             informs = [m for _, m in got if isinstance(m, Inform)]
@@ -200,8 +208,47 @@ class ManagerAgent:
                 continue
             why = next((m.reason for _, m in got if isinstance(m, Failure)), None)
             why = why or ("no target in the measurement" if informs else f"no reply in {timeout_ms} ms")
-            self.apply(self.book.on_measure_failure(unit, why, now))
-        return observations
+            failures.append(why)
+            if why != TOOL_UNKNOWN:
+                self.apply(self.book.on_measure_failure(unit, why, now))
+        return observations, failures
+
+    def _reveal_tool(self) -> str | None:
+        """Move the tool up and back so that units find it from its motion; an error or None."""
+        self.reveals += 1
+        self._event(EventKind.FAULT, None, "units have not found the tool: moving it to show it")
+        h = self.scenario.reveal_move_mm
+        for d in ((0.0, 0.0, h), (0.0, 0.0, -h)):
+            result = self._move(Move(displacement_mm=d, kind="test", iteration=0))
+            if isinstance(result, str):
+                return result
+            self.settled_ns = result.settled_ns
+            self.executed = None
+        return None
+
+    def _fuse(self, observations: dict[str, Observation]) -> Move | Done:
+        """One servo step, published with its inputs so a recording can be re-run offline."""
+        executed, self.executed = self.executed, None
+        command = self.servo.step(observations, executed_mm=executed)
+        f = self.servo.estimate
+        self.io.publish(
+            self.io.keys.manager_fusion(self.io.id),
+            FusionStep,
+            manager_id=self.io.id,
+            task_id=self.task_id,
+            step=self.steps,
+            observations=tuple(
+                ViewObservation(camera_id=c, tool_px=o.tool_px, target_px=o.target_px, noise_px=o.noise_px)
+                for c, o in observations.items()
+            ),
+            executed_mm=executed,
+            decision="done" if isinstance(command, Done) else command.kind,
+            command_mm=None if isinstance(command, Done) else command.displacement_mm,
+            reason=command.reason if isinstance(command, Done) else "",
+            xi=None if f is None else tuple(map(float, f.xi)),
+        )
+        self.steps += 1
+        return command
 
     def _drop_misfits(self) -> None:
         for unit, (_, camera) in self._active().items():
@@ -260,6 +307,13 @@ class ManagerAgent:
         self.unsent_events.clear()
 
     def run(self) -> Outcome:
+        self.io.publish(
+            self.io.keys.manager_task(self.io.id),
+            TaskStart,
+            manager_id=self.io.id,
+            task_id=self.task_id,
+            servo=self.scenario.servo.model_dump(mode="json"),
+        )
         deadline = time.monotonic() + self.terms.task_deadline_s
         short_since: float | None = None
         while not self.stop.is_set():
@@ -276,11 +330,14 @@ class ManagerAgent:
                 continue
             short_since = None
             frames = self.scenario.frames_for(self.servo.phase)
-            observations = self._measure(frames)
+            observations, failures = self._measure(frames)
             if len(observations) < MIN_CONTRACTORS:
+                if TOOL_UNKNOWN in failures and self.steps == 0 and self.reveals < MAX_REVEALS:
+                    error = self._reveal_tool()
+                    if error:
+                        return self._end(False, error)
                 continue  # failures are counted; measure again (frames newer than the last move)
-            command = self.servo.step(observations, executed_mm=self.executed)
-            self.executed = None
+            command = self._fuse(observations)
             self._drop_misfits()
             if isinstance(command, Done):
                 self._telemetry(None)

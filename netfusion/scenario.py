@@ -108,6 +108,7 @@ class Scenario(_Model):
     insert_peg: bool = Field(False, description="finish with a force-guarded insertion")
     insert_depth_mm: float = Field(80.0, gt=0)
     insert_force_n: float = Field(20.0, gt=0)
+    reveal_move_mm: float = Field(30.0, gt=0, description="up-and-back move that shows the tool")
 
     def frames_for(self, phase: str) -> int:
         """Frames to average in a servo phase: the test moves may ask for more."""

@@ -25,6 +25,7 @@ from protocol.contract_net import (
     RejectProposal,
 )
 from protocol.faults import CameraFault, FaultKind, SensorFault
+from protocol.fusion_log import FusionStep, TaskStart, ViewObservation
 from protocol.image_codec import MAX_IMAGE_BYTES, decode_image_frame, encode_image_frame
 from protocol.keys import LAYOUT, Keys, check_id
 from protocol.measurement import (
@@ -60,6 +61,7 @@ __all__ = [
     "Failure",
     "FaultKind",
     "FeatureFrame",
+    "FusionStep",
     "Ident",
     "ImageEncoding",
     "ImageFrame",
@@ -83,12 +85,14 @@ __all__ = [
     "SensorFault",
     "Stamper",
     "TaskResult",
+    "TaskStart",
     "Telemetry",
     "Truth",
     "UnitDescription",
     "UnitState",
     "Vec2",
     "Vec3",
+    "ViewObservation",
     "build",
     "check_id",
     "decode",

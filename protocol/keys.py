@@ -25,6 +25,8 @@ LAYOUT: dict[str, str] = {
     "sim_truth": "sim/truth",
     "manager_telemetry": "manager/{id}/telemetry",
     "manager_result": "manager/{id}/result",
+    "manager_task": "manager/{id}/task",
+    "manager_fusion": "manager/{id}/fusion",
     "log": "log/{id}/{topic}",
 }
 
@@ -136,6 +138,12 @@ class Keys:
 
     def manager_result(self, id: str) -> str:
         return self._fill("manager_result", id=id)
+
+    def manager_task(self, id: str) -> str:
+        return self._fill("manager_task", id=id)
+
+    def manager_fusion(self, id: str) -> str:
+        return self._fill("manager_fusion", id=id)
 
     def log(self, id: str, topic: str) -> str:
         """Where querier `id` republishes its queries on `topic` (e.g. 'cfp', 'measure')."""

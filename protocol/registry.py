@@ -14,6 +14,7 @@ from protocol.contract_net import (
     RejectProposal,
 )
 from protocol.faults import CameraFault, SensorFault
+from protocol.fusion_log import FusionStep, TaskStart
 from protocol.measurement import FeatureFrame, ImageFrame, Inform, MeasureRequest
 from protocol.presence import UnitDescription
 from protocol.robot import InsertCommand, InsertResult, MoveCommand, MoveResult, Truth
@@ -43,6 +44,8 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     Telemetry,
     TaskResult,
     QueryLog,
+    TaskStart,
+    FusionStep,
 )
 
 

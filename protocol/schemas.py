@@ -7,6 +7,7 @@ from functools import cache
 
 from protocol.base import Message, ProtocolError
 from protocol.faults import CameraFault, SensorFault
+from protocol.fusion_log import FusionStep, TaskStart
 from protocol.keys import Keys
 from protocol.measurement import FeatureFrame, ImageFrame
 from protocol.presence import UnitDescription
@@ -27,6 +28,8 @@ PUBLISHED: dict[str, type[Message]] = {
     "sim_truth": Truth,
     "manager_telemetry": Telemetry,
     "manager_result": TaskResult,
+    "manager_task": TaskStart,
+    "manager_fusion": FusionStep,
     "log": QueryLog,
 }
 

@@ -81,6 +81,13 @@ SAMPLES: dict[type[p.Message], dict[str, Any]] = {
         iterations=0, contractors=(),
         events=[{"kind": "no_contractors", "detail": "all refused", "iteration": 0}],
     ),
+    p.TaskStart: dict(manager_id="mgr", task_id="task-1", servo={"gain": 1.0}),
+    p.FusionStep: dict(
+        manager_id="mgr", task_id="task-1", step=4,
+        observations=[{"camera_id": "cam1", "tool_px": (1.0, 2.0), "target_px": (3.0, 4.0)}],
+        executed_mm=(50.0, 0.0, 0.0), decision="correction", command_mm=(1.0, 2.0, 3.0),
+        xi=(0.1, 0.2, 0.3),
+    ),
     p.QueryLog: dict(
         key="nf/sensor/*/cfp", request={"kind": "cfp", "seq": 1},
         replies=[{"key": "nf/sensor/unit-1/cfp", "ok": True, "payload": {"kind": "refuse"}}],

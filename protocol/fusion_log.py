@@ -1,0 +1,43 @@
+"""What the manager fed its fusion and what it decided, step by step, so a recording can be
+re-run offline and checked bit for bit (`netfusion replay --check`)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import JsonValue
+
+from protocol.base import Ident, Message, NonNegFloat, NonNegInt, Record, Vec2, Vec3
+
+
+class ViewObservation(Record):
+    """One camera's tracked positions as the servo received them."""
+
+    camera_id: Ident
+    tool_px: Vec2
+    target_px: Vec2
+    noise_px: NonNegFloat | None = None
+
+
+class TaskStart(Message):
+    """A task begins; `servo` is the fusion configuration (netfusion's ServoConfig as JSON)."""
+
+    kind: Literal["task_start"] = "task_start"
+    manager_id: Ident
+    task_id: Ident
+    servo: JsonValue
+
+
+class FusionStep(Message):
+    """One call of the servo: its inputs (observations, executed move) and its decision."""
+
+    kind: Literal["fusion_step"] = "fusion_step"
+    manager_id: Ident
+    task_id: Ident
+    step: NonNegInt
+    observations: tuple[ViewObservation, ...]
+    executed_mm: Vec3 | None
+    decision: Literal["test", "correction", "done"]
+    command_mm: Vec3 | None
+    reason: str = ""
+    xi: Vec3 | None = None
