@@ -1,0 +1,318 @@
+"""The paper's experiment (section 4) repeated: N complete tasks, each a fresh cell of separate
+processes, with the robot start and the target drawn from a seed; what every run reached, read
+from ground truth and from the manager's recorded fusion steps.
+
+Planning and summarising are pure; `run_experiment` is the shell that runs the cells in turn.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from agents.cell_runner import CellOutcome, Watcher, run_cell
+from agents.launcher import Cell, free_tcp_port
+from netfusion.errors import ConfigError
+from netfusion.scenario import Scenario, Vec3
+from protocol import FusionStep, ProtocolError, TaskResult, TaskStart, Truth
+from protocol.codec import decode
+from recordings import RecordingError, read_records
+
+DEFAULT_JITTER_MM = 25.0
+DEFAULT_FOUND_MM = 2.0
+_TASK_TOPICS = ("/task", "/fusion", "/result")  # the manager's keys read back from a recording
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    """One run's randomised set-up: its own seed (the sim's noise), start and target."""
+
+    index: int
+    seed: int
+    start_mm: Vec3
+    target_mm: Vec3
+
+
+def _box(centre: np.ndarray, jitter: float, lo: np.ndarray, hi: np.ndarray, what: str):
+    """The jitter box around `centre`, cut to [lo, hi]; ConfigError when nothing is left."""
+    a, b = np.maximum(centre - jitter, lo), np.minimum(centre + jitter, hi)
+    if np.any(a > b):
+        raise ConfigError(f"the {what} {tuple(centre)} mm cannot be kept inside the robot workspace")
+    return a, b
+
+
+def plan_runs(scenario: Scenario, runs: int, seed: int, jitter_mm: float) -> list[RunPlan]:
+    """`runs` set-ups, start and target uniform in a box of +-`jitter_mm` around the scenario's,
+    the start and the goal (target plus goal offset) kept inside the workspace. Run i depends only
+    on (seed, i), so a longer experiment with the same seed begins with the same runs."""
+    if runs < 1:
+        raise ConfigError(f"runs must be at least 1, got {runs}")
+    if not np.isfinite(jitter_mm) or jitter_mm < 0:
+        raise ConfigError(f"jitter must be a finite distance of at least 0 mm, got {jitter_mm}")
+    if seed < 0:
+        raise ConfigError(f"seed must be at least 0, got {seed}")
+    lo = np.asarray(scenario.robot.workspace_min_mm, dtype=float)
+    hi = np.asarray(scenario.robot.workspace_max_mm, dtype=float)
+    offset = np.asarray(scenario.servo.goal_offset_mm, dtype=float)
+    start_box = _box(np.asarray(scenario.robot.start_mm, dtype=float), jitter_mm, lo, hi, "start")
+    target_box = _box(
+        np.asarray(scenario.target.position_mm, dtype=float),
+        jitter_mm,
+        np.maximum(lo, lo - offset),
+        np.minimum(hi, hi - offset),
+        "target (with its goal offset)",
+    )
+    plans = []
+    for i, child in enumerate(np.random.SeedSequence(seed).spawn(runs)):
+        rng = np.random.default_rng(child)
+        start, target = (rng.uniform(*box) for box in (start_box, target_box))
+        plans.append(
+            RunPlan(i, int(child.generate_state(1)[0]), _vec(start), _vec(target))
+        )
+    return plans
+
+
+def derive_scenario(scenario: Scenario, plan: RunPlan) -> Scenario:
+    """The scenario of one run: its own name, seed, start and target."""
+    return scenario.model_copy(
+        update={
+            "name": f"{scenario.name}-run{plan.index:03d}",
+            "seed": plan.seed,
+            "robot": scenario.robot.model_copy(update={"start_mm": plan.start_mm}),
+            "target": scenario.target.model_copy(update={"position_mm": plan.target_mm}),
+        }
+    )
+
+
+@dataclass
+class CameraTrack:
+    """One camera's tool and target image positions at every fusion step of a run."""
+
+    tool_px: list[tuple[float, float]] = field(default_factory=list)
+    target_px: list[tuple[float, float]] = field(default_factory=list)
+
+
+@dataclass
+class RecordedTask:
+    """What a run's recording says: per-camera tracks and the manager's task time."""
+
+    tracks: dict[str, CameraTrack] = field(default_factory=dict)
+    task_time_s: float | None = None
+    fusion_steps: int = 0
+
+
+def read_task(recording: str | Path) -> RecordedTask:
+    """The manager's FusionStep observations (every camera's tool and target per step) and the
+    time from TaskStart to TaskResult; RecordingError when the file is unreadable."""
+    task = RecordedTask()
+    start_ns = end_ns = None
+    for rec in read_records(recording):
+        if rec.message_encoding != "json" or not rec.topic.endswith(_TASK_TOPICS):
+            continue
+        try:
+            msg = decode(rec.payload, (TaskStart, FusionStep, TaskResult))
+        except ProtocolError:
+            continue
+        if isinstance(msg, TaskStart):
+            start_ns = rec.log_time_ns
+        elif isinstance(msg, TaskResult):
+            end_ns = rec.log_time_ns
+        else:
+            task.fusion_steps += 1
+            for o in msg.observations:
+                track = task.tracks.setdefault(o.camera_id, CameraTrack())
+                track.tool_px.append(o.tool_px)
+                track.target_px.append(o.target_px)
+    if start_ns is not None and end_ns is not None:
+        task.task_time_s = (end_ns - start_ns) / 1e9
+    return task
+
+
+@dataclass
+class RunRecord:
+    """One run of the experiment, as `--json` writes it."""
+
+    index: int
+    seed: int
+    start_mm: Vec3
+    target_mm: Vec3
+    success: bool
+    reason: str
+    iterations: int
+    final_distance_mm: float | None
+    end_offset_mm: Vec3 | None
+    hole_found: bool
+    peg_inserted: bool | None
+    wall_time_s: float
+    task_time_s: float | None
+    s_per_iteration: float | None
+    contractors: list[str]
+    run_dir: str
+    recording: str | None
+    recording_error: str | None = None
+
+
+def run_record(
+    plan: RunPlan,
+    out: CellOutcome,
+    truth: Truth | None,
+    task: RecordedTask,
+    *,
+    insert_peg: bool,
+    found_mm: float,
+    recording_error: str | None = None,
+) -> RunRecord:
+    """Join a run's plan, its cell outcome, the last ground truth and its recording."""
+    offset = None if truth is None else _vec(np.subtract(truth.tcp_mm, truth.goal_mm))
+    dist = out.final_distance_mm
+    per_it = None
+    if task.task_time_s is not None and out.iterations > 0:
+        per_it = task.task_time_s / out.iterations
+    used = sorted({str(u) for c in out.contractors for u in c["ids"]})  # type: ignore[union-attr]
+    return RunRecord(
+        index=plan.index,
+        seed=plan.seed,
+        start_mm=plan.start_mm,
+        target_mm=plan.target_mm,
+        success=out.success,
+        reason=out.reason,
+        iterations=out.iterations,
+        final_distance_mm=dist,
+        end_offset_mm=offset,
+        hole_found=dist is not None and dist < found_mm,
+        peg_inserted=(truth is not None and truth.peg_inserted) if insert_peg else None,
+        wall_time_s=out.wall_time_s,
+        task_time_s=task.task_time_s,
+        s_per_iteration=per_it,
+        contractors=used,
+        run_dir=out.run_dir,
+        recording=out.recording,
+        recording_error=recording_error,
+    )
+
+
+@dataclass
+class Summary:
+    """The experiment's figures over all runs (None where no run gave the value)."""
+
+    runs: int
+    succeeded: int
+    holes_found: int
+    found_below_mm: float
+    pegs_inserted: int | None
+    mean_distance_mm: float | None
+    max_distance_mm: float | None
+    mean_iterations: float
+    mean_s_per_iteration: float | None
+    mean_wall_time_s: float
+    total_wall_time_s: float
+    contractors: dict[str, int]
+
+
+def _mean(values: Sequence[float | None]) -> float | None:
+    got = [v for v in values if v is not None]
+    return float(np.mean(got)) if got else None
+
+
+def summarise(records: Sequence[RunRecord], found_mm: float, total_wall_time_s: float) -> Summary:
+    """Counts and means over the runs; `contractors` counts in how many runs each unit served."""
+    dists = [r.final_distance_mm for r in records if r.final_distance_mm is not None]
+    inserting = [r.peg_inserted for r in records if r.peg_inserted is not None]
+    return Summary(
+        runs=len(records),
+        succeeded=sum(r.success for r in records),
+        holes_found=sum(r.hole_found for r in records),
+        found_below_mm=found_mm,
+        pegs_inserted=sum(inserting) if inserting else None,
+        mean_distance_mm=_mean(dists),
+        max_distance_mm=max(dists) if dists else None,
+        mean_iterations=float(np.mean([r.iterations for r in records])) if records else 0.0,
+        mean_s_per_iteration=_mean([r.s_per_iteration for r in records]),
+        mean_wall_time_s=float(np.mean([r.wall_time_s for r in records])) if records else 0.0,
+        total_wall_time_s=total_wall_time_s,
+        contractors=dict(sorted(Counter(u for r in records for u in r.contractors).items())),
+    )
+
+
+@dataclass
+class Experiment:
+    """Every run, its recorded tracks, and the summary."""
+
+    scenario: str
+    seed: int
+    jitter_mm: float
+    records: list[RunRecord]
+    tasks: list[RecordedTask]
+    summary: Summary
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "scenario": self.scenario,
+            "seed": self.seed,
+            "jitter_mm": self.jitter_mm,
+            "summary": asdict(self.summary),
+            "runs": [asdict(r) for r in self.records],
+        }
+
+
+def run_experiment(
+    scenario: Scenario,
+    out_dir: Path,
+    *,
+    runs: int,
+    seed: int,
+    jitter_mm: float = DEFAULT_JITTER_MM,
+    found_mm: float = DEFAULT_FOUND_MM,
+    timeout_s: float | None = None,
+    on_run: Callable[[RunRecord], None] | None = None,
+) -> Experiment:
+    """Run the planned tasks one after another, each a fresh cell on a fresh port and key root,
+    recorded into its own folder under `out_dir`."""
+    if not np.isfinite(found_mm) or found_mm <= 0:
+        raise ConfigError(f"the hole-found distance must be above 0 mm, got {found_mm}")
+    plans = plan_runs(scenario, runs, seed, jitter_mm)
+    records: list[RunRecord] = []
+    tasks: list[RecordedTask] = []
+    t0 = time.monotonic()
+    for plan in plans:
+        watchers: list[Watcher] = []
+
+        def keep(_cell: Cell, watcher: Watcher, into: list[Watcher] = watchers) -> None:
+            into.append(watcher)
+
+        out = run_cell(
+            derive_scenario(scenario, plan),
+            out_dir / f"run{plan.index:03d}",
+            port=free_tcp_port(),
+            root=f"nfx{uuid.uuid4().hex[:8]}",
+            timeout_s=timeout_s,
+            during=keep,
+        )
+        task, error = RecordedTask(), None
+        if out.recording is not None:
+            try:
+                task = read_task(out.recording)
+            except RecordingError as e:
+                error = str(e)
+        truth = watchers[0].truth if watchers else None
+        record = run_record(
+            plan, out, truth, task, insert_peg=scenario.insert_peg, found_mm=found_mm,
+            recording_error=error,
+        )
+        records.append(record)
+        tasks.append(task)
+        if on_run is not None:
+            on_run(record)
+    summary = summarise(records, found_mm, time.monotonic() - t0)
+    return Experiment(scenario.name, seed, jitter_mm, records, tasks, summary)
+
+
+def _vec(v: object) -> Vec3:
+    a = np.asarray(v, dtype=float)
+    return (float(a[0]), float(a[1]), float(a[2]))

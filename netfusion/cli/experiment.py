@@ -1,0 +1,155 @@
+"""`netfusion experiment`: the paper's experiment (section 4) repeated N times.
+
+Each run is a whole cell of separate processes (as `netfusion up`), on a fresh port and key
+root, with the robot start and the target drawn from the seed. The table reports holes found
+(final distance to the goal below a threshold), pegs inserted (when the scenario inserts),
+distances, iterations, time per iteration and the contractors that served.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+from netfusion.cli import EXIT_FAILED, EXIT_OK
+from netfusion.errors import ConfigError
+from netfusion.scenario import load_scenario, shipped_names
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from agents.experiment import DEFAULT_FOUND_MM, DEFAULT_JITTER_MM
+
+    parser.add_argument(
+        "--scenario",
+        metavar="FILE|NAME",
+        help=f"scenario file, or a shipped one: {', '.join(shipped_names())} (default: default)",
+    )
+    parser.add_argument("--runs", type=int, default=8, metavar="N", help="tasks to run (default 8)")
+    parser.add_argument("--seed", type=int, default=0, metavar="S", help="draws starts and targets")
+    parser.add_argument(
+        "--jitter-mm",
+        type=float,
+        default=DEFAULT_JITTER_MM,
+        metavar="X",
+        help=f"start and target uniform within +-X mm per axis (default {DEFAULT_JITTER_MM:g})",
+    )
+    parser.add_argument(
+        "--found-mm",
+        type=float,
+        default=DEFAULT_FOUND_MM,
+        metavar="D",
+        help=f"a hole counts as found below D mm to the goal (default {DEFAULT_FOUND_MM:g})",
+    )
+    parser.add_argument("--json", type=Path, metavar="PATH", help="write every run and the summary")
+    parser.add_argument("--plot", type=Path, metavar="DIR", help="write end-point and view figures")
+    parser.add_argument(
+        "--out", type=Path, metavar="DIR", help="folder of the run folders (default runs/NAME-TIME)"
+    )
+    parser.add_argument("--timeout", type=float, metavar="S", help="give up a run after S seconds")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _check(args: argparse.Namespace) -> None:
+    """What the experiment itself does not check (it checks runs, seed, jitter and distance)."""
+    if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise ConfigError(f"--timeout must be above 0 seconds, got {args.timeout}")
+    for name in ("json", "plot"):
+        path = getattr(args, name)
+        if path is not None and path.exists() and path.is_dir() == (name == "json"):
+            kind = "a folder" if name == "json" else "a file"
+            raise ConfigError(f"--{name} {path} is {kind}")
+
+
+def _mm(v: float | None) -> str:
+    return "-" if v is None else f"{v:.2f}"
+
+
+def _table(exp) -> str:
+    lines = [f"{'run':>4} {'ok':>3} {'it':>4} {'dist mm':>8} {'found':>5} {'peg':>4} {'s/it':>6}  reason"]
+    for r in exp.records:
+        peg = "-" if r.peg_inserted is None else ("yes" if r.peg_inserted else "no")
+        per_it = "-" if r.s_per_iteration is None else f"{r.s_per_iteration:.3f}"
+        lines.append(
+            f"{r.index:>4} {'yes' if r.success else 'NO':>3} {r.iterations:>4} "
+            f"{_mm(r.final_distance_mm):>8} {'yes' if r.hole_found else 'no':>5} {peg:>4} "
+            f"{per_it:>6}  {r.reason}"
+        )
+    s = exp.summary
+    pegs = "not inserting" if s.pegs_inserted is None else f"{s.pegs_inserted} of {s.runs}"
+    per_it = "-" if s.mean_s_per_iteration is None else f"{s.mean_s_per_iteration:.3f} s"
+    lines += [
+        f"succeeded {s.succeeded} of {s.runs}; holes found (< {s.found_below_mm:g} mm) "
+        f"{s.holes_found} of {s.runs}; pegs inserted: {pegs}",
+        f"final distance mean {_mm(s.mean_distance_mm)} mm, max {_mm(s.max_distance_mm)} mm; "
+        f"mean iterations {s.mean_iterations:.1f}; mean time per iteration {per_it}",
+        f"wall time {s.total_wall_time_s:.1f} s in all, {s.mean_wall_time_s:.1f} s per run; "
+        "contractors (runs served): "
+        + (", ".join(f"{u} {n}" for u, n in s.contractors.items()) or "none"),
+    ]
+    return "\n".join(lines)
+
+
+def _plot(exp, folder: Path) -> list[Path]:
+    import numpy as np
+
+    from netfusion.experiment_plots import end_points, view_paths
+
+    written = []
+    offsets = [r.end_offset_mm for r in exp.records if r.end_offset_mm is not None]
+    if offsets:
+        written.append(
+            end_points(folder / "end_points.png", f"{exp.scenario}: end points", np.array(offsets))
+        )
+    paths: dict[str, list] = {}
+    for task in exp.tasks:
+        for cam, track in task.tracks.items():
+            paths.setdefault(cam, []).append((np.array(track.tool_px), np.array(track.target_px)))
+    if paths:
+        written.append(view_paths(folder / "view_paths.png", f"{exp.scenario}: tool in each view", paths))
+    return written
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from agents.experiment import run_experiment
+
+    _check(args)
+    scenario = load_scenario(args.scenario)
+    out_dir = args.out or Path("runs") / f"experiment-{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    print(
+        f"netfusion experiment: scenario {scenario.name!r}, {args.runs} runs, seed {args.seed}, "
+        f"jitter +-{args.jitter_mm:g} mm, run folders in {out_dir}"
+    )
+    bar = tqdm(total=args.runs, desc="runs", unit="run", disable=args.quiet or None, file=sys.stderr)
+
+    def done(r) -> None:
+        bar.update(1)
+        bar.set_postfix_str(f"last {_mm(r.final_distance_mm)} mm, {r.iterations} it")
+
+    try:
+        exp = run_experiment(
+            scenario,
+            out_dir,
+            runs=args.runs,
+            seed=args.seed,
+            jitter_mm=args.jitter_mm,
+            found_mm=args.found_mm,
+            timeout_s=args.timeout,
+            on_run=done,
+        )
+    finally:
+        bar.close()
+    print(_table(exp))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(exp.to_json(), indent=2), encoding="utf-8")
+        print(f"runs and summary written to {args.json}")
+    if args.plot:
+        for path in _plot(exp, args.plot):
+            print(f"figure written to {path}")
+    return EXIT_OK if exp.summary.succeeded == exp.summary.runs else EXIT_FAILED
