@@ -142,14 +142,21 @@ class NetfusionEstimator:
     def initial(self, batch: tuple[int, ...]) -> FilterState:
         return _initial(self.config, batch)
 
-    def measurement_noise(self, views: Views, xi_rel: np.ndarray) -> np.ndarray:
-        """R_j (..., J, 2, 2) at the current error coefficients xi_rel."""
+    def measurement_noise(self, views: Views, xi_rel: np.ndarray, P: np.ndarray | None = None) -> np.ndarray:
+        """R_j (..., J, 2, 2) at the error coefficients xi_rel, known with covariance P.
+
+        A learnt projection F_j is off by noise of variance var_j info_j^-1 per image axis, so
+        F_j xi is off by var_j E[xi^T info_j^-1 xi] = var_j (xi^T info_j^-1 xi + tr(info_j^-1 P)):
+        while xi is still uncertain, so is what a wrong F_j makes of it.
+        """
         c = self.config
         var = views.position_variance(c.noise_prior_px2, c.noise_prior_weight, c.noise_floor_px2)
         learnt = views.learnt()
-        info = np.where(learnt[..., None, None], views.info, np.eye(3))
-        v = np.broadcast_to(xi_rel[..., None, :], info.shape[:-1])
-        spread = np.einsum("...i,...ij,...j->...", v, inv(info), v)
+        A = inv(np.where(learnt[..., None, None], views.info, np.eye(3)))
+        v = np.broadcast_to(xi_rel[..., None, :], A.shape[:-1])
+        spread = np.einsum("...i,...ij,...j->...", v, A, v)
+        if P is not None:
+            spread = spread + np.einsum("...ij,...ji->...", A, P[..., None, :, :])
         return (2.0 * var * (1.0 + spread))[..., None, None] * np.eye(2)
 
     def step(
@@ -171,7 +178,7 @@ class NetfusionEstimator:
             xi, P = kalman.predict(xi, P, Q, shift=-moved_xi)
         F = views.projections()
         z = goal_residual(tool_px, target_px, F, goal_offset_xi)
-        R = self.measurement_noise(views, xi - goal_offset_xi)
+        R = self.measurement_noise(views, xi - goal_offset_xi, P)
         nis = kalman.nis(xi[..., None, :], P[..., None, :, :], F, z, R)
         fits = usable & (nis < c.gate)
         I_j, i_j = kalman.information_contribution(F, z, R)

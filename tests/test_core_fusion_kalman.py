@@ -7,8 +7,10 @@ import pytest
 
 from netfusion import fusion, kalman
 from netfusion.errors import ConfigError
+from netfusion.estimators import NetfusionEstimator
 from netfusion.fusion import correction, fusion_equation, fusion_rank, goal_residual
 from netfusion.smallmatrix import inv
+from netfusion.views import Views
 
 rng = np.random.default_rng(7)
 
@@ -126,3 +128,17 @@ def test_closed_form_inverse_matches_lapack() -> None:
     for n in (2, 3, 4):
         A = _spd(n, (20,))
         np.testing.assert_allclose(inv(A), np.linalg.inv(A), rtol=1e-10, atol=1e-12)
+
+
+def test_netfusion_noise_counts_the_projection_error_at_the_uncertain_state() -> None:
+    views = Views.empty((), 2)
+    for k in range(3):
+        views = views.learn_motion(np.eye(3)[k], np.ones((2, 2)), np.ones(2, dtype=bool), 1.0)
+    views = views.report_noise(np.array([4.0, 1.0]))
+    est = NetfusionEstimator()
+    xi, P = np.array([1.0, 2.0, 0.0]), np.diag([0.5, 0.25, 0.25])
+    R = est.measurement_noise(views, xi, P)
+    # info = I: 2 var (1 + |xi|^2 + tr P) on each image axis
+    np.testing.assert_allclose(R[:, 0, 0], 2.0 * np.array([4.0, 1.0]) * (1 + 5 + 1), rtol=1e-12)
+    np.testing.assert_allclose(est.measurement_noise(views, xi)[:, 1, 1], 2.0 * np.array([4.0, 1.0]) * 6)
+    np.testing.assert_array_equal(R[:, 0, 1], 0.0)

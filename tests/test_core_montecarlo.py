@@ -110,3 +110,12 @@ def test_parallel_noise_free_simulation_reaches_the_goal() -> None:
     config = MonteCarloConfig(runs=20, noise_var_px2=0.0, camera_model="parallel", max_iterations=60)
     traj = simulate(ESTIMATORS["paper"], config, cameras=2)
     assert np.max(traj.distance_mm[:, -1]) < 1e-6
+
+
+def test_netfusion_does_not_lose_a_run_to_a_noisy_camera() -> None:
+    # With seed 0, run 171 once ended 117 mm away: the noisy view's wrong projections corrupted
+    # the first update, the innovation gate then declared a sound view faulty. R_j now counts
+    # the uncertainty of xi itself (tr(info^-1 P)) in what a wrong projection makes of it.
+    config = MonteCarloConfig(runs=1000, seed=0)
+    traj = simulate(ESTIMATORS["netfusion"], config, cameras=3, defect="noisy")
+    assert np.max(traj.distance_mm[:, -1]) < 10.0
