@@ -1,12 +1,15 @@
 """The sim process: owns the world, publishes camera frames, executes robot moves, takes faults.
 
-Ground truth goes on its own key (`sim/truth`), for evaluation and recording only.
+The world is the scenario's backend: kinematic (feature frames) or PyBullet (rendered images,
+encoded, on `cam/<id>/frame`). Ground truth goes on its own key (`sim/truth`), for evaluation
+and recording only.
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from typing import TYPE_CHECKING, Union
 
 from agents.runtime import AgentIO, Request
 from agents.zenoh_session import NetworkConfig, open_session
@@ -20,15 +23,23 @@ from protocol import (
     MoveResult,
     Truth,
 )
+from protocol.image_codec import encode_image_frame
+from protocol.measurement import ImageFrame
 from sim.feature_faults import FEATURE_FAULTS
 from sim.kinematic import KinematicWorld
 
+if TYPE_CHECKING:
+    from sim.pybullet_backend import PybulletBackend
+
+World = Union[KinematicWorld, "PybulletBackend"]
+
 
 class SimAgent:
-    """Moves messages between Zenoh and a kinematic world."""
+    """Moves messages between Zenoh and the world."""
 
-    def __init__(self, io: AgentIO, world: KinematicWorld) -> None:
+    def __init__(self, io: AgentIO, world: World) -> None:
         self.io, self.world = io, world
+        self.rendered = not isinstance(world, KinematicWorld)
         self.lock = threading.Lock()
         self.frame_seq = dict.fromkeys(world.cameras, 0)
         self.corrections = 0
@@ -72,30 +83,71 @@ class SimAgent:
 
     def on_insert(self, query: Request, cmd: InsertCommand) -> None:
         with self.lock:
-            inserted, reason, _ = self.world.insert()
+            if isinstance(self.world, KinematicWorld):
+                inserted, reason, _ = self.world.insert()
+                depth = cmd.depth_mm if inserted else 0.0
+            else:
+                inserted, reason, depth = self.world.insert(
+                    depth_mm=cmd.depth_mm, force_n=cmd.max_force_n
+                )
             self.inserted = inserted
             tcp = tuple(self.world.tcp)
+        self.io.log.info("insert %s: %s", cmd.command_id, reason)
         self.io.reply(
             query,
             InsertResult,
             command_id=cmd.command_id,
             inserted=inserted,
             reason=reason,
-            depth_mm=cmd.depth_mm if inserted else 0.0,
+            depth_mm=depth,
             tcp_mm=tcp,
         )
+        self.publish_frames()
         self.publish_truth()
 
     def on_fault(self, fault: CameraFault) -> None:
         kind = str(fault.fault)
-        if kind not in FEATURE_FAULTS or fault.camera_id not in self.world.cameras:
+        if fault.camera_id not in self.world.cameras or (
+            not self.rendered and kind not in FEATURE_FAULTS
+        ):
             self.io.log.warning("ignored fault %s for camera %s", kind, fault.camera_id)
             return
-        with self.lock:
-            self.world.set_fault(fault.camera_id, kind, dict(fault.params))
+        try:
+            with self.lock:
+                self.world.set_fault(fault.camera_id, kind, dict(fault.params))
+        except (ValueError, TypeError) as e:
+            self.io.log.warning("ignored fault %s for camera %s: %s", kind, fault.camera_id, e)
+            return
         self.io.log.info("camera %s: fault %s %s", fault.camera_id, kind, dict(fault.params))
 
     def publish_frames(self) -> None:
+        if self.rendered:
+            self._publish_images()
+        else:
+            self._publish_features()
+
+    def _publish_images(self) -> None:
+        """Render every camera (the world is still meanwhile) and publish the encoded frames."""
+        for cam in self.world.cameras:
+            with self.lock:
+                frame = self.world.encoded(cam)  # type: ignore[union-attr]
+                capture_ns = time.time_ns()
+                seq = self.frame_seq[cam]
+                self.frame_seq[cam] += 1
+            if frame.data is None:
+                continue
+            header = self.io.make(
+                ImageFrame,
+                camera_id=cam,
+                frame_seq=seq,
+                capture_ns=capture_ns,
+                width=frame.width,
+                height=frame.height,
+                encoding=frame.encoding,
+            )
+            self.io.session.put(self.io.keys.cam_frame(cam), encode_image_frame(header, frame.data))
+
+    def _publish_features(self) -> None:
         for cam, spec in self.world.specs.items():
             with self.lock:
                 f = self.world.observe(cam)
@@ -129,6 +181,15 @@ class SimAgent:
         )
 
 
+def make_world(scenario: Scenario) -> World:
+    """The scenario's backend (PyBullet is imported only when a scenario asks for it)."""
+    if scenario.backend == "pybullet":
+        from sim.pybullet_backend import PybulletBackend
+
+        return PybulletBackend(scenario)
+    return KinematicWorld(scenario)
+
+
 def run_sim(
     scenario: Scenario,
     net: NetworkConfig,
@@ -137,15 +198,22 @@ def run_sim(
     agent_id: str = "sim",
     frame_rate_hz: float = 20.0,
 ) -> int:
-    """Serve the world until `stop` is set."""
-    with open_session(net) as session:
-        io = AgentIO(session, net.keys, "sim", agent_id)
-        agent = SimAgent(io, KinematicWorld(scenario))
-        agent.start()
-        try:
-            while not stop.wait(1.0 / frame_rate_hz):
-                agent.publish_frames()
-                agent.publish_truth()
-        finally:
-            io.close()
+    """Serve the world until `stop` is set; a rendered world publishes at its idle rate between
+    moves (every move publishes fresh frames once it has settled)."""
+    world = make_world(scenario)
+    rate = scenario.render.idle_rate_hz if scenario.backend == "pybullet" else frame_rate_hz
+    try:
+        with open_session(net) as session:
+            io = AgentIO(session, net.keys, "sim", agent_id)
+            agent = SimAgent(io, world)
+            agent.start()
+            try:
+                while not stop.wait(1.0 / rate):
+                    agent.publish_frames()
+                    agent.publish_truth()
+            finally:
+                io.close()
+    finally:
+        if not isinstance(world, KinematicWorld):
+            world.close()
     return 0

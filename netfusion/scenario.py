@@ -38,6 +38,7 @@ class CameraSpec(_Model):
     k1: float = 0.0
     k2: float = 0.0
     blur_px: float = Field(0.0, ge=0)
+    pixel_noise: float = Field(2.0, ge=0, description="grey-level sensor noise (rendered)")
     noise_px: float = Field(2.236, ge=0, description="1-sigma of each tracked image position")
     sees_target: bool = True
 
@@ -94,6 +95,37 @@ class MeasurementSpec(_Model):
     test_move_frames: int = Field(1, ge=1, le=100, description="more frames make test moves exact")
 
 
+class HsvRange(_Model):
+    """A box in OpenCV HSV (hue 0-179 wrapping through red when hue_lo > hue_hi)."""
+
+    hue_lo: int = Field(ge=0, le=179)
+    hue_hi: int = Field(ge=0, le=179)
+    sat_lo: int = Field(ge=0, le=255)
+    val_lo: int = Field(ge=0, le=255)
+
+
+class TrackingSpec(_Model):
+    """How sensor units find things in images: the target by its colour, the tool by its motion."""
+
+    target_colour: HsvRange = HsvRange(hue_lo=18, hue_hi=38, sat_lo=110, val_lo=70)
+    window_px: int = Field(96, ge=8, le=1024, description="search window around the prediction")
+    min_noise_px: float = Field(0.3, ge=0, description="floor of the noise a unit reports")
+
+
+class RenderSpec(_Model):
+    """The rendered world (backend pybullet): renderer, frame encoding, scene randomisation."""
+
+    renderer: Literal["auto", "egl", "tiny"] = "auto"
+    encoding: Literal["png", "jpeg"] = "jpeg"
+    jpeg_quality: int = Field(90, ge=10, le=100)
+    idle_rate_hz: float = Field(2.0, gt=0, le=60, description="frames while the robot stands")
+    randomise: bool = Field(False, description="jitter start and target from the seed")
+    target_jitter_mm: float = Field(20.0, ge=0)
+    target_yaw_deg: float = 0.0
+    start_jitter_mm: float = Field(30.0, ge=0)
+    hover_mm: float = Field(25.0, ge=0, description="peg tip above the hole: the evaluated goal")
+
+
 class Scenario(_Model):
     name: str = "default"
     backend: Literal["kinematic", "pybullet"] = "kinematic"
@@ -105,6 +137,8 @@ class Scenario(_Model):
     contracts: ContractSpec = ContractSpec()
     measurement: MeasurementSpec = MeasurementSpec()
     faults: tuple[ScriptedFault, ...] = ()
+    tracking: TrackingSpec = TrackingSpec()
+    render: RenderSpec = RenderSpec()
     insert_peg: bool = Field(False, description="finish with a force-guarded insertion")
     insert_depth_mm: float = Field(80.0, gt=0)
     insert_force_n: float = Field(20.0, gt=0)

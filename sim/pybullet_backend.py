@@ -1,0 +1,184 @@
+"""The rendered world behind the sim agent: the PyBullet cell of a scenario, guarded by the same
+safety envelope as the kinematic world, its cameras rendered after each settled move, with
+image-level faults, encoded as the scenario says.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from netfusion.scenario import CameraSpec, Scenario
+from sim.envelope import SafetyEnvelope
+from sim.image_faults import FAULT_KINDS, FaultInjector, ImageFault
+from sim.kinematic import Executed
+from sim.render import CameraConfig, Renderer, projected_box
+from sim.world import PybulletWorld, WorldConfig
+
+DEFAULT_FOV_DEG = 32.0
+OCCLUSION_PARTS = {"occlude_tool": "tool", "occlude_target": "target"}
+
+
+@dataclass(frozen=True)
+class EncodedFrame:
+    """One camera's encoded picture (None data: the camera delivered no frame)."""
+
+    camera_id: str
+    width: int
+    height: int
+    encoding: str
+    data: bytes | None
+    render_s: float
+
+
+def world_config(scenario: Scenario, seed: int | None = None) -> WorldConfig:
+    """The PyBullet world of a scenario: target cube under `target.position_mm` (x, y), the
+    robot's start, workspace box and longest step, jittered from the seed when asked."""
+    r, render = scenario.robot, scenario.render
+    jitter = render.randomise
+    return WorldConfig(
+        target_xy_mm=scenario.target.position_mm[:2],
+        target_yaw_deg=render.target_yaw_deg,
+        target_jitter_mm=render.target_jitter_mm if jitter else 0.0,
+        start_tcp_mm=r.start_mm,
+        start_jitter_mm=render.start_jitter_mm if jitter else 0.0,
+        seed=scenario.seed if seed is None else seed,
+        max_command_mm=r.max_step_mm,
+        workspace_lo_mm=r.workspace_min_mm,
+        workspace_hi_mm=r.workspace_max_mm,
+        renderer=render.renderer,
+    )
+
+
+def camera_config(spec: CameraSpec) -> CameraConfig:
+    return CameraConfig(
+        name=spec.id,
+        position_mm=spec.eye_mm,
+        look_at_mm=spec.look_at_mm,
+        up=spec.up,
+        width=spec.width,
+        height=spec.height,
+        fov_deg=spec.fov_deg or DEFAULT_FOV_DEG,
+        k1=spec.k1,
+        k2=spec.k2,
+        blur_sigma_px=spec.blur_px,
+        noise_sigma=spec.pixel_noise,
+    )
+
+
+def image_fault(kind: str, params: dict[str, float]) -> ImageFault:
+    """An image fault from a fault message; ValueError names what is wrong."""
+    if kind not in FAULT_KINDS:
+        raise ValueError(f"no image fault {kind!r}; known: {', '.join(FAULT_KINDS)}")
+    known = {"sigma", "kernel", "k1"}
+    unknown = set(params) - known
+    if unknown:
+        raise ValueError(f"unknown parameters {sorted(unknown)} (known: {sorted(known)})")
+    values: dict[str, float | int] = dict(params)
+    if "kernel" in values:
+        values["kernel"] = round(values["kernel"])
+    return ImageFault(kind, **values)  # type: ignore[arg-type]
+
+
+class PybulletBackend:
+    """A scenario's PyBullet world for the sim agent; not thread-safe (the agent holds a lock)."""
+
+    def __init__(self, scenario: Scenario, *, seed: int | None = None) -> None:
+        self.scenario = scenario
+        r = scenario.robot
+        self.envelope = SafetyEnvelope(r.max_step_mm, r.workspace_min_mm, r.workspace_max_mm,
+                                       r.max_rate_hz)
+        self.world = PybulletWorld(world_config(scenario, seed))
+        self.specs = {c.id: c for c in scenario.cameras}
+        self.cameras = {c.id: camera_config(c) for c in scenario.cameras}
+        base = scenario.seed if seed is None else seed
+        self.renderer = Renderer(self.world.client, list(self.cameras.values()),
+                                 self.world.render_backend, seed=base)
+        self.injectors = {c: FaultInjector(base + i) for i, c in enumerate(self.cameras)}
+        self._last_move_s = -np.inf
+
+    def close(self) -> None:
+        self.world.close()
+
+    @property
+    def tcp(self) -> np.ndarray:
+        """Ground truth: the peg tip."""
+        return np.asarray(self.world.tcp_mm())
+
+    @property
+    def target(self) -> np.ndarray:
+        """Ground truth: the centre of the hole opening."""
+        return np.asarray(self.world.hole_mm())
+
+    @property
+    def goal_mm(self) -> np.ndarray:
+        """Where the peg tip should end before the insertion: above the hole by the hover height."""
+        return self.target + np.array([0.0, 0.0, self.scenario.render.hover_mm])
+
+    def move(self, displacement_mm: object, *, now_s: float) -> Executed:
+        """Check the envelope, then move; a move stopped by contact or a joint limit is
+        accepted with what it executed and why it stopped."""
+        tcp = self.tcp
+        reason = self.envelope.refusal(tcp, displacement_mm, since_last_s=now_s - self._last_move_s)
+        if reason:
+            return Executed(False, reason, (0.0, 0.0, 0.0), _t3(tcp))
+        out = self.world.move(np.asarray(displacement_mm, dtype=float))
+        self._last_move_s = now_s
+        if out.status == "refused":
+            return Executed(False, out.reason, (0.0, 0.0, 0.0), out.tcp_mm)
+        return Executed(True, out.reason, out.executed_mm, self.world.tcp_fk_mm())
+
+    def insert(self, *, depth_mm: float, force_n: float) -> tuple[bool, str, float]:
+        """The force-guarded downward move: (inserted, reason, depth below the cube's top)."""
+        o = self.world.insert(depth_mm, force_n)
+        verdict = "peg inserted" if o.success else "peg not inserted"
+        reason = (f"{verdict} ({o.reason}; depth {o.depth_mm:.1f} mm, "
+                  f"{o.lateral_offset_mm:.2f} mm off the hole axis, peak {o.max_force_n:.1f} N)")
+        return o.success, reason, max(o.depth_mm, 0.0) if o.success else 0.0
+
+    def set_fault(self, camera_id: str, kind: str, params: dict[str, float]) -> None:
+        if camera_id not in self.injectors:
+            raise KeyError(f"no camera {camera_id!r}")
+        self.injectors[camera_id].set(image_fault(kind, params))
+
+    def render(self, camera_id: str) -> np.ndarray | None:
+        """The camera's BGR picture with its fault applied (None: the frame is dropped)."""
+        injector = self.injectors[camera_id]
+        rgb = self.renderer.render(camera_id)
+        box = None
+        part = OCCLUSION_PARTS.get(injector.fault.kind)
+        if part is not None:
+            outline = self.world.outline_mm(part)  # type: ignore[arg-type]
+            box = projected_box(self.cameras[camera_id], outline)
+        return injector.apply(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), box)
+
+    def encoded(self, camera_id: str) -> EncodedFrame:
+        """Render and encode one camera's frame as the scenario says."""
+        t0 = time.perf_counter()
+        image = self.render(camera_id)
+        render_s = time.perf_counter() - t0
+        cam, spec = self.cameras[camera_id], self.scenario.render
+        data = None
+        if image is not None:
+            data = encode_image(image, spec.encoding, spec.jpeg_quality)
+        return EncodedFrame(camera_id, cam.width, cam.height, spec.encoding, data, render_s)
+
+
+def encode_image(image: np.ndarray, encoding: str, jpeg_quality: int = 90) -> bytes:
+    """PNG or JPEG bytes of a BGR image."""
+    if encoding == "jpeg":
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+    elif encoding == "png":
+        ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    else:
+        raise ValueError(f"encoding must be 'png' or 'jpeg', got {encoding!r}")
+    if not ok:
+        raise ValueError(f"OpenCV could not encode a {encoding} image")
+    return buf.tobytes()
+
+
+def _t3(v: np.ndarray) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
