@@ -25,11 +25,13 @@ class PaperFilterConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     kind: Literal["paper"] = "paper"
-    q: float = Field(0.1, gt=0)
-    r: float = Field(0.01, gt=0)
-    p0: float = Field(5.0, gt=0)
+    q: float = Field(0.1, gt=0, description="random-walk variance of xi (paper: sigma_Q = 0.1)")
+    r: float = Field(0.01, gt=0, description="measurement variance (paper: sigma_R = 0.01)")
+    p0: float = Field(5.0, gt=0, description="initial variance of xi (paper: sigma_P = 5.0)")
     xi0: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    gain: float = Field(0.5, gt=0, le=1, description="the paper's down-scaling s of each correction")
+    gain: float = Field(
+        0.5, gt=0, le=1, description="the paper's down-scaling s of each correction (reconstructed)"
+    )
 
 
 class NetfusionFilterConfig(BaseModel):
@@ -48,7 +50,7 @@ class NetfusionFilterConfig(BaseModel):
     misfit_limit: int = Field(3, ge=1, description="consecutive gate failures that mark a view faulty")
     forgetting: float = Field(1.0, gt=0, le=1, description="RLS forgetting of learnt projections")
     refine: bool = Field(True, description="learn projections from every executed move")
-    gain: float = Field(1.0, gt=0, le=1)
+    gain: float = Field(1.0, gt=0, le=1, description="share of the estimated remaining move commanded")
 
 
 @dataclass(frozen=True)

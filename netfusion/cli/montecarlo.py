@@ -57,6 +57,7 @@ def _field_flag(parser: argparse._ArgumentGroup, model: type[BaseModel], name: s
         dest=f"{model.__name__}.{name}",
         type=kind,
         choices=choices,
+        metavar=None if choices else kind.__name__.upper(),
         default=info.default,
         help=f"{info.description or name} [default: {info.default}]",
     )
