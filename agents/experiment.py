@@ -43,7 +43,7 @@ def _box(centre: np.ndarray, jitter: float, lo: np.ndarray, hi: np.ndarray, what
     """The jitter box around `centre`, cut to [lo, hi]; ConfigError when nothing is left."""
     a, b = np.maximum(centre - jitter, lo), np.minimum(centre + jitter, hi)
     if np.any(a > b):
-        raise ConfigError(f"the {what} {tuple(centre)} mm cannot be kept inside the robot workspace")
+        raise ConfigError(f"the {what} {_vec(centre)} mm cannot be kept inside the robot workspace")
     return a, b
 
 

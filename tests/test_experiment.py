@@ -1,0 +1,149 @@
+"""`netfusion experiment`: seeded run plans, whole cells run in turn, JSON rows, figures, exit codes."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from agents.experiment import derive_scenario, plan_runs, read_task
+from netfusion.cli import EXIT_FAILED, EXIT_OK, EXIT_USAGE, main
+from netfusion.errors import ConfigError
+from netfusion.scenario import Scenario, shipped_scenario
+from recordings import RecordingError
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture
+def default() -> Scenario:
+    return shipped_scenario("default")
+
+
+def test_the_seed_fixes_the_run_set_and_a_longer_experiment_begins_with_it(default: Scenario) -> None:
+    a = plan_runs(default, 5, seed=7, jitter_mm=25.0)
+    assert a == plan_runs(default, 5, seed=7, jitter_mm=25.0)
+    assert a[:3] == plan_runs(default, 3, seed=7, jitter_mm=25.0)
+    assert a != plan_runs(default, 5, seed=8, jitter_mm=25.0)
+    assert len({p.seed for p in a}) == 5 and len({p.start_mm for p in a}) == 5
+
+
+def test_starts_and_targets_stay_in_their_box_and_inside_the_workspace(default: Scenario) -> None:
+    # a start 10 mm inside the workspace's corner: the box is cut there, never crossed
+    robot = default.robot.model_copy(update={"start_mm": (590.0, 790.0, 0.0)})
+    offset = (0.0, 0.0, -50.0)
+    servo = default.servo.model_copy(update={"goal_offset_mm": offset})
+    target = default.target.model_copy(update={"position_mm": (0.0, 0.0, -340.0)})
+    scenario = default.model_copy(update={"robot": robot, "servo": servo, "target": target})
+    lo, hi = np.array(robot.workspace_min_mm), np.array(robot.workspace_max_mm)
+    plans = plan_runs(scenario, 200, seed=1, jitter_mm=40.0)
+    starts = np.array([p.start_mm for p in plans])
+    goals = np.array([p.target_mm for p in plans]) + offset
+    for points in (starts, goals):
+        assert np.all(points >= lo) and np.all(points <= hi)
+    assert np.all(np.abs(starts - robot.start_mm) <= 40.0)
+    assert starts[:, 0].max() > 595.0 and starts[:, 0].min() < 560.0  # the cut box is still covered
+    assert goals[:, 2].min() < -395.0  # the goal's box is cut at the workspace floor too
+    still = plan_runs(scenario, 2, seed=1, jitter_mm=0.0)
+    assert all(p.start_mm == robot.start_mm and p.target_mm == target.position_mm for p in still)
+
+
+def test_a_run_scenario_is_a_valid_scenario_with_the_plan_in_it(default: Scenario) -> None:
+    plan = plan_runs(default, 3, seed=2, jitter_mm=25.0)[2]
+    run = derive_scenario(default, plan)
+    assert Scenario.model_validate(run.model_dump()) == run
+    assert (run.robot.start_mm, run.target.position_mm, run.seed) == (
+        plan.start_mm,
+        plan.target_mm,
+        plan.seed,
+    )
+    assert run.name == "default-run002" and run.cameras == default.cameras
+
+
+@pytest.mark.parametrize(
+    ("runs", "seed", "jitter"), [(0, 1, 5.0), (2, -1, 5.0), (2, 1, -1.0), (2, 1, math.nan)]
+)
+def test_bad_plans_are_config_errors(default: Scenario, runs: int, seed: int, jitter: float) -> None:
+    with pytest.raises(ConfigError):
+        plan_runs(default, runs, seed, jitter)
+
+
+def test_a_target_whose_goal_cannot_be_in_the_workspace_is_a_config_error(default: Scenario) -> None:
+    servo = default.servo.model_copy(update={"goal_offset_mm": (0.0, 0.0, 5000.0)})
+    with pytest.raises(ConfigError, match="workspace"):
+        plan_runs(default.model_copy(update={"servo": servo}), 1, 0, 5.0)
+
+
+def test_a_recording_that_is_not_mcap_is_a_recording_error(tmp_path: Path) -> None:
+    bad = tmp_path / "recording.mcap"
+    bad.write_bytes(b"not an mcap file")
+    with pytest.raises(RecordingError):
+        read_task(bad)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--runs", "0"],
+        ["--seed", "-3"],
+        ["--jitter-mm", "-1"],
+        ["--jitter-mm", "nan"],
+        ["--found-mm", "0"],
+        ["--timeout", "-5"],
+        ["--scenario", "no-such-scenario"],
+        ["--json", "."],
+    ],
+)
+def test_bad_arguments_exit_2_before_any_cell_starts(tmp_path: Path, argv: list[str]) -> None:
+    assert main(["experiment", "--quiet", "--out", str(tmp_path / "runs"), *argv]) == EXIT_USAGE
+    assert not (tmp_path / "runs").exists()
+
+
+def test_three_runs_of_the_default_give_rows_figures_and_exit_0(tmp_path: Path) -> None:
+    out, plots = tmp_path / "exp.json", tmp_path / "plots"
+    argv = ["experiment", "--runs", "3", "--seed", "5", "--jitter-mm", "20", "--quiet"]
+    rc = main([*argv, "--out", str(tmp_path / "runs"), "--json", str(out), "--plot", str(plots)])
+    assert rc == EXIT_OK
+    data = json.loads(out.read_text())
+    plans = plan_runs(shipped_scenario("default"), 3, seed=5, jitter_mm=20.0)
+    rows = data["runs"]
+    assert [(tuple(r["start_mm"]), tuple(r["target_mm"])) for r in rows] == [
+        (p.start_mm, p.target_mm) for p in plans
+    ]
+    for row in rows:
+        assert row["success"] and row["iterations"] > 0
+        assert math.isclose(row["final_distance_mm"], float(np.linalg.norm(row["end_offset_mm"])))
+        assert row["hole_found"] == (row["final_distance_mm"] < 2.0)
+        assert row["peg_inserted"] is None and row["recording_error"] is None
+        assert 0 < row["s_per_iteration"] < row["wall_time_s"]
+        run_file = yaml.safe_load((Path(row["run_dir"]) / "scenario.yaml").read_text())
+        assert tuple(run_file["robot"]["start_mm"]) == tuple(row["start_mm"])
+        task = read_task(row["recording"])
+        assert sorted(task.tracks) == ["cam-xy", "cam-xz", "cam-yz"]
+        assert all(len(t.tool_px) == task.fusion_steps > 0 for t in task.tracks.values())
+    summary = data["summary"]
+    assert (summary["runs"], summary["succeeded"]) == (3, 3)
+    dists = [r["final_distance_mm"] for r in rows]
+    assert math.isclose(summary["mean_distance_mm"], float(np.mean(dists)))
+    assert summary["max_distance_mm"] == max(dists)
+    assert summary["holes_found"] == sum(r["hole_found"] for r in rows)
+    assert set(summary["contractors"]) == {"unit-cam-xy", "unit-cam-xz", "unit-cam-yz"}
+    for name in ("end_points.png", "view_paths.png"):
+        assert (plots / name).read_bytes()[:8] == PNG_MAGIC
+
+
+def test_a_run_that_fails_makes_the_experiment_exit_1(tmp_path: Path, default: Scenario) -> None:
+    contracts = default.contracts.model_copy(update={"task_deadline_s": 0.05})
+    scenario = tmp_path / "hurried.yaml"
+    scenario.write_text(
+        yaml.safe_dump(default.model_copy(update={"contracts": contracts}).model_dump(mode="json"))
+    )
+    out = tmp_path / "exp.json"
+    argv = ["experiment", "--scenario", str(scenario), "--runs", "1", "--quiet", "--json", str(out)]
+    assert main([*argv, "--out", str(tmp_path / "runs")]) == EXIT_FAILED
+    row = json.loads(out.read_text())["runs"][0]
+    assert not row["success"] and "deadline" in row["reason"]
