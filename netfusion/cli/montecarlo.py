@@ -162,10 +162,10 @@ def _figures(
 ) -> list[Path]:
     written = []
     rows = {
-        f"{est} ({crit})": {
-            f"{J} cameras": outcomes[(est, J, crit, "none")].error_mm
+        f"{est} ({crit})": dict(
+            _drawn(f"{J} cameras", outcomes[(est, J, crit, "none")])
             for J in sorted({*cameras, *([3] if defects else [])})
-        }
+        )
         for est, crit in own.items()
     }
     written.append(
