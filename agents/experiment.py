@@ -39,7 +39,7 @@ class RunPlan:
     target_mm: Vec3
 
 
-def _box(centre: np.ndarray, jitter: float, lo: np.ndarray, hi: np.ndarray, what: str):
+def _box(centre: np.ndarray, jitter: np.ndarray, lo: np.ndarray, hi: np.ndarray, what: str):
     """The jitter box around `centre`, cut to [lo, hi]; ConfigError when nothing is left."""
     a, b = np.maximum(centre - jitter, lo), np.minimum(centre + jitter, hi)
     if np.any(a > b):
@@ -48,7 +48,8 @@ def _box(centre: np.ndarray, jitter: float, lo: np.ndarray, hi: np.ndarray, what
 
 
 def plan_runs(scenario: Scenario, runs: int, seed: int, jitter_mm: float) -> list[RunPlan]:
-    """`runs` set-ups, start and target uniform in a box of +-`jitter_mm` around the scenario's,
+    """`runs` set-ups: the start uniform in a box of +-`jitter_mm` around the scenario's, the
+    target likewise in x and y only (it stands on the table: the rendered world keeps its height),
     the start and the goal (target plus goal offset) kept inside the workspace. Run i depends only
     on (seed, i), so a longer experiment with the same seed begins with the same runs."""
     if runs < 1:
@@ -60,10 +61,12 @@ def plan_runs(scenario: Scenario, runs: int, seed: int, jitter_mm: float) -> lis
     lo = np.asarray(scenario.robot.workspace_min_mm, dtype=float)
     hi = np.asarray(scenario.robot.workspace_max_mm, dtype=float)
     offset = np.asarray(scenario.servo.goal_offset_mm, dtype=float)
-    start_box = _box(np.asarray(scenario.robot.start_mm, dtype=float), jitter_mm, lo, hi, "start")
+    start_box = _box(
+        np.asarray(scenario.robot.start_mm, dtype=float), np.full(3, jitter_mm), lo, hi, "start"
+    )
     target_box = _box(
         np.asarray(scenario.target.position_mm, dtype=float),
-        jitter_mm,
+        np.array([jitter_mm, jitter_mm, 0.0]),
         np.maximum(lo, lo - offset),
         np.minimum(hi, hi - offset),
         "target (with its goal offset)",

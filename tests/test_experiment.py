@@ -37,7 +37,7 @@ def test_starts_and_targets_stay_in_their_box_and_inside_the_workspace(default: 
     robot = default.robot.model_copy(update={"start_mm": (590.0, 790.0, 0.0)})
     offset = (0.0, 0.0, -50.0)
     servo = default.servo.model_copy(update={"goal_offset_mm": offset})
-    target = default.target.model_copy(update={"position_mm": (0.0, 0.0, -340.0)})
+    target = default.target.model_copy(update={"position_mm": (0.0, 0.0, -345.0)})
     scenario = default.model_copy(update={"robot": robot, "servo": servo, "target": target})
     lo, hi = np.array(robot.workspace_min_mm), np.array(robot.workspace_max_mm)
     plans = plan_runs(scenario, 200, seed=1, jitter_mm=40.0)
@@ -47,7 +47,8 @@ def test_starts_and_targets_stay_in_their_box_and_inside_the_workspace(default: 
         assert np.all(points >= lo) and np.all(points <= hi)
     assert np.all(np.abs(starts - robot.start_mm) <= 40.0)
     assert starts[:, 0].max() > 595.0 and starts[:, 0].min() < 560.0  # the cut box is still covered
-    assert goals[:, 2].min() < -395.0  # the goal's box is cut at the workspace floor too
+    assert np.all(goals[:, 2] == target.position_mm[2] + offset[2])  # the target keeps its height
+    assert np.all(np.abs(goals[:, :2] - target.position_mm[:2]) <= 40.0)
     still = plan_runs(scenario, 2, seed=1, jitter_mm=0.0)
     assert all(p.start_mm == robot.start_mm and p.target_mm == target.position_mm for p in still)
 
