@@ -326,6 +326,8 @@ class ManagerAgent:
                 short_since = short_since or time.monotonic()
                 if time.monotonic() - short_since > self.terms.staffing_timeout_s:
                     return self._end(False, f"fewer than two usable cameras: {self._staffing()}")
+                if self.unsent_events:  # a lost contractor must show now, not after the next move
+                    self._telemetry(None)
                 self.stop.wait(0.05)
                 continue
             short_since = None

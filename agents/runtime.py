@@ -64,14 +64,20 @@ class AgentIO:
     # --- incoming ---------------------------------------------------------------------------
     def decode(self, payload: zenoh.ZBytes | bytes | None, expected: Any, where: str) -> Any:
         """The message (of a type in `expected`), or None after logging and counting why not."""
+        return self.decode_why(payload, expected, where)[0]
+
+    def decode_why(
+        self, payload: zenoh.ZBytes | bytes | None, expected: Any, where: str
+    ) -> tuple[Any, str]:
+        """(message, "") or, after logging and counting the rejection, (None, its reason)."""
         try:
             raw = payload if isinstance(payload, bytes) else (payload.to_bytes() if payload else b"")
-            return decode(raw, expected)
+            return decode(raw, expected), ""
         except ProtocolError as e:
             with self._lock:
                 self.rejected += 1
             self.log.warning("rejected message on %s: %s", where, e.reason)
-            return None
+            return None, e.reason
 
     def declare(self, entity: Any) -> Any:
         self._declared.append(entity)
@@ -94,9 +100,10 @@ class AgentIO:
             if cls is None:
                 _guarded(self.log, handle, request, None)
                 return
-            msg = self.decode(query.payload, cls, str(query.key_expr))
+            msg, why = self.decode_why(query.payload, cls, str(query.key_expr))
             if msg is None:
-                query.reply_err(b"rejected: malformed request")
+                # the querier learns why, so a bad client can be fixed from its own side
+                query.reply_err(f"rejected: {why}".encode())
                 return
             _guarded(self.log, handle, request, msg)
 
