@@ -26,19 +26,19 @@ FILTERS = {"paper": PaperFilterConfig(), "netfusion": NetfusionFilterConfig()}
 CAMERAS = (2, 3)
 
 
-def vectorised(config: MonteCarloConfig) -> tuple[float, dict[tuple[str, int], float]]:
-    """Seconds for all tables, and the mean final distance at the iteration limit per pass."""
+def vectorised(config: MonteCarloConfig) -> tuple[float, float, dict[tuple[str, int], float]]:
+    """Wall and CPU seconds for all tables, and the mean final distance at the limit per pass."""
     estimators = {
         "paper": PaperEstimator(FILTERS["paper"]),
         "netfusion": NetfusionEstimator(FILTERS["netfusion"]),
     }
     criteria = {c: parse_criterion(c) for c in (*PAPER_CRITERIA, "est1.5mm")}
     criteria["limit"] = Criterion(max_iterations=config.max_iterations)
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     rows, _ = sweep(estimators, config, cameras=CAMERAS, criteria=criteria)
-    elapsed = time.perf_counter() - started
+    elapsed, cpu = time.perf_counter() - started, time.process_time() - cpu
     at_limit = {(r.estimator, r.cameras): r.mean_distance_at_limit_mm for r in rows if r.criterion == "limit"}
-    return elapsed, at_limit
+    return elapsed, cpu, at_limit
 
 
 def one_run(name: str, cameras: int, config: MonteCarloConfig, rng: np.random.Generator) -> float:
@@ -75,11 +75,12 @@ def main() -> None:
     args = parser.parse_args()
     config = MonteCarloConfig(runs=args.runs)
 
-    seconds, limit_mm = vectorised(config)
+    seconds, cpu, limit_mm = vectorised(config)
     passes = len(FILTERS) * len(CAMERAS)
     print(
         f"vectorised: {passes} passes (2 estimators x 2, 3 cameras) x {args.runs} runs x "
-        f"{len(PAPER_CRITERIA) + 1} criteria: {seconds:.2f} s"
+        f"{len(PAPER_CRITERIA) + 1} criteria: {seconds:.2f} s wall, {cpu:.2f} s CPU "
+        "(CPU is the figure to trust on a shared machine)"
     )
 
     rng = np.random.default_rng(1)
