@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 from collections import deque
 from dataclasses import dataclass
+from typing import Generic, TypeVar
 
 import numpy as np
 
@@ -17,6 +18,8 @@ class Seen:
     capture_ns: int
     tool_px: tuple[float, float] | None
     target_px: tuple[float, float] | None
+    digest: bytes | None = None
+    """A hash of the frame's pixels where the unit saw pixels (frozen input shows there)."""
 
 
 @dataclass(frozen=True)
@@ -56,10 +59,13 @@ def measure(frames: list[Seen], *, want: int, needs_target: bool) -> Measurement
 
 
 def frozen(frames: list[Seen]) -> bool:
-    """Bit-identical positions over several frames: a noisy sensor never repeats itself exactly."""
+    """Bit-identical pixels (or, without pixels, positions) over several frames: a noisy sensor
+    never repeats itself exactly."""
     tail = frames[-FROZEN_AFTER:]
     if len(tail) < FROZEN_AFTER:
         return False
+    if tail[0].digest is not None:
+        return all(f.digest == tail[0].digest for f in tail)
     return all((f.tool_px, f.target_px) == (tail[0].tool_px, tail[0].target_px) for f in tail)
 
 
@@ -95,3 +101,36 @@ class FrameBuffer:
         with self._cond:
             self._cond.wait_for(lambda: len(fresh()) >= count, timeout=timeout_s)
             return fresh()[-count:]
+
+
+T = TypeVar("T")
+
+
+class Latest(Generic[T]):
+    """A one-place mailbox between a receiving callback and a worker: a put replaces what was
+    not taken yet (counted), so the worker always gets the newest item and never falls behind."""
+
+    def __init__(self) -> None:
+        self._item: T | None = None
+        self._closed = False
+        self._cond = threading.Condition()
+        self.replaced = 0
+
+    def put(self, item: T) -> None:
+        with self._cond:
+            if self._item is not None:
+                self.replaced += 1
+            self._item = item
+            self._cond.notify()
+
+    def take(self) -> T | None:
+        """The newest item, waiting for one; None once closed."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._item is not None or self._closed)
+            item, self._item = self._item, None
+            return None if self._closed else item
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()

@@ -1,23 +1,28 @@
 """The sensor-unit process: one camera's tracker, its Contract Net side and its measurements.
 
-Frames arrive as feature frames (kinematic sim) or images (rendered sim, tracked here); the
-unit answers calls for proposals, awards and measurement requests for its contract.
+Frames arrive as feature frames (kinematic sim) or images (rendered sim, tracked here on a
+worker thread: Zenoh's callback only drops the payload into a latest-only mailbox); the unit
+answers calls for proposals, awards and measurement requests for its contract.
 """
 
 from __future__ import annotations
 
+import hashlib
 import queue
 import threading
 import time
 
+import cv2
 import numpy as np
+import zenoh
 
 from agents.cnp_responder import Ability, ContractSide
-from agents.frames import FrameBuffer, Measurement, Seen, frozen, measure
+from agents.frames import TOOL_UNKNOWN, FrameBuffer, Latest, Measurement, Seen, frozen, measure
 from agents.runtime import AgentIO, Request
-from agents.tracking import PositionNoise, Track
+from agents.tracking import ImageInputError, PositionNoise, Track
+from agents.view_tracker import ViewTracker, colour_spec
 from agents.zenoh_session import NetworkConfig, open_session
-from netfusion.scenario import CameraSpec
+from netfusion.scenario import CameraSpec, TrackingSpec
 from protocol import (
     AcceptProposal,
     CallForProposals,
@@ -29,7 +34,9 @@ from protocol import (
     SensorFault,
     UnitDescription,
 )
+from protocol.base import ProtocolError
 from protocol.contract_net import Failure
+from protocol.image_codec import decode_image_frame
 from sim.feature_faults import FEATURE_FAULTS, FeatureFault, apply_fault
 
 RECENT = 10  # frames that judge whether the unit sees tool and target now
@@ -38,8 +45,9 @@ RECENT = 10  # frames that judge whether the unit sees tool and target now
 class SensorAgent:
     """Moves messages between Zenoh and one camera's frames, tracker and contract state."""
 
-    def __init__(self, io: AgentIO, spec: CameraSpec) -> None:
-        self.io, self.spec = io, spec
+    def __init__(self, io: AgentIO, spec: CameraSpec, tracking: TrackingSpec | None = None) -> None:
+        """`tracking` None: the unit gets feature frames; else it tracks in images."""
+        self.io, self.spec, self.tracking = io, spec, tracking
         self.side = ContractSide(unit_id=io.id, camera_id=spec.id)
         self.frames = FrameBuffer()
         self.noise = PositionNoise()
@@ -48,10 +56,23 @@ class SensorAgent:
         self.lock = threading.Lock()
         self.jobs: queue.Queue[tuple[Request, MeasureRequest] | None] = queue.Queue()
         self.worker = threading.Thread(target=self._work, name="measure", daemon=True)
+        self.images: Latest[bytes] = Latest()
+        self.tracker = None if tracking is None else ViewTracker(
+            colour_spec(tracking.target_colour), tracking.window_px
+        )
+        self.bad_frames = 0
+        self.imager = threading.Thread(target=self._track_images, name="track", daemon=True)
 
     def start(self) -> None:
         k, uid = self.io.keys, self.io.id
-        self.io.subscribe(k.cam_features(self.spec.id), FeatureFrame, self.on_features)
+        if self.tracker is None:
+            self.io.subscribe(k.cam_features(self.spec.id), FeatureFrame, self.on_features)
+        else:
+            self.imager.start()
+            self.io.declare(self.io.session.declare_subscriber(k.cam_frame(self.spec.id), self.on_image))
+        self.io.declare(
+            self.io.session.liveliness().declare_subscriber(k.alive_role("manager"), self.on_manager)
+        )
         self.io.subscribe(k.sensor_fault(uid), SensorFault, self.on_fault)
         self.io.serve(k.sensor_cfp(uid), CallForProposals, self.on_cfp)
         self.io.serve(k.sensor_contract(uid), (AcceptProposal, RejectProposal, Cancel), self.on_contract)
@@ -62,7 +83,22 @@ class SensorAgent:
 
     def stop(self) -> None:
         self.jobs.put(None)
+        self.images.close()
         self.worker.join(timeout=2.0)
+        if self.imager.is_alive():
+            self.imager.join(timeout=2.0)
+
+    def on_manager(self, sample: zenoh.Sample) -> None:
+        """A manager's liveliness is gone: a contract with it is void."""
+        if sample.kind != zenoh.SampleKind.DELETE:
+            return
+        try:
+            _, manager_id = self.io.keys.parse_alive(str(sample.key_expr))
+        except ProtocolError:
+            return
+        with self.lock:
+            self.side = self.side.on_manager_lost(manager_id)
+        self.io.log.info("manager %s is gone", manager_id)
 
     # --- frames -------------------------------------------------------------------------------
     def on_features(self, f: FeatureFrame) -> None:
@@ -74,13 +110,46 @@ class SensorAgent:
             self.noise.add(Track(f.target_px, 1.0, "ok", ""))
         self._judge()
 
+    def on_image(self, sample: zenoh.Sample) -> None:
+        self.images.put(sample.payload.to_bytes())  # decoding here would stall all receiving
+
+    def _track_images(self) -> None:
+        while (payload := self.images.take()) is not None:
+            try:
+                self._track(payload)
+            except (ProtocolError, ImageInputError) as e:
+                self.bad_frames += 1
+                self.io.log.warning("rejected frame: %s", getattr(e, "reason", e))
+            except Exception:
+                self.io.log.exception("tracking failed")
+
+    def _track(self, payload: bytes) -> None:
+        assert self.tracker is not None and self.tracking is not None
+        header, pixels = decode_image_frame(payload)
+        if header.camera_id != self.spec.id:
+            raise ProtocolError(f"frame of camera {header.camera_id} on {self.spec.id}'s key")
+        image = cv2.imdecode(np.frombuffer(pixels, np.uint8), cv2.IMREAD_COLOR)
+        if image is None or image.shape[:2] != (header.height, header.width):
+            raise ProtocolError(f"{header.encoding} data does not decode to the header's size")
+        tracks = self.tracker.update(image)
+        tool = tracks.tool.position_px if tracks.tool is not None and tracks.tool.ok else None
+        digest = hashlib.blake2b(pixels, digest_size=8).digest()
+        self.frames.add(Seen(header.frame_seq, header.capture_ns, tool, tracks.target.position_px, digest))
+        self.noise.add(tracks.target)
+        self._judge()
+
     def _judge(self) -> None:
         """What the camera can do now, from its recent frames: the basis of bids."""
         recent = self.frames.recent(RECENT)
-        tools = sum(s.tool_px is not None for s in recent)
         targets = sum(s.target_px is not None for s in recent)
         ok = bool(recent) and not frozen(recent)
-        quality = min(tools, targets) / max(len(recent), 1)
+        if self.tracker is not None and not self.tracker.tool_known:
+            # Not found yet but findable from its motion: offer to serve, at half the quality.
+            tools = len(recent) if ok else 0
+            quality = 0.5 * targets / max(len(recent), 1)
+        else:
+            tools = sum(s.tool_px is not None for s in recent)
+            quality = min(tools, targets) / max(len(recent), 1)
         with self.lock:
             self.side = self.side.with_ability(
                 Ability(
@@ -88,9 +157,16 @@ class SensorAgent:
                     sees_target=targets > len(recent) // 2,
                     tracking_ok=ok,
                     quality=quality,
-                    noise_px=self.noise.noise_px,
+                    noise_px=self._noise_px(),
                 )
             )
+
+    def _noise_px(self) -> float | None:
+        """The target's observed noise, floored for images (sub-pixel trackers are not that good)."""
+        sigma = self.noise.noise_px
+        if self.tracking is None or sigma is None:
+            return sigma
+        return max(sigma, self.tracking.min_noise_px)
 
     def on_fault(self, fault: SensorFault) -> None:
         kind = str(fault.fault)
@@ -153,6 +229,8 @@ class SensorAgent:
         wait_s = 0.8 * request.timeout_ms / 1000.0
         frames = self.frames.wait_newer(request.newer_than_ns, request.frames, wait_s)
         result: Measurement | str = measure(frames, want=request.frames, needs_target=True)
+        if frames and self.tracker is not None and not self.tracker.tool_known:
+            result = TOOL_UNKNOWN
         if isinstance(result, Measurement) and frozen(self.frames.recent(RECENT)):
             result = "frozen input: identical frames"
         if isinstance(result, str):
@@ -178,7 +256,7 @@ class SensorAgent:
                 reason="lost track of the tool",
             )
             return
-        sigma = self.noise.noise_px
+        sigma = self._noise_px()
         self.io.reply(
             query,
             Inform,
@@ -199,10 +277,18 @@ def _arr(p: tuple[float, float] | None) -> np.ndarray | None:
     return None if p is None else np.asarray(p, dtype=float)
 
 
-def run_sensor(spec: CameraSpec, net: NetworkConfig, stop: threading.Event, *, unit_id: str) -> int:
+def run_sensor(
+    spec: CameraSpec,
+    net: NetworkConfig,
+    stop: threading.Event,
+    *,
+    unit_id: str,
+    tracking: TrackingSpec | None = None,
+) -> int:
+    """Serve one camera until `stop` is set; with `tracking` the unit tracks in images."""
     with open_session(net) as session:
         io = AgentIO(session, net.keys, "sensor", unit_id)
-        agent = SensorAgent(io, spec)
+        agent = SensorAgent(io, spec, tracking)
         agent.start()
         try:
             stop.wait()

@@ -7,9 +7,11 @@ and recording only.
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
-from typing import TYPE_CHECKING, Union
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, Union
 
 from agents.runtime import AgentIO, Request
 from agents.zenoh_session import NetworkConfig, open_session
@@ -41,6 +43,9 @@ class SimAgent:
         self.io, self.world = io, world
         self.rendered = not isinstance(world, KinematicWorld)
         self.lock = threading.Lock()
+        # Every world call runs on the thread that serves the world: a GL context (EGL) renders
+        # only on the thread it was made on, and a move must not block Zenoh's callbacks.
+        self.jobs: queue.Queue[tuple[Callable[[Request, Any], None], Request, Any]] = queue.Queue()
         self.frame_seq = dict.fromkeys(world.cameras, 0)
         self.corrections = 0
         self.inserted = False
@@ -48,10 +53,27 @@ class SimAgent:
 
     def start(self) -> None:
         k = self.io.keys
-        self.io.serve(k.robot_move(), MoveCommand, self.on_move)
-        self.io.serve(k.robot_insert(), InsertCommand, self.on_insert)
+        self.io.serve(k.robot_move(), MoveCommand, self._later(self.on_move))
+        self.io.serve(k.robot_insert(), InsertCommand, self._later(self.on_insert))
         self.io.subscribe(k.pattern("cam_fault"), CameraFault, self.on_fault)
         self.io.declare(self.io.session.liveliness().declare_token(k.alive("sim", self.io.id)))
+
+    def _later(self, handle: Callable[[Request, Any], None]) -> Callable[[Request, Any], None]:
+        return lambda request, msg: self.jobs.put((handle, request, msg))
+
+    def serve_for(self, period_s: float) -> bool:
+        """Run the queued commands for up to `period_s`; False when none came in that time."""
+        try:
+            handle, request, msg = self.jobs.get(timeout=period_s)
+        except queue.Empty:
+            return False
+        try:
+            handle(request, msg)
+        except Exception:
+            self.io.log.exception("command failed")
+        finally:
+            request.close()
+        return True
 
     def on_move(self, query: Request, cmd: MoveCommand) -> None:
         with self.lock:
@@ -208,9 +230,14 @@ def run_sim(
             agent = SimAgent(io, world)
             agent.start()
             try:
-                while not stop.wait(1.0 / rate):
+                next_frame = time.monotonic()
+                while not stop.is_set():
+                    if agent.serve_for(max(0.0, next_frame - time.monotonic())):
+                        next_frame = time.monotonic() + 1.0 / rate  # the move published frames
+                        continue
                     agent.publish_frames()
                     agent.publish_truth()
+                    next_frame = time.monotonic() + 1.0 / rate
             finally:
                 io.close()
     finally:

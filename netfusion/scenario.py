@@ -107,7 +107,7 @@ class HsvRange(_Model):
 class TrackingSpec(_Model):
     """How sensor units find things in images: the target by its colour, the tool by its motion."""
 
-    target_colour: HsvRange = HsvRange(hue_lo=18, hue_hi=38, sat_lo=110, val_lo=70)
+    target_colour: HsvRange = HsvRange(hue_lo=18, hue_hi=38, sat_lo=100, val_lo=150)
     window_px: int = Field(96, ge=8, le=1024, description="search window around the prediction")
     min_noise_px: float = Field(0.3, ge=0, description="floor of the noise a unit reports")
 

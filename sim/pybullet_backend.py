@@ -170,7 +170,10 @@ class PybulletBackend:
 def encode_image(image: np.ndarray, encoding: str, jpeg_quality: int = 90) -> bytes:
     """PNG or JPEG bytes of a BGR image."""
     if encoding == "jpeg":
-        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+        # Full-resolution chroma: 4:2:0 smears small colour markers into their surroundings.
+        params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality,
+                  cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
+        ok, buf = cv2.imencode(".jpg", image, params)
     elif encoding == "png":
         ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
     else:

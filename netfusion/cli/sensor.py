@@ -27,5 +27,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"scenario {scenario.name!r} has no camera {args.camera!r} (has {sorted(specs)})")
     stop = install_signal_handlers()
     return run_sensor(
-        specs[args.camera], network_from_args(args), stop, unit_id=args.id or f"unit-{args.camera}"
+        specs[args.camera],
+        network_from_args(args),
+        stop,
+        unit_id=args.id or f"unit-{args.camera}",
+        tracking=scenario.tracking if scenario.backend == "pybullet" else None,
     )

@@ -17,7 +17,7 @@ cameras:
   - {id: cam1, eye_mm: [1706.9, 348.0, 1010.4], look_at_mm: [520.0, 30.0, 150.0]}
   - {id: cam2, eye_mm: [986.0, 1310.4, 645.9], look_at_mm: [520.0, 30.0, 150.0]}
 tracking:
-  target_colour: {hue_lo: 18, hue_hi: 38, sat_lo: 110, val_lo: 70}   # the yellow rim
+  target_colour: {hue_lo: 18, hue_hi: 38, sat_lo: 100, val_lo: 150}   # the yellow rim
 servo:
   # d_rel: the tracked tool point (the red tool's centroid, about 50 mm above the peg tip)
   # goes this far above the tracked target point (the rim's centroid, the hole centre),

@@ -1,0 +1,114 @@
+"""One camera's image tracking for a sensor unit: the target by the colour the scenario gives,
+the tool found from its motion (reference frame against a frame after the robot moved) and then
+tracked. Nothing here knows true positions or camera matrices: only pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from agents.motion_detect import MotionDetectionError, detect_moving_object
+from agents.tracking import BlobTracker, ColourSpec, Track, search_windows, validate_image
+from netfusion.scenario import HsvRange
+
+
+def colour_spec(colour: HsvRange) -> ColourSpec:
+    return ColourSpec(hue_lo=colour.hue_lo, hue_hi=colour.hue_hi, sat_lo=colour.sat_lo,
+                      val_lo=colour.val_lo)
+
+
+class ColourCentroid:
+    """Centroid of every pixel of a colour in a window around the prediction: a thin, small
+    marker (the rim around the hole) falls apart into pieces, each too small to track alone.
+    quality is the pixel count against the first one; a sudden drop (occlusion) is LOST."""
+
+    def __init__(self, spec: ColourSpec, window_px: int = 96, min_quality: float = 0.5,
+                 min_pixels: int = 6) -> None:
+        self.spec, self.window_px = spec, window_px
+        self.min_quality, self.min_pixels = min_quality, min_pixels
+        self.reference_px: float | None = None
+
+    def update(self, image: np.ndarray, predicted: tuple[float, float] | None) -> Track:
+        image = validate_image(image)
+        predicted = predicted or self._locate(image)
+        for x0, y0, x1, y1 in search_windows(image.shape, predicted, self.window_px):
+            m = cv2.moments(self.spec.mask_bgr(image[y0:y1, x0:x1]), binaryImage=True)
+            if m["m00"] >= self.min_pixels:
+                break
+        else:
+            return Track.lost("no pixel of the target's colour")
+        count = m["m00"]
+        reference = self.reference_px or count
+        quality = min(count, reference) / max(count, reference)
+        if quality < self.min_quality:
+            return Track.lost(f"target colour area ratio {quality:.2f} below {self.min_quality}")
+        if self.reference_px is None:
+            self.reference_px = count
+        return Track((x0 + m["m10"] / count, y0 + m["m01"] / count), quality, "ok")
+
+    def _locate(self, image: np.ndarray) -> tuple[float, float] | None:
+        """Where the marker is in the whole frame: its pieces joined, the biggest group wins
+        (stray pixels of the colour elsewhere stay out of the window)."""
+        joined = cv2.dilate(self.spec.mask_bgr(image), np.ones((7, 7), np.uint8))
+        count, _, stats, centroids = cv2.connectedComponentsWithStats(joined, connectivity=8)
+        if count <= 1:
+            return None
+        best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        return float(centroids[best][0]), float(centroids[best][1])
+
+
+@dataclass(frozen=True)
+class ViewTracks:
+    """One frame's tracks; `tool` is None while the tool has not been found."""
+
+    tool: Track | None
+    target: Track
+
+
+class ViewTracker:
+    """Tracks target and tool in successive frames of one camera (not thread-safe)."""
+
+    def __init__(self, target_colour: ColourSpec, window_px: int = 96) -> None:
+        self.target_colour = target_colour
+        self.window_px = window_px
+        self._target = ColourCentroid(target_colour, window_px)
+        self._tool: BlobTracker | None = None
+        self._reference: np.ndarray | None = None
+        self._target_at: tuple[float, float] | None = None
+        self._tool_at: tuple[float, float] | None = None
+        self.search_reason = "no frame yet"
+
+    @property
+    def tool_known(self) -> bool:
+        return self._tool is not None
+
+    def update(self, image: np.ndarray) -> ViewTracks:
+        """Track in one BGR frame (raises ImageInputError for an unusable image)."""
+        target = self._target.update(image, self._target_at)
+        self._target_at = target.position_px if target.ok else None
+        if self._tool is None:
+            return ViewTracks(self._discover(image), target)
+        tool = self._tool.update(image, self._tool_at)
+        if tool.ok:
+            self._tool_at = tool.position_px
+        return ViewTracks(tool, target)
+
+    def _discover(self, image: np.ndarray) -> Track | None:
+        """Compare with the reference frame; learn the tool's appearance once it has moved."""
+        if self._reference is None:
+            self._reference = image.copy()
+            self.search_reason = "waiting for the tool to move"
+            return None
+        try:
+            learnt = detect_moving_object(self._reference, image, exclude=self.target_colour)
+        except MotionDetectionError as e:
+            self.search_reason = str(e)
+            return None
+        self._tool = BlobTracker(learnt.spec, window=self.window_px,
+                                 expected_area_px=learnt.area_px)
+        self._tool_at = learnt.position_px
+        self._reference = None
+        return Track(learnt.position_px, 1.0, "ok")
