@@ -25,6 +25,7 @@ from recordings.schema_records import (
     json_schema_for_kind,
     protobuf_schema,
 )
+from recordings.truth_transforms import BASE_FRAME, IDENTITY, truth_transforms
 
 TRANSFORM_TOPIC = "tf"
 FRAME_HEADER_SUFFIX = "/header"
@@ -190,7 +191,11 @@ class Recorder:
         publish = log_time_ns if publish_time_ns is None else publish_time_ns
         match classify(key, bytes(payload)):
             case JsonMessage(kind=kind, seq=seq):
-                return self._write_json(key, kind, bytes(payload), log_time_ns, publish, seq)
+                channel = self._write_json(key, kind, bytes(payload), log_time_ns, publish, seq)
+                if kind == "truth":
+                    for child, translation in truth_transforms(bytes(payload)):
+                        self.record_transform(BASE_FRAME, child, translation, IDENTITY, log_time_ns)
+                return channel
             case ImageFrame() as frame:
                 # The header rides beside the image so sender, seq and stamp are not lost.
                 self._write_json(

@@ -1,0 +1,39 @@
+# Six views of the rendered cell (the paper's Fig. 5): the three of `pybullet`, one with strong
+# barrel distortion (cam3), one strongly blurred (cam4), one with heavy sensor noise (cam5).
+# Base description -- the rendered cell: a Puma arm carrying a red tool with a peg, a blue cube with a yellow-rimmed
+# hole, three arbitrary undistorted views about 1.5 m from the scene at 640x480. Sensor units
+# find the target by its colour and the tool from its motion; the manager servoes the tool
+# above the hole and then inserts the peg with a force-guarded move.
+name: six_views
+backend: pybullet
+seed: 3
+robot:
+  start_mm: [470.0, -60.0, 240.0]
+  max_step_mm: 250.0
+  workspace_min_mm: [200.0, -450.0, 5.0]
+  workspace_max_mm: [850.0, 450.0, 650.0]
+target:
+  position_mm: [550.0, 100.0, 60.0]   # the hole centre on the cube's top face (x, y place the cube)
+cameras:
+  - {id: cam0, eye_mm: [1299.8, -1083.6, 783.9], look_at_mm: [520.0, 30.0, 150.0]}
+  - {id: cam1, eye_mm: [1706.9, 348.0, 1010.4], look_at_mm: [520.0, 30.0, 150.0]}
+  - {id: cam2, eye_mm: [986.0, 1310.4, 645.9], look_at_mm: [520.0, 30.0, 150.0]}
+  - {id: cam3, eye_mm: [598.4, -866.5, 1222.5], look_at_mm: [520.0, 30.0, 150.0], fov_deg: 40.0, k1: -0.35, k2: 0.08}
+  - {id: cam4, eye_mm: [1386.7, 757.2, 1281.4], look_at_mm: [520.0, 30.0, 150.0], blur_px: 3.0}
+  - {id: cam5, eye_mm: [1944.7, -488.5, 472.3], look_at_mm: [520.0, 30.0, 150.0], pixel_noise: 4.0}
+contracts:
+  max_contractors: 4
+tracking:
+  target_colour: {hue_lo: 18, hue_hi: 38, sat_lo: 100, val_lo: 150}   # the yellow rim
+servo:
+  # d_rel: the tracked tool point (the red tool's centroid, about 50 mm above the peg tip)
+  # goes this far above the tracked target point (the rim's centroid, the hole centre),
+  # which leaves the peg tip about 25 mm above the hole.
+  goal_offset_mm: [0.0, 0.0, 75.0]
+  criterion: {estimate_mm: 1.0}
+insert_peg: true
+insert_depth_mm: 60.0
+insert_force_n: 20.0
+render:
+  encoding: jpeg
+  hover_mm: 25.0
