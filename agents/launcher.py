@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -146,8 +147,14 @@ class Processes:
         self._log_dir = None if log_dir is None else Path(log_dir)
         self._grace_s = grace_s
         self._processes: dict[str, subprocess.Popen[bytes]] = {}
+        self._restore_sigterm = False
 
     def __enter__(self) -> Self:
+        # SIGTERM would end this process without unwinding, leaving the children behind.
+        in_main = threading.current_thread() is threading.main_thread()
+        if in_main and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
+            signal.signal(signal.SIGTERM, _exit_on_sigterm)
+            self._restore_sigterm = True
         return self
 
     def __exit__(
@@ -157,6 +164,9 @@ class Processes:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+        if self._restore_sigterm:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            self._restore_sigterm = False
 
     @property
     def names(self) -> list[str]:
@@ -244,6 +254,7 @@ class Cell(Processes):
         self._router_timeout_s = router_timeout_s
 
     def __enter__(self) -> Self:
+        super().__enter__()
         try:
             router = self.start(self.ROUTER, ["router"])
             try:
@@ -254,13 +265,17 @@ class Cell(Processes):
             for name, argv in self._agents.items():
                 self.start(name, argv)
         except BaseException:
-            self.close()
+            self.__exit__(None, None, None)
             raise
         return self
 
     def close(self, last: Sequence[str] = ()) -> None:
         """End every process, agents before the router (idempotent)."""
         super().close([*last, self.ROUTER])
+
+
+def _exit_on_sigterm(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
 
 
 def _end_together(processes: Sequence[subprocess.Popen[bytes]], grace_s: float) -> None:
