@@ -1,0 +1,146 @@
+"""The robot's safety envelope holds in the running sim process, whoever sends the command.
+
+A router and a real sim process; a rogue client session (no manager anywhere) sends
+MoveCommands straight to the robot's queryable. Every refused command leaves the robot where it
+was and says why in MoveResult.reason. The PyBullet joint limits are covered at world level in
+test_sim_pybullet.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from agents.cell_runner import write_scenario
+from agents.launcher import Cell
+from agents.zenoh_session import open_session, wait_connected
+from netfusion.scenario import Scenario, load_scenario, parse_scenario
+from protocol import MoveCommand, MoveResult, Stamper, Truth, decode, encode
+
+MAX_STEP_MM = 40.0
+LOW = (100.0, 200.0, -50.0)
+HIGH = (200.0, 300.0, 50.0)
+START = (150.0, 250.0, 0.0)
+RATE_HZ = 2.0  # slow enough that a rendered move still counts as "too fast" after it
+
+
+def tight_scenario(backend: str) -> Scenario:
+    """A shipped scenario with a small envelope around its start, so every limit is near."""
+    base = load_scenario("pybullet" if backend == "pybullet" else None).model_dump(mode="json")
+    start = np.asarray(base["robot"]["start_mm"], dtype=float)
+    offset = start - np.asarray(START)
+    base["robot"] = {
+        **base["robot"],
+        "max_step_mm": MAX_STEP_MM,
+        "workspace_min_mm": (np.asarray(LOW) + offset).tolist(),
+        "workspace_max_mm": (np.asarray(HIGH) + offset).tolist(),
+        "max_rate_hz": RATE_HZ,
+    }
+    return parse_scenario(base, f"tight {backend}")
+
+
+class Robot:
+    """A rogue client of the sim: MoveCommands from any sender id, and the published truth."""
+
+    def __init__(self, session: zenoh.Session, cell: Cell) -> None:
+        self.session, self.keys = session, cell.net.keys
+        self.truth: Truth | None = None
+        self.lock = threading.Lock()
+        self.sub = session.declare_subscriber(self.keys.sim_truth(), self._on_truth)
+
+    def _on_truth(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.truth = decode(sample.payload.to_bytes(), Truth)
+
+    def tcp(self) -> np.ndarray:
+        with self.lock:
+            assert self.truth is not None, "no truth from the sim"
+            return np.asarray(self.truth.tcp_mm)
+
+    def send(self, stamper: Stamper, *displacements: tuple[float, float, float]) -> list[MoveResult]:
+        """Send all commands at once (so they reach the sim back to back); their results."""
+        handlers = []
+        for i, d in enumerate(displacements):
+            cmd = stamper.make(
+                MoveCommand, command_id=f"rogue-{uuid.uuid4().hex[:6]}-{i}",
+                manager_id=stamper.sender, displacement_mm=d, test_move=False,
+            )
+            handlers.append((cmd, self.session.get(self.keys.robot_move(), payload=encode(cmd),
+                                                   timeout=20.0)))
+        results = []
+        for cmd, handler in handlers:
+            replies = [r.ok for r in handler if r.ok is not None]
+            assert len(replies) == 1, f"{cmd.command_id}: {len(replies)} replies"
+            result = decode(replies[0].payload.to_bytes(), MoveResult)
+            assert result.command_id == cmd.command_id
+            results.append(result)
+        return results
+
+
+@pytest.fixture(params=[("kinematic", "rogue-client"), ("kinematic", "manager"),
+                        ("pybullet", "rogue-client")], ids=lambda p: "-".join(p))
+def robot(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tuple[Robot, Cell, str]]:
+    """A sim of the backend, and the sender id the rogue uses (also the manager's own)."""
+    backend, sender = request.param
+    scenario_path = write_scenario(tight_scenario(backend), tmp_path)
+    root = f"nf-{uuid.uuid4().hex[:8]}"
+    with Cell({"sim": ["sim", "--scenario", str(scenario_path)]}, root=root,
+              log_dir=tmp_path / "logs") as cell, open_session(cell.net) as session:
+        assert wait_connected(session, 10.0)
+        rogue = Robot(session, cell)
+        deadline = time.monotonic() + 60.0
+        while rogue.truth is None and time.monotonic() < deadline:
+            assert cell.process("sim").poll() is None, cell.log_tail("sim", 20)
+            time.sleep(0.05)
+        try:
+            yield rogue, cell, sender
+        finally:
+            rogue.sub.undeclare()
+
+
+def assert_refused(result: MoveResult, why: str, tcp_before: np.ndarray) -> None:
+    assert not result.accepted, result
+    assert result.reason.startswith("refused: ") and why in result.reason, result.reason
+    assert result.executed_mm == (0.0, 0.0, 0.0)
+    np.testing.assert_allclose(result.tcp_mm, tcp_before, atol=1e-6)
+
+
+def test_every_command_outside_the_envelope_is_refused(robot: tuple[Robot, Cell, str]) -> None:
+    """Too long a step, a goal outside the box on each axis and side, too fast a rate: all
+    refused with their reason, the robot stays put; one sound move is executed."""
+    rogue, cell, sender = robot
+    stamper = Stamper(sender)
+    tcp = rogue.tcp()
+    too_long = MAX_STEP_MM + 0.5
+    [long_step] = rogue.send(stamper, (too_long / np.sqrt(3),) * 3)
+    assert_refused(long_step, "exceeds the limit", tcp)
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            d = [0.0, 0.0, 0.0]
+            d[axis] = sign * (MAX_STEP_MM - 1.0)  # within the step limit, beyond the box (50 mm)
+            out = [0.0, 0.0, 0.0]
+            out[axis] = sign * 30.0
+            [first] = rogue.send(stamper, tuple(out))
+            assert first.accepted, first.reason
+            time.sleep(1.2 / RATE_HZ)
+            here = np.asarray(first.tcp_mm)
+            [beyond] = rogue.send(stamper, tuple(d))
+            assert_refused(beyond, "outside the workspace box", here)
+            back = rogue.send(stamper, tuple(-x for x in out))
+            assert back[0].accepted, back[0].reason
+            time.sleep(1.2 / RATE_HZ)
+    fast = rogue.send(stamper, (5.0, 0.0, 0.0), (-5.0, 0.0, 0.0))
+    assert fast[0].accepted, fast[0].reason
+    assert_refused(fast[1], f"faster than {RATE_HZ:g} per second", np.asarray(fast[0].tcp_mm))
+    assert cell.process("sim").poll() is None
+    time.sleep(0.6)  # a truth published after the last command shows where the robot really is
+    np.testing.assert_allclose(rogue.tcp(), fast[0].tcp_mm, atol=0.5)
+    log = (cell.log_path("sim") or Path()).read_text(encoding="utf-8")
+    assert log.count("refused: ") >= 8, log[-2000:]
