@@ -40,6 +40,9 @@ CAMERA_FAULTS: dict[str, list[str]] = {
     "dropped": [],
     "clear": [],
 }
+# Faults the cell must visibly react to (failed measurements, the contract cancelled); the
+# others (noise, offsets, drift, a flickering or cleared camera) the servo may absorb.
+MUST_REACT = {"dead", "black", "same"}
 SENSOR_FAULTS: dict[str, list[str]] = {
     "dead": [],
     "frozen": [],
@@ -53,11 +56,25 @@ def first_contractor(watcher: Watcher) -> str:
         return str(watcher.contractors[-1]["ids"][0])
 
 
-def unit_events_after(path: Path, unit: str, stamp_ns: int) -> list[dict]:
-    return [
-        e for t in telemetry(path) if t["stamp_ns"] >= stamp_ns for e in t["events"]
-        if e["unit_id"] == unit
+def reaction(path: Path, unit: str, fault: dict) -> list[str]:
+    """What the recording shows after the fault: events about the unit, its failed or missing
+    measurements, the servo's re-tests."""
+    after = fault["stamp_ns"]
+    seen = [
+        f"{e['kind']}: {e['detail']}" for t in telemetry(path) if t["stamp_ns"] >= after
+        for e in t["events"] if e["unit_id"] == unit
     ]
+    for log in records(path, "/measure"):
+        if log["stamp_ns"] >= after and log["key"].endswith(f"/{unit}/measure"):
+            kinds = [r["payload"].get("kind") for r in log["replies"] if isinstance(r["payload"], dict)]
+            if "inform" not in kinds:
+                seen.append(f"measure: {kinds or 'no reply'}")
+    return seen
+
+
+def assert_fault_mid_task(path: Path, fault: dict) -> None:
+    result = records(path, "/result")
+    assert result and result[0]["stamp_ns"] > fault["stamp_ns"], "the fault came after the task"
 
 
 def test_sigkilled_contractor_is_replaced_and_a_late_unit_is_contracted(tmp_path: Path) -> None:
@@ -134,7 +151,7 @@ def assert_ended_well(out, deadline_s: float) -> None:
 
 @pytest.mark.parametrize("fault", sorted(CAMERA_FAULTS))
 def test_camera_fault_injected_mid_task(tmp_path: Path, fault: str) -> None:
-    out, unit, ns = fault_run(
+    out, unit, _ = fault_run(
         tmp_path, lambda u: u.removeprefix("unit-"), lambda cam: [cam, fault, *CAMERA_FAULTS[fault]]
     )
     assert_ended_well(out, scenario_file(FOUR).contracts.task_deadline_s)
@@ -142,20 +159,26 @@ def test_camera_fault_injected_mid_task(tmp_path: Path, fault: str) -> None:
     camera = unit.removeprefix("unit-")
     faults = records(rec, f"/cam/{camera}/fault")
     assert [f["fault"] for f in faults] == [fault]
-    print(fault, out.success, out.reason, out.iterations, unit_events_after(rec, unit, ns))
+    assert_fault_mid_task(rec, faults[0])
+    reacted = reaction(rec, unit, faults[0])
+    print(fault, out.success, out.reason, out.iterations, reacted)
+    assert reacted or fault not in MUST_REACT
     assert_recording_sound(rec)
 
 
 @pytest.mark.parametrize("fault", sorted(SENSOR_FAULTS))
 def test_sensor_fault_injected_mid_task(tmp_path: Path, fault: str) -> None:
-    out, unit, ns = fault_run(
+    out, unit, _ = fault_run(
         tmp_path, lambda u: u, lambda u: [u, fault, *SENSOR_FAULTS[fault], "--level", "sensor"]
     )
     assert_ended_well(out, scenario_file(FOUR).contracts.task_deadline_s)
     rec = Path(out.recording)
     faults = records(rec, f"/sensor/{unit}/fault")
     assert [f["fault"] for f in faults] == [fault]
-    print(fault, out.success, out.reason, out.iterations, unit_events_after(rec, unit, ns))
+    assert_fault_mid_task(rec, faults[0])
+    reacted = reaction(rec, unit, faults[0])
+    print(fault, out.success, out.reason, out.iterations, reacted)
+    assert reacted or fault not in MUST_REACT
     assert_recording_sound(rec)
 
 
