@@ -21,7 +21,7 @@ ViewPath = tuple[np.ndarray, np.ndarray]
 def end_points(path: Path, title: str, offsets_mm: np.ndarray) -> Path:
     """Fig. 4: final tool position minus goal (N, 3) in the xy, xz and yz planes, 1-sigma ellipse."""
     offsets = np.asarray(offsets_mm, dtype=float).reshape(-1, 3)
-    return end_positions(path, title, {title: {f"{len(offsets)} runs, end - goal": offsets}})
+    return end_positions(path, title, {"end - goal": {f"{len(offsets)} runs": offsets}})
 
 
 def view_paths(
