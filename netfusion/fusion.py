@@ -39,11 +39,23 @@ def fusion_equation(F: np.ndarray, residual: np.ndarray, usable: np.ndarray) -> 
     return H, z
 
 
+def _singular_values(F: np.ndarray, usable: np.ndarray) -> np.ndarray:
+    H, _ = fusion_equation(F, np.zeros(F.shape[:-1]), usable)
+    return np.linalg.svd(H, compute_uv=False)
+
+
 def fusion_rank(F: np.ndarray, usable: np.ndarray) -> np.ndarray:
     """Rank of the fusion equation: 3 is needed to determine xi."""
-    H, _ = fusion_equation(F, np.zeros(F.shape[:-1]), usable)
-    sv = np.linalg.svd(H, compute_uv=False)
+    sv = _singular_values(F, usable)
     return np.sum(sv > 1e-6 * np.maximum(sv[..., :1], 1e-12), axis=-1)
+
+
+def fusion_condition(F: np.ndarray, usable: np.ndarray) -> np.ndarray:
+    """Condition number of the fusion equation: large where the views barely see one direction
+    (two cameras looking along the same axis); infinite where they do not see it at all."""
+    sv = _singular_values(F, usable)
+    determined = sv[..., -1] > 1e-6 * sv[..., 0]
+    return np.where(determined, sv[..., 0] / np.where(determined, sv[..., -1], 1.0), np.inf)
 
 
 def correction(xi: np.ndarray, D: np.ndarray, scale: float) -> np.ndarray:

@@ -7,8 +7,10 @@ Each call takes what every camera saw after the previous command was executed an
 next command: three test moves, then corrections, then `Done`. Cameras may come and go between
 steps. A camera that leaves is dropped from the fusion (its learnt projections are kept should it
 return under the same id). A camera that joins learns its projections from the executed moves
-(known from odometry) and enters the fusion once they span 3D; if fewer than `min_cameras`
-usable views remain, the servo makes the three test moves again from where it is.
+(known from odometry) and enters the fusion once they span 3D. The servo makes the three test
+moves again from where it is when fewer than `min_cameras` usable views remain, and when a camera
+is waiting to join while the views in use barely see one direction (their fusion equation's
+condition number is above `retest_condition`): near the goal the moves are too small to teach it.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from netfusion.estimators import (
     PaperFilterConfig,
     make_estimator,
 )
-from netfusion.fusion import PAPER_TEST_MOVES_MM, fusion_rank, test_move_matrix
+from netfusion.fusion import PAPER_TEST_MOVES_MM, fusion_condition, test_move_matrix
 from netfusion.iteration import iterate, learn
 from netfusion.termination import Criterion, fired, parse_criterion
 from netfusion.views import Views
@@ -48,6 +50,9 @@ class ServoConfig(BaseModel):
     max_step_mm: float = Field(200.0, gt=0)
     min_cameras: int = Field(2, ge=2)
     max_retests: int = Field(3, ge=0)
+    retest_condition: float = Field(
+        4.0, gt=1, description="condition number above which a joining camera gets test moves"
+    )
 
 
 @dataclass(frozen=True)
@@ -170,8 +175,18 @@ class FusionServo:
         if self._test_index < 3:
             return self._test_move()
         usable = self._views.usable(seen)
-        if usable.sum() < self.config.min_cameras or fusion_rank(self._views.projections(), usable) < 3:
+        condition = fusion_condition(self._views.projections(), usable)
+        if usable.sum() < self.config.min_cameras or not np.isfinite(condition):
             return self._retest(f"{int(usable.sum())} usable camera(s) left, fusion needs 2 with rank 3")
+        waiting = seen & ~self._views.learnt() & ~self._views.faulty
+        if (
+            condition > self.config.retest_condition
+            and waiting.any()
+            and self._retests < self.config.max_retests
+        ):
+            # The views in use barely see one direction; moves near the goal are too small to
+            # teach a newly joined camera, so test moves bring it in.
+            return self._retest(f"fusion condition {condition:.0f} with a camera waiting to join")
         if self._filter is None:
             self._filter = self._estimator.initial(())
             moved_xi = None

@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, reject, settings
 from hypothesis import strategies as st
 
 from netfusion import Done, FusionServo, Move, Observation
-from netfusion.cameras import ParallelCamera
+from netfusion.cameras import ParallelCamera, PinholeCamera
 from netfusion.errors import ConfigError, ObservationError
 from netfusion.estimators import PaperFilterConfig
 from netfusion.servo import ServoConfig
@@ -93,6 +93,23 @@ def test_a_joining_camera_learns_from_new_test_moves_when_too_few_are_left() -> 
     assert [i for i, m in enumerate(moves) if m.kind == "test"] == [0, 1, 2, 9, 10, 11]
     assert servo.cameras == ("xz", "yz", "xy") and servo.used == ("xz", "xy")
     assert done.converged and np.linalg.norm(tool - TARGET) < 1e-6
+
+
+def test_a_camera_joining_a_set_that_barely_sees_one_direction_gets_test_moves() -> None:
+    # After xz leaves, yz and its twin on the other side (-x) see x only through perspective:
+    # the fusion equation is ill-conditioned, and the moves near the goal are too small to teach
+    # xy, which joined at the same step; so the servo tests again and fuses xy too.
+    cams = {**paper_pinholes(), "myz": PinholeCamera.looking_at(np.array([-2000.0, 0, 0]), np.zeros(3))}
+
+    def visible(k: int) -> set[str]:
+        return {"yz", "myz"} | ({"xz"} if k <= 4 else {"xy"})
+
+    servo = FusionServo(ServoConfig(criterion=parse_criterion("est1mm")))
+    done, tool, moves = drive(servo, cams, START, TARGET, visible=visible)
+    tests = [i for i, m in enumerate(moves) if m.kind == "test"]
+    assert len(tests) == 6 and tests[3] >= 5
+    assert "xy" in servo.used
+    assert done.converged and np.linalg.norm(tool - TARGET) < 0.1
 
 
 def test_a_single_camera_ends_with_a_reason_not_a_crash() -> None:
