@@ -26,7 +26,7 @@ from recordings import RecordingError, read_records
 
 DEFAULT_JITTER_MM = 25.0
 DEFAULT_FOUND_MM = 2.0
-_TASK_TOPICS = ("/task", "/fusion", "/result")  # the manager's keys read back from a recording
+_TASK_TOPICS = ("/task", "/fusion", "/result", "/truth")  # the manager's keys read back from a recording
 
 
 @dataclass(frozen=True)
@@ -103,11 +103,13 @@ class CameraTrack:
 
 @dataclass
 class RecordedTask:
-    """What a run's recording says: per-camera tracks and the manager's task time."""
+    """What a run's recording says: per-camera tracks, the manager's task time, and the ground
+    truth when the servo said done (before any insertion moves the tool down)."""
 
     tracks: dict[str, CameraTrack] = field(default_factory=dict)
     task_time_s: float | None = None
     fusion_steps: int = 0
+    truth_at_done: Truth | None = None
 
 
 def read_task(recording: str | Path) -> RecordedTask:
@@ -115,19 +117,24 @@ def read_task(recording: str | Path) -> RecordedTask:
     time from TaskStart to TaskResult; RecordingError when the file is unreadable."""
     task = RecordedTask()
     start_ns = end_ns = None
+    truth: Truth | None = None
     for rec in read_records(recording):
         if rec.message_encoding != "json" or not rec.topic.endswith(_TASK_TOPICS):
             continue
         try:
-            msg = decode(rec.payload, (TaskStart, FusionStep, TaskResult))
+            msg = decode(rec.payload, (TaskStart, FusionStep, TaskResult, Truth))
         except ProtocolError:
             continue
-        if isinstance(msg, TaskStart):
+        if isinstance(msg, Truth):
+            truth = msg
+        elif isinstance(msg, TaskStart):
             start_ns = rec.log_time_ns
         elif isinstance(msg, TaskResult):
             end_ns = rec.log_time_ns
         else:
             task.fusion_steps += 1
+            if msg.decision == "done":
+                task.truth_at_done = truth
             for o in msg.observations:
                 track = task.tracks.setdefault(o.camera_id, CameraTrack())
                 track.tool_px.append(o.tool_px)
@@ -171,9 +178,11 @@ def run_record(
     found_mm: float,
     recording_error: str | None = None,
 ) -> RunRecord:
-    """Join a run's plan, its cell outcome, the last ground truth and its recording."""
-    offset = None if truth is None else _vec(np.subtract(truth.tcp_mm, truth.goal_mm))
-    dist = out.final_distance_mm
+    """Join a run's plan, its cell outcome, the last ground truth and its recording. The end
+    point is where the servo said done (from the recording), else where the cell ended."""
+    end = task.truth_at_done or truth
+    offset = None if end is None else _vec(np.subtract(end.tcp_mm, end.goal_mm))
+    dist = None if offset is None else float(np.linalg.norm(offset))
     per_it = None
     if task.task_time_s is not None and out.iterations > 0:
         per_it = task.task_time_s / out.iterations

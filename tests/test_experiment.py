@@ -126,6 +126,9 @@ def test_three_runs_of_the_default_give_rows_figures_and_exit_0(tmp_path: Path) 
         task = read_task(row["recording"])
         assert sorted(task.tracks) == ["cam-xy", "cam-xz", "cam-yz"]
         assert all(len(t.tool_px) == task.fusion_steps > 0 for t in task.tracks.values())
+        end = task.truth_at_done
+        assert end is not None
+        assert np.allclose(np.subtract(end.tcp_mm, end.goal_mm), row["end_offset_mm"])
     summary = data["summary"]
     assert (summary["runs"], summary["succeeded"]) == (3, 3)
     dists = [r["final_distance_mm"] for r in rows]
