@@ -23,7 +23,7 @@ import zenoh
 from agents.launcher import Cell, free_tcp_port
 from agents.zenoh_session import open_session, wait_connected
 from netfusion.scenario import Scenario
-from protocol import TaskResult, Telemetry, Truth
+from protocol import FusionStep, TaskResult, Telemetry, Truth
 from protocol.base import ProtocolError
 from protocol.codec import decode
 
@@ -38,7 +38,13 @@ class CellOutcome:
     reason: str
     iterations: int
     final_distance_mm: float | None
+    """Ground-truth distance of the tool to the goal when the servo said done."""
     wall_time_s: float
+    axis_offset_mm: float | None = None
+    """Ground-truth distance of the tool from the target's vertical axis when the servo said
+    done: what decides a peg insertion, whatever point of the tool the cameras track."""
+    peg_inserted: bool | None = None
+    """From ground truth, where the scenario inserts a peg."""
     contractors: list[dict[str, object]] = field(default_factory=list)
     events: list[dict[str, object]] = field(default_factory=list)
     recording: str | None = None
@@ -56,6 +62,7 @@ class Watcher:
         self.on_telemetry = on_telemetry
         self.result: TaskResult | None = None
         self.truth: Truth | None = None
+        self.truth_at_done: Truth | None = None  # where the servo said done, before any insertion
         self.contractors: list[dict[str, object]] = []
         self.alive: set[str] = set()
         self.done = threading.Event()
@@ -63,12 +70,15 @@ class Watcher:
 
     def sample(self, sample: zenoh.Sample) -> None:
         try:
-            msg = decode(sample.payload.to_bytes(), (Telemetry, TaskResult, Truth))
+            msg = decode(sample.payload.to_bytes(), (Telemetry, TaskResult, Truth, FusionStep))
         except ProtocolError:
             return
         with self.lock:
             if isinstance(msg, Truth):
                 self.truth = msg
+            elif isinstance(msg, FusionStep):
+                if msg.decision == "done":
+                    self.truth_at_done = self.truth
             elif isinstance(msg, Telemetry):
                 if not self.contractors or self.contractors[-1]["ids"] != list(msg.contractors):
                     self.contractors.append({"iteration": msg.iteration, "ids": list(msg.contractors)})
@@ -130,6 +140,7 @@ def run_cell(
                 session.declare_subscriber(k.pattern("manager_telemetry"), watcher.sample),
                 session.declare_subscriber(k.pattern("manager_result"), watcher.sample),
                 session.declare_subscriber(k.sim_truth(), watcher.sample),
+                session.declare_subscriber(k.pattern("manager_fusion"), watcher.sample),
                 session.liveliness().declare_subscriber(k.alive_all(), watcher.presence, history=True),
             ]
             if recording is not None:
@@ -151,10 +162,11 @@ def run_cell(
                 exit_codes["recorder"] = cell.stop("recorder")
             for s in subs:
                 s.undeclare()
-    result, truth = watcher.result, watcher.truth
-    distance = None
+    result, truth = watcher.result, watcher.truth_at_done or watcher.truth
+    distance = axis = None
     if truth is not None:
         distance = float(np.linalg.norm(np.subtract(truth.tcp_mm, truth.goal_mm)))
+        axis = float(np.linalg.norm(np.subtract(truth.tcp_mm, truth.goal_mm)[:2]))
     if result is None:
         reason = f"no task result within {limit:g} s" if not finished else "no task result"
         success, iterations, events = False, 0, []
@@ -167,6 +179,10 @@ def run_cell(
         iterations=iterations,
         final_distance_mm=distance,
         wall_time_s=time.monotonic() - t0,
+        axis_offset_mm=axis,
+        peg_inserted=(watcher.truth is not None and watcher.truth.peg_inserted)
+        if scenario.insert_peg
+        else None,
         contractors=watcher.contractors,
         events=events,
         recording=None if recording is None else str(recording),
