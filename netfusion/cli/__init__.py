@@ -27,6 +27,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "manager": ("manager", "run the manager (fusion unit): Contract Net, test moves, fusion, moves"),
     "inject": ("inject", "inject a camera or sensor fault into a running cell (or clear it)"),
     "montecarlo": ("montecarlo", "reproduce the paper's simulation tables (vectorised, no network)"),
+    "secure": ("secure", "write a secure profile: per-role credentials, access control, TLS"),
     "experiment": ("experiment", "repeat the whole task N times from a seed: end points, views, table"),
 }
 
