@@ -1,0 +1,190 @@
+"""64 sensor-unit processes on one manager (kinematic backend): Contract Net round time,
+iteration time and memory, beside the raw Zenoh get round trip measured in the same run.
+
+Cameras are generated on a ring around the scene. Units start in batches (the machine may have
+two cores), each batch waited for by its liveliness tokens before the next one starts.
+
+    python bench/bench_scale64.py [--cameras 64] [--contractors 8] [--batch 8]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from agents.cell_runner import write_scenario
+from agents.launcher import Cell
+from agents.zenoh_session import open_session, wait_connected
+from netfusion.scenario import Scenario, load_scenario, parse_scenario
+from protocol import QueryLog, TaskResult, Telemetry, decode
+
+RING_RADIUS_MM = 2000.0
+RING_HEIGHT_MM = 700.0
+
+
+def ring_scenario(cameras: int, max_contractors: int) -> Scenario:
+    """The default scenario with `cameras` cameras evenly spaced on a ring around its scene."""
+    base = load_scenario(None).model_dump(mode="json")
+    centre = np.array([50.0, 300.0, 80.0])
+    ring = []
+    for i in range(cameras):
+        a = 2.0 * math.pi * i / cameras
+        eye = centre + np.array([RING_RADIUS_MM * math.cos(a), RING_RADIUS_MM * math.sin(a),
+                                 RING_HEIGHT_MM])
+        ring.append({"id": f"ring-{i:02d}", "eye_mm": eye.tolist(), "look_at_mm": centre.tolist()})
+    base.update(cameras=ring, faults=[], name=f"ring{cameras}")
+    base["contracts"] = {**base["contracts"], "max_contractors": max_contractors}
+    return parse_scenario(base, f"ring of {cameras}")
+
+
+def rss_mb(pid: int) -> float:
+    """Resident memory of a process (MiB), from the kernel's status file."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+class Listener:
+    """What the bench hears: presence, the manager's query logs, telemetry and the result."""
+
+    def __init__(self) -> None:
+        self.alive: set[str] = set()
+        self.query_ms: dict[str, list[float]] = {}
+        self.telemetry: list[Telemetry] = []
+        self.result: TaskResult | None = None
+        self.done = threading.Event()
+        self.lock = threading.Lock()
+
+    def presence(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            key = str(sample.key_expr)
+            (self.alive.add if sample.kind == zenoh.SampleKind.PUT else self.alive.discard)(key)
+
+    def query_log(self, sample: zenoh.Sample) -> None:
+        msg = decode(sample.payload.to_bytes(), QueryLog)
+        topic = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self.lock:
+            self.query_ms.setdefault(topic, []).append(msg.elapsed_ms)
+
+    def manager(self, sample: zenoh.Sample) -> None:
+        msg = decode(sample.payload.to_bytes(), (Telemetry, TaskResult))
+        with self.lock:
+            if isinstance(msg, Telemetry):
+                self.telemetry.append(msg)
+            else:
+                self.result = msg
+                self.done.set()
+
+
+def wait_for_keys(listener: Listener, keys: set[str], timeout_s: float) -> float:
+    t0 = time.monotonic()
+    while not keys <= listener.alive:
+        if time.monotonic() - t0 > timeout_s:
+            raise SystemExit(f"{len(keys - listener.alive)} agents not up after {timeout_s:g} s")
+        time.sleep(0.05)
+    return time.monotonic() - t0
+
+
+def raw_get_ms(session: zenoh.Session, key: str, count: int) -> list[float]:
+    """Round trips of a payload-less get to one unit's describe queryable, via the router."""
+    out = []
+    for _ in range(count):
+        t0 = time.perf_counter()
+        replies = list(session.get(key, timeout=5.0))
+        out.append((time.perf_counter() - t0) * 1e3)
+        assert replies, f"no reply from {key}"
+    return out
+
+
+def summary(values: list[float]) -> str:
+    if not values:
+        return "none"
+    v = sorted(values)
+    p95 = v[min(len(v) - 1, int(0.95 * len(v)))]
+    return f"median {statistics.median(v):8.2f}  p95 {p95:8.2f}  max {v[-1]:8.2f}  (n={len(v)})"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cameras", type=int, default=64)
+    parser.add_argument("--contractors", type=int, default=8)
+    parser.add_argument("--batch", type=int, default=8, help="units started at once")
+    parser.add_argument("--gets", type=int, default=200, help="raw get round trips to time")
+    args = parser.parse_args()
+    sc = ring_scenario(args.cameras, args.contractors)
+    with tempfile.TemporaryDirectory(prefix="scale64-") as tmp:
+        run = Path(tmp)
+        path = str(write_scenario(sc, run))
+        listener = Listener()
+        with Cell({}, log_dir=run / "logs") as cell, open_session(cell.net) as s:
+            k = cell.net.keys
+            assert wait_connected(s, 10.0)
+            subs = [
+                s.liveliness().declare_subscriber(k.alive_all(), listener.presence, history=True),
+                s.declare_subscriber(k.pattern("log"), listener.query_log),
+                s.declare_subscriber(k.pattern("manager_telemetry"), listener.manager),
+                s.declare_subscriber(k.pattern("manager_result"), listener.manager),
+            ]
+            t0 = time.monotonic()
+            cell.start("sim", ["sim", "--scenario", path])
+            wait_for_keys(listener, {k.alive("sim", "sim")}, 60.0)
+            for first in range(0, len(sc.cameras), args.batch):
+                batch = sc.cameras[first : first + args.batch]
+                for cam in batch:
+                    cell.start(f"sensor-{cam.id}", ["sensor", cam.id, "--scenario", path])
+                wait_for_keys(listener, {k.alive("sensor", f"unit-{c.id}") for c in batch}, 120.0)
+            startup_s = time.monotonic() - t0
+            idle_get = raw_get_ms(s, k.sensor_describe(f"unit-{sc.cameras[0].id}"), args.gets)
+            idle_rss = {n: rss_mb(cell.process(n).pid) for n in cell.names}
+            t_task = time.monotonic()
+            cell.start("manager", ["manager", "--scenario", path])
+            busy_get: list[float] = []
+            peak_rss: dict[str, float] = {}
+            while not listener.done.wait(0.5):
+                busy_get += raw_get_ms(s, k.sensor_describe(f"unit-{sc.cameras[-1].id}"), 5)
+                for n in cell.names:
+                    if cell.process(n).poll() is None:
+                        peak_rss[n] = max(peak_rss.get(n, 0.0), rss_mb(cell.process(n).pid))
+                if time.monotonic() - t_task > sc.contracts.task_deadline_s + 30.0:
+                    break
+            task_s = time.monotonic() - t_task
+            for sub in subs:
+                sub.undeclare()
+        with listener.lock:
+            tel, result, queries = list(listener.telemetry), listener.result, listener.query_ms
+    stamps = [t.stamp_ns for t in tel if t.phase != "staffing"]
+    iteration_ms = [(b - a) / 1e6 for a, b in itertools.pairwise(stamps)]
+    units = [n for n in peak_rss if n.startswith("sensor-")]
+    print(f"{len(sc.cameras)} sensor units, max_contractors {args.contractors}, "
+          f"started in batches of {args.batch} in {startup_s:.1f} s")
+    print(f"task: {'success' if result and result.success else 'FAILED'} "
+          f"({result.reason if result else 'no result'}), {result.iterations if result else 0} "
+          f"iterations, {task_s:.2f} s from manager start")
+    print("times (ms)")
+    print(f"  raw get round trip, idle cell    {summary(idle_get)}")
+    print(f"  raw get round trip, during task  {summary(busy_get)}")
+    for topic in sorted(queries):
+        print(f"  manager {topic:<8} exchange       {summary(queries[topic])}")
+    print(f"  iteration (telemetry to telemetry) {summary(iteration_ms)}")
+    print("memory, RSS (MiB): idle -> peak during the task")
+    for name in ("router", "sim", "manager"):
+        print(f"  {name:<8} {idle_rss.get(name, float('nan')):7.1f} -> {peak_rss.get(name, 0):7.1f}")
+    unit_rss = [peak_rss[n] for n in units]
+    print(f"  sensor unit: median {statistics.median(unit_rss):.1f}, max {max(unit_rss):.1f}, "
+          f"all {len(units)} together {sum(unit_rss):.0f}")
+    print(f"  whole cell: {sum(peak_rss.values()):.0f} MiB")
+    return 0 if result is not None and result.success else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
