@@ -50,6 +50,12 @@ class ServoConfig(BaseModel):
     max_step_mm: float = Field(200.0, gt=0)
     min_cameras: int = Field(2, ge=2)
     max_retests: int = Field(3, ge=0)
+    local_retest_mm: float | None = Field(
+        30.0,
+        gt=0,
+        description="with a goal offset, test again at the goal when the test moves were made "
+        "farther away than this: the offset is projected with them (None: never)",
+    )
     retest_condition: float = Field(
         4.0, gt=1, description="condition number above which a joining camera gets test moves"
     )
@@ -117,6 +123,8 @@ class FusionServo:
         self._test_index = 0
         self._retests = 0
         self._unfused_xi = np.zeros(3)
+        self._travelled_mm = np.zeros(3)  # odometry since the start
+        self._test_site_mm = np.zeros(3)  # where the last test moves began
         self._history = _History()
         self._corrections = 0
         self._done: Done | None = None
@@ -243,6 +251,7 @@ class FusionServo:
         if self._pending is None:
             return motion, both
         moved_xi = np.linalg.solve(self._D, np.asarray(self._pending.displacement_mm))
+        self._travelled_mm = self._travelled_mm + np.asarray(self._pending.displacement_mm)
         self._views = learn(
             self._estimator,
             self._views,
@@ -255,6 +264,8 @@ class FusionServo:
         return motion, both
 
     def _test_move(self) -> Move:
+        if self._test_index == 0:
+            self._test_site_mm = self._travelled_mm.copy()
         d = tuple(float(x) for x in self._D[:, self._test_index])
         self._test_index += 1
         self._pending = Move(displacement_mm=d, kind="test", iteration=self._corrections)
@@ -288,6 +299,10 @@ class FusionServo:
             sigma_mm=np.asarray(h.sigma_mm),
         )
         if stop[-1]:
+            if self._test_moves_too_far():
+                # A goal offset is projected into the images with the test moves' projections,
+                # which perspective makes wrong far from where they were made: test here.
+                return self._retest("test moves again where the goal is")
             return self._finish(True, f"criterion {c.name} fired")
         if self._corrections >= c.max_iterations:
             return self._finish(False, f"iteration limit {c.max_iterations} reached")
@@ -295,6 +310,12 @@ class FusionServo:
         d = tuple(float(x) for x in command_mm)
         self._pending = Move(displacement_mm=d, kind="correction", iteration=self._corrections)
         return self._pending
+
+    def _test_moves_too_far(self) -> bool:
+        limit = self.config.local_retest_mm
+        if limit is None or not np.any(self._goal_xi) or self._retests >= self.config.max_retests:
+            return False
+        return bool(np.linalg.norm(self._travelled_mm - self._test_site_mm) > limit)
 
     def _finish(self, converged: bool, reason: str) -> Done:
         self._done = Done(converged=converged, reason=reason, iteration=self._corrections)

@@ -13,7 +13,10 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 TOOL_RGBA = (0.9, 0.1, 0.1, 1.0)
-"""Tool cube and peg: saturated red, for trackers."""
+"""The tool, a sphere: saturated red, for trackers. A sphere's image is centred on the projection
+of its centre from every viewpoint, so all cameras track the same 3D point of the tool."""
+PEG_RGBA = (0.78, 0.78, 0.8, 1.0)
+"""The peg: unsaturated steel, so it does not bias the tool's colour centroid."""
 ARM_RGBA = (0.55, 0.55, 0.6, 1.0)
 
 
@@ -115,6 +118,10 @@ def _cylinder(radius: float, length: float) -> str:
     return f'<cylinder radius="{radius:.9g}" length="{length:.9g}"/>'
 
 
+def _sphere(radius: float) -> str:
+    return f'<sphere radius="{radius:.9g}"/>'
+
+
 def _box(size: tuple[float, float, float]) -> str:
     return f'<box size="{_fmt(size)}"/>'
 
@@ -140,7 +147,8 @@ def puma_urdf(spec: PumaSpec | None = None) -> str:
     """URDF text of the arm: base plate, six revolute joints from the DH table, tool and TCP."""
     spec = spec or PumaSpec()
     materials = (f'<material name="arm"><color rgba="{_fmt(ARM_RGBA)}"/></material>'
-                 f'<material name="tool"><color rgba="{_fmt(TOOL_RGBA)}"/></material>')
+                 f'<material name="tool"><color rgba="{_fmt(TOOL_RGBA)}"/></material>'
+                 f'<material name="peg"><color rgba="{_fmt(PEG_RGBA)}"/></material>')
     h = spec.base_height
     links = [
         '<link name="base">'
@@ -163,12 +171,12 @@ def puma_urdf(spec: PumaSpec | None = None) -> str:
         )
         parent = name
         origin_xyz, origin_rpy = (spec.a[i], 0.0, spec.d[i]), (spec.alpha[i], 0.0, 0.0)
-    # The tool link is DH frame 6: the last DH row's fixed part, then flange, cube, and peg.
+    # The tool link is DH frame 6: the last DH row's fixed part, then flange, sphere, and peg.
     f, c, pl = spec.flange_offset, spec.tool_cube, spec.peg_length
     tool = (
         _shape(_cylinder(0.4 * spec.link_radius, f), (0, 0, f / 2), (0, 0, 0), "arm")
-        + _shape(_box((c, c, c)), (0, 0, f + c / 2), (0, 0, 0), "tool")
-        + _shape(_cylinder(spec.peg_radius, pl), (0, 0, f + c + pl / 2), (0, 0, 0), "tool")
+        + _shape(_sphere(c / 2), (0, 0, f + c / 2), (0, 0, 0), "tool")
+        + _shape(_cylinder(spec.peg_radius, pl), (0, 0, f + c + pl / 2), (0, 0, 0), "peg")
     )
     tool_inertia = _inertial(spec.tool_mass_kg, (0, 0, f + c / 2), np.full(3, c / 2))
     links.append(f'<link name="tool">{tool}{tool_inertia}</link>')

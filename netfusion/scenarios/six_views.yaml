@@ -23,13 +23,14 @@ cameras:
   - {id: cam5, eye_mm: [1944.7, -488.5, 472.3], look_at_mm: [520.0, 30.0, 150.0], pixel_noise: 4.0}
 contracts:
   max_contractors: 4
+  staffing_timeout_s: 40.0   # first renders are slow; units bid once they track
 tracking:
   target_colour: {hue_lo: 18, hue_hi: 38, sat_lo: 100, val_lo: 150}   # the yellow rim
 servo:
-  # d_rel: the tracked tool point (the red tool's centroid, about 50 mm above the peg tip)
-  # goes this far above the tracked target point (the rim's centroid, the hole centre),
-  # which leaves the peg tip about 25 mm above the hole.
-  goal_offset_mm: [0.0, 0.0, 75.0]
+  # d_rel: the tracked tool point (the centre of the red tool sphere, 62.5 mm above the peg
+  # tip) goes this far above the tracked target point (the rim's centroid, the hole centre),
+  # which leaves the peg tip 25 mm above the hole.
+  goal_offset_mm: [0.0, 0.0, 87.5]
   criterion: {estimate_mm: 1.0}
 insert_peg: true
 insert_depth_mm: 60.0
