@@ -372,3 +372,20 @@ def _write_certificates(
 
 def _json(config: dict[str, Any]) -> bytes:
     return (json.dumps(config, indent=2) + "\n").encode()
+
+
+def cell_commands(
+    profile: Profile, scenario: str, cameras: list[str], recording: Path | None = None
+) -> dict[str, list[str]]:
+    """`netfusion` argv of every process of a secure cell, each with its role's file (pure)."""
+    def role(name: str) -> list[str]:
+        return ["--zenoh-config", str(profile.role(name))]
+
+    commands = {"router": ["router", "--zenoh-config", str(profile.router)]}
+    if recording is not None:
+        commands["recorder"] = ["record", "--out", str(recording), "--overwrite", *role("recorder")]
+    commands["sim"] = ["sim", "--scenario", scenario, *role("sim")]
+    for cam in cameras:
+        commands[f"sensor-{cam}"] = ["sensor", cam, "--scenario", scenario, *role("sensor")]
+    commands["manager"] = ["manager", "--scenario", scenario, *role("manager")]
+    return commands
