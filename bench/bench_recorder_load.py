@@ -93,13 +93,15 @@ def sent_by(cell: Cell, names: list[str]) -> int:
     return total
 
 
-def recorded(path: Path) -> tuple[int, int, dict]:
-    """(messages of the load, last log time ns, streams with gaps) of a closed recording."""
+def recorded(path: Path) -> tuple[int, int, dict, int]:
+    """(messages of the load, last log time ns or 0, streams with gaps, messages missing before
+    each stream's first recorded one) of a closed recording."""
     load = [r for r in read_records(path) if "/log/" not in r.topic and r.topic != TRANSFORM_TOPIC
             and not r.topic.endswith(("/liveliness", FRAME_HEADER_SUFFIX))]
     headers = [(t, m) for t, m in read_json(path) if str(m.get("sender", "")).startswith("load-")]
-    gaps = streams_with_gaps(find_gaps(sequence_triples(headers)))
-    return len(load), max(r.log_time_ns for r in load), gaps
+    streams = find_gaps(sequence_triples(headers))
+    head = sum(g.first for g in streams.values())  # every publisher's seqs start at 0
+    return len(load), max((r.log_time_ns for r in load), default=0), streams_with_gaps(streams), head
 
 
 def start_recorder(cell: Cell, name: str, out: Path) -> None:
@@ -133,16 +135,18 @@ def main() -> int:
         time.sleep(0.5)
         rc = cell.stop("recorder")
         wall = time.monotonic() - t0
-        count, _, gaps = recorded(clean)
+        count, _, gaps, head = recorded(clean)
         size = clean.stat().st_size / 2**20
         print(f"{args.publishers} publishers x one default cell each, {args.seconds:g} s:")
         print(f"  sent {sent}, recorded {count} ({sent / args.seconds:.0f} msg/s), lost "
-              f"{sent - count}, streams with gaps {len(gaps)}, recorder exit {rc}, "
+              f"{sent - count} ({head} before a stream's first recorded message), streams with gaps "
+              f"{len(gaps)}, recorder exit {rc}, "
               f"file {size:.1f} MiB, wall {wall:.1f} s")
 
         cut, fixed = Path(tmp) / "killed.mcap", Path(tmp) / "recovered.mcap"
         start_recorder(cell, "recorder2", cut)
         names = start_publishers(cell, args.publishers, args.seconds)
+        started_ns = time.time_ns()
         time.sleep(args.seconds / 2)
         kill_ns = time.time_ns()
         cell.kill("recorder2")
@@ -156,10 +160,12 @@ def main() -> int:
         cmd = netfusion_command(["record", "--recover", str(cut), "--out", str(fixed)])
         done = subprocess.run(cmd, capture_output=True, text=True, check=False)
         recover_s = time.monotonic() - t
-        count, last_ns, gaps = recorded(fixed)
-        lost_s = (kill_ns - last_ns) / 1e9
+        count, last_ns, gaps, _ = recorded(fixed)
+        lost_s = (kill_ns - max(last_ns, started_ns)) / 1e9
+        before = sent * (kill_ns - started_ns) / 1e9 / args.seconds
         print(f"  SIGKILL at half time: recover exit {done.returncode} in {recover_s:.2f} s, "
-              f"{count} messages indexed, last one {lost_s:.2f} s before the kill, "
+              f"{count} messages indexed of ~{before:.0f} sent before the kill, the last "
+              f"{lost_s:.2f} s before the kill, "
               f"streams with gaps {len(gaps)}")
         ok = not gaps and rc == 0 and done.returncode == 0 and lost_s <= 1.0 + 0.3
         print("OK" if ok else "FAILED")
