@@ -1,0 +1,200 @@
+"""One servo iteration's network overhead in a real cell, beside the raw Zenoh get round trip.
+
+Runs the kinematic default scenario (3 sensor units) as separate processes with the manager's
+pacing (`contracts.min_move_interval_ms`) set to 0, then splits every iteration from the
+recording: the measure round trip (all units asked at once; the sensor waits for a frame newer
+than the last move, which the sim publishes right after executing it), fusion (from the last
+measurement reply to the move request), the move round trip, and the rest of the loop (telemetry
+and bookkeeping). When the task has ended, the floor is measured in the same run, through the
+same router: `get` round trips from this process to the echo process of bench_zenoh.
+
+    python bench/bench_cell.py [--runs 1] [--gets 1000] [--pacing-ms 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import bench_zenoh
+
+from agents.cell_runner import CellOutcome, Watcher, run_cell
+from agents.launcher import Cell
+from agents.zenoh_session import open_session, wait_connected
+from netfusion.scenario import Scenario, load_scenario, parse_scenario
+from protocol import Keys
+from recordings import read_json
+
+MANAGER_ID = "manager"  # the id `netfusion manager` takes by default, as run_cell starts it
+
+
+@dataclass(frozen=True)
+class IterationTimes:
+    """One servo step that ended in a move (ms); `rest_ms` is None for the last one."""
+
+    measure_ms: float
+    fuse_ms: float
+    move_ms: float
+    rest_ms: float | None
+
+    @property
+    def network_ms(self) -> float:
+        """Request all measurements, fuse, command the move."""
+        return self.measure_ms + self.fuse_ms + self.move_ms
+
+
+def paced_scenario(pacing_ms: float) -> Scenario:
+    """The default scenario with the manager's minimum time between moves set to `pacing_ms`."""
+    data = load_scenario(None).model_dump(mode="json")
+    data["contracts"] = {**data["contracts"], "min_move_interval_ms": pacing_ms}
+    return parse_scenario(data, f"default, moves paced at {pacing_ms:g} ms")
+
+
+def split_iterations(
+    messages: Iterable[tuple[str, dict]], keys: Keys, manager_id: str = MANAGER_ID
+) -> list[IterationTimes]:
+    """Every measure -> fuse -> move of one manager, from its recorded QueryLogs and FusionSteps.
+
+    The manager's header seq orders its messages as it sent them. A QueryLog is stamped when its
+    query ended, so it started `elapsed_ms` earlier; the last measure log of a batch ends the
+    whole batch (ask_many times every log from one start).
+    """
+    mine = []
+    for topic, msg in messages:
+        hit = keys.match(topic)
+        if hit is None or msg.get("sender") != manager_id:
+            continue
+        name, ids = hit
+        what = ids.get("topic") if name == "log" else ("fusion" if name == "manager_fusion" else None)
+        if what in ("measure", "move", "fusion"):
+            mine.append((msg["seq"], what, msg["stamp_ns"] / 1e6, msg.get("elapsed_ms", 0.0)))
+    mine.sort()
+    steps: list[tuple[float, float, float, float]] = []  # measure start, end; move start, end
+    measure: tuple[float, float] | None = None
+    fused = False
+    last_seq, last_what = -2, ""
+    for seq, what, stamp_ms, elapsed_ms in mine:
+        if what == "measure":
+            # the logs of one batch follow each other; the next batch's requests take seqs first
+            same_batch = measure is not None and last_what == "measure" and seq == last_seq + 1
+            start = measure[0] if same_batch and measure is not None else stamp_ms - elapsed_ms
+            measure, fused = (start, stamp_ms), False
+        elif what == "fusion":
+            fused = measure is not None
+        elif measure is not None and fused:  # a move right after a fused measurement
+            steps.append((*measure, stamp_ms - elapsed_ms, stamp_ms))
+            measure, fused = None, False
+        last_seq, last_what = seq, what
+    out = []
+    for i, (m0, m1, v0, v1) in enumerate(steps):
+        following = steps[i + 1][0] - v1 if i + 1 < len(steps) else None
+        out.append(IterationTimes(m1 - m0, v0 - m1, v1 - v0, following))
+    return out
+
+
+def get_floor(cell: Cell, watcher: Watcher, gets: int, limit_s: float) -> dict[str, list[float]]:
+    """After the task: raw get round trips via the cell's router, one at a time and three at once."""
+    watcher.done.wait(limit_s)
+    cell.start_command("echo", [sys.executable, bench_zenoh.__file__, "--echo"])
+    with open_session(cell.net) as session:
+        if not wait_connected(session, 15.0):
+            raise SystemExit("bench session found no router")
+        k = cell.net.keys
+        while not list(session.liveliness().get(k.alive_role(bench_zenoh.ECHO_ROLE))):
+            time.sleep(0.05)
+        key, payload = f"{k.root}/echo", bytes(64)
+
+        def one() -> None:
+            if not list(session.get(key, payload=payload, timeout=5.0)):
+                raise SystemExit("echo did not answer a get")
+
+        def three() -> None:
+            # as ask_many does: every query sent, then each one's replies collected
+            handlers = [session.get(key, payload=payload, timeout=5.0) for _ in range(3)]
+            if not all(list(h) for h in handlers):
+                raise SystemExit("echo did not answer a get")
+
+        floors = {}
+        for name, once in (("get", one), ("3 gets at once", three)):
+            bench_zenoh._timed(gets // 5, once)
+            floors[name] = bench_zenoh._timed(gets, once)
+        return floors
+
+
+def _median(values: list[float]) -> float:
+    return statistics.median(values) if values else float("nan")
+
+
+def run_once(
+    scenario: Scenario, run_dir: Path, gets: int
+) -> tuple[CellOutcome, list[IterationTimes], dict[str, list[float]]]:
+    """One cell with the floor measured after its task; its outcome, iterations and floors."""
+    floors: dict[str, list[float]] = {}
+    limit = scenario.contracts.task_deadline_s + 30.0
+
+    def during(cell: Cell, watcher: Watcher) -> None:
+        floors.update(get_floor(cell, watcher, gets, limit))
+
+    outcome = run_cell(scenario, run_dir, root="benchcell", during=during)
+    if outcome.recording is None:
+        raise SystemExit("the cell wrote no recording")
+    steps = split_iterations(read_json(outcome.recording), Keys("benchcell"))
+    return outcome, steps, floors
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=1, help="cells run one after another")
+    parser.add_argument("--gets", type=int, default=1000, help="floor round trips per run")
+    parser.add_argument("--pacing-ms", type=float, default=0.0, help="min_move_interval_ms")
+    args = parser.parse_args()
+    scenario = paced_scenario(args.pacing_ms)
+    steps: list[IterationTimes] = []
+    floors: dict[str, list[float]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.runs):
+            outcome, got, floor = run_once(scenario, Path(tmp, f"run{r}"), args.gets)
+            print(
+                f"run {r}: {'success' if outcome.success else 'FAILED'} ({outcome.reason}), "
+                f"{outcome.iterations} iterations, {len(got)} moves, {outcome.wall_time_s:.1f} s"
+            )
+            if not outcome.success:
+                return 1
+            steps += got
+            for name, ms in floor.items():
+                floors.setdefault(name, []).extend(ms)
+    print(
+        f"{len(scenario.cameras)} sensor units, pacing {args.pacing_ms:g} ms; "
+        f"medians over {len(steps)} iterations (ms):"
+    )
+    parts = {
+        "measure round trip (all units)": [s.measure_ms for s in steps],
+        "fusion (reply -> move request)": [s.fuse_ms for s in steps],
+        "move round trip": [s.move_ms for s in steps],
+        "rest of the loop (telemetry)": [s.rest_ms for s in steps if s.rest_ms is not None],
+        "iteration network overhead": [s.network_ms for s in steps],
+    }
+    for name, ms in parts.items():
+        print(f"  {name:<34} {_median(ms):8.3f}   p90 {sorted(ms)[int(0.9 * (len(ms) - 1))]:8.3f}")
+    print("floor, the same router after the task (ms):")
+    for name, ms in floors.items():
+        print(f"  raw {name:<30} {_median(ms):8.3f}   (n={len(ms)})")
+    get = _median(floors["get"])
+    overhead = _median(parts["iteration network overhead"])
+    print("ratios:")
+    print(f"  iteration overhead / get          {overhead / get:6.2f}  (aim: within 3x)")
+    print(f"  iteration overhead / (2 x get)    {overhead / (2 * get):6.2f}  (it holds two round trips)")
+    measure = _median(parts["measure round trip (all units)"])
+    print(f"  measure / 3 gets at once          {measure / _median(floors['3 gets at once']):6.2f}")
+    print(f"  move / get                        {_median(parts['move round trip']) / get:6.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
