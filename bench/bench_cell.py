@@ -42,6 +42,10 @@ class IterationTimes:
     fuse_ms: float
     move_ms: float
     rest_ms: float | None
+    measure_served_ms: float
+    """From the first request's stamp to the last reply's stamp (the units' side of it)."""
+    move_served_ms: float
+    """From the move request's stamp to the sim's reply stamp."""
 
     @property
     def network_ms(self) -> float:
@@ -54,6 +58,17 @@ def paced_scenario(pacing_ms: float) -> Scenario:
     data = load_scenario(None).model_dump(mode="json")
     data["contracts"] = {**data["contracts"], "min_move_interval_ms": pacing_ms}
     return parse_scenario(data, f"default, moves paced at {pacing_ms:g} ms")
+
+
+def served_ms(query_log: dict) -> float:
+    """Request stamp to the latest reply stamp of one QueryLog (both are message headers, so
+    this is the responder's side plus the trip out); NaN without a stamped reply."""
+    request = query_log.get("request")
+    replies = [r.get("payload") for r in query_log.get("replies", []) if r.get("ok")]
+    stamps = [p["stamp_ns"] for p in replies if isinstance(p, dict) and "stamp_ns" in p]
+    if not isinstance(request, dict) or "stamp_ns" not in request or not stamps:
+        return float("nan")
+    return (max(stamps) - request["stamp_ns"]) / 1e6
 
 
 def split_iterations(
@@ -73,28 +88,31 @@ def split_iterations(
         name, ids = hit
         what = ids.get("topic") if name == "log" else ("fusion" if name == "manager_fusion" else None)
         if what in ("measure", "move", "fusion"):
-            mine.append((msg["seq"], what, msg["stamp_ns"] / 1e6, msg.get("elapsed_ms", 0.0)))
-    mine.sort()
-    steps: list[tuple[float, float, float, float]] = []  # measure start, end; move start, end
-    measure: tuple[float, float] | None = None
+            mine.append((msg["seq"], what, msg["stamp_ns"] / 1e6, msg.get("elapsed_ms", 0.0), msg))
+    mine.sort(key=lambda m: m[0])
+    # (measure start, end, served; move start, end, served)
+    steps: list[tuple[float, float, float, float, float, float]] = []
+    measure: tuple[float, float, float] | None = None
     fused = False
     last_seq, last_what = -2, ""
-    for seq, what, stamp_ms, elapsed_ms in mine:
+    for seq, what, stamp_ms, elapsed_ms, msg in mine:
         if what == "measure":
             # the logs of one batch follow each other; the next batch's requests take seqs first
-            same_batch = measure is not None and last_what == "measure" and seq == last_seq + 1
-            start = measure[0] if same_batch and measure is not None else stamp_ms - elapsed_ms
-            measure, fused = (start, stamp_ms), False
+            if measure is not None and last_what == "measure" and seq == last_seq + 1:
+                measure = (measure[0], stamp_ms, max(measure[2], served_ms(msg)))
+            else:
+                measure = (stamp_ms - elapsed_ms, stamp_ms, served_ms(msg))
+            fused = False
         elif what == "fusion":
             fused = measure is not None
         elif measure is not None and fused:  # a move right after a fused measurement
-            steps.append((*measure, stamp_ms - elapsed_ms, stamp_ms))
+            steps.append((*measure, stamp_ms - elapsed_ms, stamp_ms, served_ms(msg)))
             measure, fused = None, False
         last_seq, last_what = seq, what
     out = []
-    for i, (m0, m1, v0, v1) in enumerate(steps):
+    for i, (m0, m1, m_served, v0, v1, v_served) in enumerate(steps):
         following = steps[i + 1][0] - v1 if i + 1 < len(steps) else None
-        out.append(IterationTimes(m1 - m0, v0 - m1, v1 - v0, following))
+        out.append(IterationTimes(m1 - m0, v0 - m1, v1 - v0, following, m_served, v_served))
     return out
 
 
@@ -175,8 +193,10 @@ def main() -> int:
     )
     parts = {
         "measure round trip (all units)": [s.measure_ms for s in steps],
+        "  of it: request -> last reply made": [s.measure_served_ms for s in steps],
         "fusion (reply -> move request)": [s.fuse_ms for s in steps],
         "move round trip": [s.move_ms for s in steps],
+        "  of it: request -> sim reply made": [s.move_served_ms for s in steps],
         "rest of the loop (telemetry)": [s.rest_ms for s in steps if s.rest_ms is not None],
         "iteration network overhead": [s.network_ms for s in steps],
     }
