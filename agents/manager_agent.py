@@ -77,6 +77,7 @@ class ManagerAgent:
         self.task_id = task_id
         self.presence: queue.Queue[tuple[str, bool]] = queue.Queue()
         self.alive: set[str] = set()
+        self.called: set[str] = set()  # units alive at some call for proposals
         self.events: list[Event] = []
         self.unsent_events: list[Event] = []
         self.settled_ns = 0
@@ -146,18 +147,22 @@ class ManagerAgent:
                 self.apply(self.book.on_unit_lost(unit, now))
 
     def _staff(self) -> None:
-        """Fill open places: remembered spares first, then a new round (not too often)."""
+        """Fill open places: remembered spares first, then a new round (not too often). Units
+        that joined since the last round are called too, so they are known as spares."""
         self.apply(self.book.expire(time.time_ns()))
+        due = (time.monotonic() - self.last_tender) * 1000 >= self.terms.retender_interval_ms
         if not self.book.needs_tender():
+            if due and self.alive - self.called and self.book.round is None:
+                self._tender()
             return
         if self.book.spares:
             self.apply(self.book.award_spares(time.time_ns()))
-        since = time.monotonic() - self.last_tender
-        if self.book.needs_tender() and since * 1000 >= self.terms.retender_interval_ms:
+        if self.book.needs_tender() and due:
             self._tender()
 
     def _tender(self) -> None:
         self.last_tender = time.monotonic()
+        self.called |= self.alive
         step = self.book.open_round(time.time_ns(), self.terms.bid_timeout_ms)
         self.apply(step)
         cfp = next(m for m in step.messages if isinstance(m, CallForProposals))

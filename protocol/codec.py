@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from functools import reduce
 from operator import or_
 from typing import Annotated, Any, cast
@@ -80,14 +81,32 @@ def _decode_reason(err: ValidationError) -> str:
     return f"invalid {kind} message: {reason_from(err, skip_loc=1)}"
 
 
+LOGGED_TEXT_LIMIT = 4096
+"""Characters of a payload that is not JSON kept in a QueryLog."""
+
+
+def _finite(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"non-finite number {text}")
+    return value
+
+
+def _no_constant(name: str) -> float:
+    raise ValueError(f"non-finite number {name}")
+
+
 def payload_as_json(payload: bytes | bytearray | memoryview) -> JsonValue:
-    """A payload for logging inside a QueryLog: its JSON value, else its text, else a size note."""
+    """A payload for logging inside a QueryLog: its JSON value (finite numbers only, as every
+    message must be), else the start of its text, else a size note. Never raises."""
     data = bytes(payload)
     try:
         text = data.decode()
     except UnicodeDecodeError:
         return f"<{len(data)} bytes of binary>"
-    try:
-        return json.loads(text)
-    except ValueError:
-        return text
+    if len(data) <= MAX_JSON_BYTES:
+        try:
+            return json.loads(text, parse_float=_finite, parse_constant=_no_constant)
+        except (ValueError, RecursionError):
+            pass
+    return text if len(text) <= LOGGED_TEXT_LIMIT else f"{text[:LOGGED_TEXT_LIMIT]}... <{len(data)} bytes>"

@@ -17,7 +17,6 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-import pytest
 import zenoh
 
 from agents.cell_runner import CellOutcome, Watcher, run_cell
@@ -305,10 +304,6 @@ def test_bad_input_everywhere_is_rejected_logged_and_the_task_succeeds(tmp_path:
         assert all(reasons), (owner, key)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "AgentIO.ask_many logs every reply as QueryReply(payload=payload_as_json(raw)); json.loads "
-    "turns NaN/Infinity/1e400 into non-finite floats, QueryReply refuses them with a pydantic "
-    "ValidationError nobody catches, and the manager process dies in its first tender"))
 def test_non_finite_numbers_in_a_bid_do_not_kill_the_manager(tmp_path: Path) -> None:
     replies = bogus_bids(NON_FINITE)
     out, tel, seen, logs = hostile_run(tmp_path, replies, flood=False)
