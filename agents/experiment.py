@@ -156,6 +156,10 @@ class RunRecord:
     reason: str
     iterations: int
     final_distance_mm: float | None
+    """3D distance of the tool to the goal (above the hole) where the servo said done."""
+    axis_offset_mm: float | None
+    """Lateral distance of the tool from the hole's vertical axis there: what decides an
+    insertion (the paper's distance from the hole centre)."""
     end_offset_mm: Vec3 | None
     hole_found: bool
     peg_inserted: bool | None
@@ -183,6 +187,7 @@ def run_record(
     end = task.truth_at_done or truth
     offset = None if end is None else _vec(np.subtract(end.tcp_mm, end.goal_mm))
     dist = None if offset is None else float(np.linalg.norm(offset))
+    axis = None if offset is None else float(np.linalg.norm(offset[:2]))
     per_it = None
     if task.task_time_s is not None and out.iterations > 0:
         per_it = task.task_time_s / out.iterations
@@ -196,6 +201,7 @@ def run_record(
         reason=out.reason,
         iterations=out.iterations,
         final_distance_mm=dist,
+        axis_offset_mm=axis,
         end_offset_mm=offset,
         hole_found=dist is not None and dist < found_mm,
         peg_inserted=(truth is not None and truth.peg_inserted) if insert_peg else None,
@@ -220,6 +226,8 @@ class Summary:
     pegs_inserted: int | None
     mean_distance_mm: float | None
     max_distance_mm: float | None
+    mean_axis_offset_mm: float | None
+    max_axis_offset_mm: float | None
     mean_iterations: float
     mean_s_per_iteration: float | None
     mean_wall_time_s: float
@@ -235,6 +243,7 @@ def _mean(values: Sequence[float | None]) -> float | None:
 def summarise(records: Sequence[RunRecord], found_mm: float, total_wall_time_s: float) -> Summary:
     """Counts and means over the runs; `contractors` counts in how many runs each unit served."""
     dists = [r.final_distance_mm for r in records if r.final_distance_mm is not None]
+    axes = [r.axis_offset_mm for r in records if r.axis_offset_mm is not None]
     inserting = [r.peg_inserted for r in records if r.peg_inserted is not None]
     return Summary(
         runs=len(records),
@@ -244,6 +253,8 @@ def summarise(records: Sequence[RunRecord], found_mm: float, total_wall_time_s: 
         pegs_inserted=sum(inserting) if inserting else None,
         mean_distance_mm=_mean(dists),
         max_distance_mm=max(dists) if dists else None,
+        mean_axis_offset_mm=_mean(axes),
+        max_axis_offset_mm=max(axes) if axes else None,
         mean_iterations=float(np.mean([r.iterations for r in records])) if records else 0.0,
         mean_s_per_iteration=_mean([r.s_per_iteration for r in records]),
         mean_wall_time_s=float(np.mean([r.wall_time_s for r in records])) if records else 0.0,

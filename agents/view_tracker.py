@@ -5,7 +5,7 @@ tracked. Nothing here knows true positions or camera matrices: only pixels.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -18,6 +18,53 @@ from netfusion.scenario import HsvRange
 def colour_spec(colour: HsvRange) -> ColourSpec:
     return ColourSpec(hue_lo=colour.hue_lo, hue_hi=colour.hue_hi, sat_lo=colour.sat_lo,
                       val_lo=colour.val_lo)
+
+
+def visible_circle(mask: np.ndarray, max_rms_px: float = 0.7) -> tuple[float, float, float] | None:
+    """Centre and radius (px) of the biggest blob of a mask read as a disc that something in
+    front may cut: the occluder's edge bites into the disc, so only outline points on the blob's
+    convex hull are the disc's own rim. None when those points are no circle (a blob that is not
+    round, or too little of its rim visible)."""
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return None
+    outline = max(contours, key=cv2.contourArea).reshape(-1, 2).astype(np.float64)
+    if len(outline) < MIN_RIM_POINTS:
+        return None
+    hull = cv2.convexHull(outline.astype(np.float32))
+    inside = np.array([cv2.pointPolygonTest(hull, (float(x), float(y)), True) for x, y in outline])
+    rim = outline[inside < HULL_TOLERANCE_PX]
+    for _ in range(3):  # drop the occluder's corners, which the hull still touches
+        if len(rim) < MIN_RIM_POINTS:
+            return None
+        cx, cy, r = _fit_circle(rim)
+        residual = np.hypot(rim[:, 0] - cx, rim[:, 1] - cy) - r
+        rim = rim[np.abs(residual) < 1.0]
+    if len(rim) < MIN_RIM_POINTS or _arc_span(rim, cx, cy) < np.pi:
+        return None
+    residual = np.hypot(rim[:, 0] - cx, rim[:, 1] - cy) - r
+    if float(np.sqrt(np.mean(residual**2))) > max_rms_px:
+        return None
+    return float(cx), float(cy), float(r)
+
+
+MIN_RIM_POINTS = 12
+HULL_TOLERANCE_PX = 0.75  # a pixelated arc lies within about half a pixel of its hull
+
+
+def _fit_circle(points: np.ndarray) -> tuple[float, float, float]:
+    """Algebraic least-squares circle (x - a)^2 + (y - b)^2 = r^2 through N x 2 points."""
+    x, y = points[:, 0], points[:, 1]
+    design = np.c_[2 * x, 2 * y, np.ones(len(x))]
+    (a, b, c), *_ = np.linalg.lstsq(design, x**2 + y**2, rcond=None)
+    return float(a), float(b), float(np.sqrt(max(c + a * a + b * b, 0.0)))
+
+
+def _arc_span(points: np.ndarray, cx: float, cy: float) -> float:
+    """The angle (rad) the points cover around a centre: 2 pi less the widest gap."""
+    angles = np.sort(np.arctan2(points[:, 1] - cy, points[:, 0] - cx))
+    gaps = np.diff(np.r_[angles, angles[0] + 2 * np.pi])
+    return float(2 * np.pi - gaps.max())
 
 
 class ColourCentroid:
@@ -91,10 +138,25 @@ class ViewTracker:
         self._target_at = target.position_px if target.ok else None
         if self._tool is None:
             return ViewTracks(self._discover(image), target)
-        tool = self._tool.update(image, self._tool_at)
+        tool = self._round_centre(image, self._tool.update(image, self._tool_at))
         if tool.ok:
             self._tool_at = tool.position_px
         return ViewTracks(tool, target)
+
+    def _round_centre(self, image: np.ndarray, track: Track) -> Track:
+        """A round tool's centre from its rim: the centroid of what is visible slides away from
+        whatever hides part of it (the wrist above a ball, in a view from above)."""
+        if not track.ok or self._tool is None or track.position_px is None:
+            return track
+        x, y = track.position_px
+        h, w = image.shape[:2]
+        half = self.window_px // 2
+        x0, y0 = max(0, int(x) - half), max(0, int(y) - half)
+        x1, y1 = min(w, int(x) + half + 1), min(h, int(y) + half + 1)
+        circle = visible_circle(self._tool.spec.mask_bgr(image[y0:y1, x0:x1]))
+        if circle is None:
+            return track
+        return replace(track, position_px=(x0 + circle[0], y0 + circle[1]))
 
     def _discover(self, image: np.ndarray) -> Track | None:
         """Compare with the reference frame; learn the tool's appearance once it has moved."""
@@ -109,6 +171,7 @@ class ViewTracker:
             return None
         self._tool = BlobTracker(learnt.spec, window=self.window_px,
                                  expected_area_px=learnt.area_px)
-        self._tool_at = learnt.position_px
         self._reference = None
-        return Track(learnt.position_px, 1.0, "ok")
+        found = self._round_centre(image, Track(learnt.position_px, 1.0, "ok"))
+        self._tool_at = found.position_px
+        return found

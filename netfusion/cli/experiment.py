@@ -69,13 +69,15 @@ def _mm(v: float | None) -> str:
 
 
 def _table(exp) -> str:
-    lines = [f"{'run':>4} {'ok':>3} {'it':>4} {'dist mm':>8} {'found':>5} {'peg':>4} {'s/it':>6}  reason"]
+    lines = [f"{'run':>4} {'ok':>3} {'it':>4} {'dist mm':>8} {'axis mm':>8} {'found':>5} "
+             f"{'peg':>4} {'s/it':>6}  reason"]
     for r in exp.records:
         peg = "-" if r.peg_inserted is None else ("yes" if r.peg_inserted else "no")
         per_it = "-" if r.s_per_iteration is None else f"{r.s_per_iteration:.3f}"
         lines.append(
             f"{r.index:>4} {'yes' if r.success else 'NO':>3} {r.iterations:>4} "
-            f"{_mm(r.final_distance_mm):>8} {'yes' if r.hole_found else 'no':>5} {peg:>4} "
+            f"{_mm(r.final_distance_mm):>8} {_mm(r.axis_offset_mm):>8} "
+            f"{'yes' if r.hole_found else 'no':>5} {peg:>4} "
             f"{per_it:>6}  {r.reason}"
         )
     s = exp.summary
@@ -84,7 +86,9 @@ def _table(exp) -> str:
     lines += [
         f"succeeded {s.succeeded} of {s.runs}; holes found (< {s.found_below_mm:g} mm) "
         f"{s.holes_found} of {s.runs}; pegs inserted: {pegs}",
-        f"final distance mean {_mm(s.mean_distance_mm)} mm, max {_mm(s.max_distance_mm)} mm; "
+        f"final 3D distance to the goal mean {_mm(s.mean_distance_mm)} mm, max "
+        f"{_mm(s.max_distance_mm)} mm; off the hole axis mean {_mm(s.mean_axis_offset_mm)} mm, "
+        f"max {_mm(s.max_axis_offset_mm)} mm; "
         f"mean iterations {s.mean_iterations:.1f}; mean time per iteration {per_it}",
         f"wall time {s.total_wall_time_s:.1f} s in all, {s.mean_wall_time_s:.1f} s per run; "
         "contractors (runs served): "
