@@ -147,6 +147,10 @@ def main() -> int:
         start_recorder(cell, "recorder2", cut)
         names = start_publishers(cell, args.publishers, args.seconds)
         started_ns = time.time_ns()
+        empty = cut.stat().st_size if cut.exists() else 0
+        deadline = time.monotonic() + 30.0
+        while (not cut.exists() or cut.stat().st_size <= empty) and time.monotonic() < deadline:
+            time.sleep(0.05)  # the first chunk is on disk: the publishers are up
         time.sleep(args.seconds / 2)
         kill_ns = time.time_ns()
         cell.kill("recorder2")
@@ -161,13 +165,15 @@ def main() -> int:
         done = subprocess.run(cmd, capture_output=True, text=True, check=False)
         recover_s = time.monotonic() - t
         count, last_ns, gaps, _ = recorded(fixed)
-        lost_s = (kill_ns - max(last_ns, started_ns)) / 1e9
+        # What a kill loses is the time between the last message that survived and the kill;
+        # publishers take a second or two to start, so time from their launch says nothing.
+        lost_s = (kill_ns - last_ns) / 1e9 if count else (kill_ns - started_ns) / 1e9
         before = sent * (kill_ns - started_ns) / 1e9 / args.seconds
         print(f"  SIGKILL at half time: recover exit {done.returncode} in {recover_s:.2f} s, "
-              f"{count} messages indexed of ~{before:.0f} sent before the kill, the last "
-              f"{lost_s:.2f} s before the kill, "
+              f"{count} messages indexed (at most ~{before:.0f} sent before the kill, counted "
+              f"from the publishers' launch), the last {lost_s:.2f} s before the kill lost, "
               f"streams with gaps {len(gaps)}")
-        ok = not gaps and rc == 0 and done.returncode == 0 and lost_s <= 1.0 + 0.3
+        ok = count > 0 and not gaps and rc == 0 and done.returncode == 0 and lost_s <= 1.0 + 0.3
         print("OK" if ok else "FAILED")
         return 0 if ok else 1
 
