@@ -181,7 +181,7 @@ def _insert(config: zenoh.Config, key: str, value: Any) -> None:
         raise ConfigError(f"zenoh setting {key}={value!r} refused: {exc}") from None
 
 
-def zenoh_config(net: NetworkConfig, mode: Mode) -> zenoh.Config:
+def zenoh_config(net: NetworkConfig, mode: Mode, connect_timeout_ms: int = -1) -> zenoh.Config:
     """The session configuration for `mode`: explicit endpoints, no scouting, waiting connects."""
     config = zenoh.Config() if net.zenoh_config is None else _load_zenoh_file(net.zenoh_config)
     _insert(config, "mode", mode)
@@ -195,7 +195,7 @@ def zenoh_config(net: NetworkConfig, mode: Mode) -> zenoh.Config:
     else:
         _insert(config, "connect/endpoints", net.connect)
         # A client waits for its router for ever and reconnects after the router restarts.
-        _insert(config, "connect/timeout_ms", -1)
+        _insert(config, "connect/timeout_ms", connect_timeout_ms)
         _insert(config, "connect/exit_on_failure", False)
         _insert(config, "connect/retry", _RETRY)
         if mode == "client":
@@ -214,12 +214,14 @@ def router_config(net: NetworkConfig) -> zenoh.Config:
 
 
 @contextmanager
-def open_session(net: NetworkConfig, *, mode: Mode = "client") -> Iterator[zenoh.Session]:
+def open_session(
+    net: NetworkConfig, *, mode: Mode = "client", connect_timeout_ms: int = -1
+) -> Iterator[zenoh.Session]:
     """An open session that is always closed, so callback subscribers never hang the exit.
 
     A client session opens at once even when no router is up yet; see `wait_connected`.
     """
-    config = zenoh_config(net, mode)
+    config = zenoh_config(net, mode, connect_timeout_ms)
     try:
         session = zenoh.open(config)
     except Exception as exc:  # e.g. a listen endpoint already in use

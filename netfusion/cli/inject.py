@@ -68,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
             )
     except ProtocolError as e:
         raise ConfigError(f"bad fault: {e.reason} (faults: {KINDS})") from None
-    with open_session(net) as session:
+    # A router that refuses our credentials would otherwise keep a waiting client for ever.
+    with open_session(net, connect_timeout_ms=int(args.wait * 1000)) as session:
         if not wait_connected(session, args.wait):
             print(f"netfusion inject: no router at {', '.join(net.connect)}")
             return EXIT_RUNTIME
