@@ -1,0 +1,191 @@
+"""The fault matrix: every fault a camera, a sensor unit or a unit's process can show, at the
+start of the task and mid-task, in a cell of three contractors and one spare (real processes,
+a real router, the kinematic world). Every run must end within its deadline, with success or
+with the clear reason that fewer than two usable cameras remain.
+
+One run per cell under pytest; `python tests/test_fault_matrix.py --runs N` runs every cell N
+times and prints the success rate per cell as a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from test_cell import cell, records, run_netfusion, scenario_file, wait_iteration, with_changes
+from test_faults_runtime import (
+    CAMERA_FAULTS,
+    FEWER_THAN_TWO,
+    SENSOR_FAULTS,
+    assert_ended_well,
+    first_contractor,
+)
+
+from agents.cell_runner import CellOutcome, Watcher
+from agents.launcher import Cell
+from netfusion.cli.inject import parse_params
+from netfusion.scenario import ScriptedFault
+
+SCENARIO = "matrix_four.yaml"
+AT_START_CAMERA = "cam-xz"
+"""The camera hit at the start: its unit has not bid yet, so a fault there shapes the tender."""
+MID_ITERATION = 3
+PROCESS_SIGNALS = {"sigkill": signal.SIGKILL, "sigstop": signal.SIGSTOP, "sigterm": signal.SIGTERM}
+"""SIGTERM makes a unit close its Zenoh session (its token goes at once); SIGSTOP freezes it
+with the session open, noticed at the lease or the measurement deadline."""
+LOST_KINDS = {"leave", "cancel", "failure", "timeout", "innovation"}
+
+
+@dataclass(frozen=True)
+class Case:
+    level: str  # camera, sensor or process
+    fault: str
+    timing: str  # start or mid
+
+    @property
+    def name(self) -> str:
+        return f"{self.level}-{self.fault}-{self.timing}"
+
+
+def all_cases() -> list[Case]:
+    faults = [("camera", f) for f in sorted(CAMERA_FAULTS) if f != "clear"]
+    faults += [("sensor", f) for f in sorted(SENSOR_FAULTS)]
+    faults += [("process", f) for f in PROCESS_SIGNALS]
+    return [Case(level, fault, timing) for level, fault in faults for timing in ("start", "mid")]
+
+
+def signal_unit(cell_: Cell, watcher: Watcher, unit: str, signum: int) -> None:
+    """Signal a unit's process by PID; a stopped one is continued once the task has ended, so
+    that it can be reaped."""
+    process = cell_.process(f"sensor-{unit.removeprefix('unit-')}")
+    os.kill(process.pid, signum)
+    if signum == signal.SIGSTOP:
+        def resume() -> None:
+            watcher.done.wait()
+            if process.poll() is None:
+                os.kill(process.pid, signal.SIGCONT)
+
+        threading.Thread(target=resume, name="sigcont", daemon=True).start()
+
+
+def inject_argv(case: Case, unit: str) -> list[str]:
+    if case.level == "camera":
+        return [unit.removeprefix("unit-"), case.fault, *CAMERA_FAULTS[case.fault]]
+    return [unit, case.fault, *SENSOR_FAULTS[case.fault], "--level", "sensor"]
+
+
+def run_case(case: Case, run_dir: Path) -> tuple[CellOutcome, dict[str, object]]:
+    """One cell with the case's fault; what was hit (unit, wall-clock stamp, exit code)."""
+    scenario = scenario_file(SCENARIO)
+    hit: dict[str, object] = {}
+    if case.level == "camera" and case.timing == "start":
+        params = parse_params(CAMERA_FAULTS[case.fault])
+        scripted = ScriptedFault(camera=AT_START_CAMERA, fault=case.fault, params=params)
+        scenario = with_changes(scenario, faults=[scripted.model_dump()])
+        hit["unit"] = f"unit-{AT_START_CAMERA}"
+
+    def during(cell_: Cell, watcher: Watcher) -> None:
+        if case.level == "camera" and case.timing == "start":
+            return
+        if case.timing == "mid":
+            assert wait_iteration(watcher, MID_ITERATION), "the task ended before the fault"
+            unit = first_contractor(watcher)
+        elif case.level == "process":
+            assert wait_iteration(watcher, 0), "no telemetry"
+            unit = first_contractor(watcher)
+        else:
+            unit = f"unit-{AT_START_CAMERA}"  # before its first measurement
+        hit["unit"], hit["ns"] = unit, time.time_ns()
+        if case.level == "process":
+            signal_unit(cell_, watcher, unit, PROCESS_SIGNALS[case.fault])
+        else:
+            hit["rc"] = run_netfusion(cell_, "inject", ["inject", *inject_argv(case, unit)])
+
+    return cell(scenario, run_dir, during=during), hit
+
+
+def assert_fault_landed(case: Case, out: CellOutcome, hit: dict[str, object]) -> None:
+    """The fault really reached the cell, and mid-task faults came before the result."""
+    unit = str(hit["unit"])
+    run_dir = Path(out.run_dir)
+    if case.level == "camera" and case.timing == "start":
+        sim_log = (run_dir / "logs" / "sim.log").read_text(encoding="utf-8")
+        assert f"scripted fault {case.fault} on {AT_START_CAMERA} at 0" in sim_log, sim_log[-500:]
+        return
+    rec = Path(str(out.recording))
+    if case.level == "process":
+        code = out.exit_codes[f"sensor-{unit.removeprefix('unit-')}"]
+        expected = {"sigkill": -signal.SIGKILL, "sigterm": 0}.get(case.fault)
+        assert expected is None or code == expected, code
+        lost = {e["unit_id"] for e in out.events if e["kind"] in LOST_KINDS}
+        assert unit in lost or not out.success, (unit, out.events)
+    else:
+        assert hit.get("rc") == 0, hit
+        key = f"/cam/{unit.removeprefix('unit-')}/fault" if case.level == "camera" else (
+            f"/sensor/{unit}/fault"
+        )
+        faults = records(rec, key)
+        assert [f["fault"] for f in faults] == [case.fault], faults
+    if case.timing == "mid":
+        result = records(rec, "/result")
+        assert result and result[0]["stamp_ns"] > int(str(hit["ns"])), "the fault came after the task"
+
+
+CASES = all_cases()
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_fault_matrix(tmp_path: Path, case: Case) -> None:
+    out, hit = run_case(case, tmp_path / "run")
+    print(case.name, out.success, out.reason, out.iterations, f"{out.wall_time_s:.1f} s")
+    assert_ended_well(out, scenario_file(SCENARIO).contracts.task_deadline_s)
+    assert_fault_landed(case, out, hit)
+
+
+def matrix_table(results: dict[Case, list[CellOutcome]]) -> str:
+    """Markdown: successes per (fault, timing); clear 'fewer than two cameras' ends counted apart."""
+    def cell_text(outs: list[CellOutcome]) -> str:
+        ok = sum(o.success for o in outs)
+        clear = sum(not o.success and FEWER_THAN_TWO in o.reason for o in outs)
+        text = f"{ok}/{len(outs)}"
+        return text + (f" (+{clear} fewer than two cameras)" if clear else "")
+
+    rows = ["| level | fault | at start | mid-task |", "|---|---|---|---|"]
+    for level, fault in dict.fromkeys((c.level, c.fault) for c in results):
+        by_timing = {c.timing: o for c, o in results.items() if (c.level, c.fault) == (level, fault)}
+        start, mid = cell_text(by_timing["start"]), cell_text(by_timing["mid"])
+        rows.append(f"| {level} | {fault} | {start} | {mid} |")
+    return "\n".join(rows)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description="Run the fault matrix N times per cell.")
+    parser.add_argument("--runs", type=int, default=2)
+    parser.add_argument("--only", default="", help="run the cases whose name contains this")
+    args = parser.parse_args()
+    results: dict[Case, list[CellOutcome]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for case in (c for c in CASES if args.only in c.name):
+            for n in range(args.runs):
+                try:
+                    out, _ = run_case(case, Path(tmp) / f"{case.name}-{n}")
+                except AssertionError as e:  # the task ended before a mid-task fault could land
+                    print(f"{case.name} run {n}: {e}", flush=True)
+                    continue
+                results.setdefault(case, []).append(out)
+                print(f"{case.name} run {n}: {out.success} {out.reason} ({out.wall_time_s:.1f} s)",
+                      flush=True)
+    complete = {c: o for c, o in results.items()
+                if Case(c.level, c.fault, "start") in results and Case(c.level, c.fault, "mid") in results}
+    print(matrix_table(complete))
+
+
+if __name__ == "__main__":
+    main()
