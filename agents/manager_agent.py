@@ -113,23 +113,24 @@ class ManagerAgent:
         """Take a Contract Net transition: keep the book, log events, deliver its messages."""
         self.book = step.book
         self._note(*step.events)
-        for msg in step.messages:
-            if isinstance(msg, AcceptProposal | RejectProposal | Cancel):
-                self._deliver(msg)
+        self._deliver([m for m in step.messages if isinstance(m, AcceptProposal | RejectProposal | Cancel)])
 
-    def _deliver(self, msg: AcceptProposal | RejectProposal | Cancel) -> None:
-        if msg.unit_id not in self.alive:
-            return  # a vanished unit cannot hear it; its contract is already gone here
-        answers = self.io.ask(
-            self.io.keys.sensor_contract(msg.unit_id),
-            msg,
+    def _deliver(self, messages: list[AcceptProposal | RejectProposal | Cancel]) -> None:
+        """Send awards, rejections and cancels to their units all at once; take the agrees."""
+        # A vanished unit cannot hear it; its contract is already gone here.
+        messages = [m for m in messages if m.unit_id in self.alive]
+        if not messages:
+            return
+        answers = self.io.ask_many(
+            [(self.io.keys.sensor_contract(m.unit_id), m) for m in messages],
             Agree,
             timeout_s=self.terms.award_timeout_ms / 1000,
             topic="contract",
         )
-        if isinstance(msg, AcceptProposal):
-            for _, agree in answers:
-                self.apply(self.book.on_agree(agree, time.time_ns()))
+        for msg, got in zip(messages, answers, strict=True):
+            if isinstance(msg, AcceptProposal):
+                for _, agree in got:
+                    self.apply(self.book.on_agree(agree, time.time_ns()))
 
     # --- Contract Net -----------------------------------------------------------------------
     def _presence(self) -> None:

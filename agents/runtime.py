@@ -8,7 +8,6 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import zenoh
@@ -19,20 +18,23 @@ from protocol.codec import decode, encode, payload_as_json
 M = TypeVar("M", bound=Message)
 
 
-@dataclass(frozen=True)
 class Request:
     """A query being answered; replies go out on the queryable's own (concrete) key, so that
     replies of several units to one wildcard query stay distinct."""
 
-    query: zenoh.Query
-    key: str
+    def __init__(self, query: zenoh.Query, key: str) -> None:
+        self.query, self.key = query, key
+        self._closed = False
 
     def answer(self, msg: Message) -> None:
         self.query.reply(self.key, encode(msg))
 
     def close(self) -> None:
-        """Finish the query now (a reply sent later from another thread needs this)."""
-        self.query.drop()
+        """Finish the query now, so the asker need not wait for what the answerer does next
+        (a reply sent later from another thread needs this too); closing twice is harmless."""
+        if not self._closed:
+            self._closed = True
+            self.query.drop()
 
 
 class AgentIO:

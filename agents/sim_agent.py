@@ -93,6 +93,7 @@ class SimAgent:
             tcp_mm=ex.tcp_mm,
             settled_ns=time.time_ns(),
         )
+        query.close()  # the manager's move ends here, not after the frames below
         self.publish_frames()
         self.publish_truth()
 
@@ -124,6 +125,7 @@ class SimAgent:
             depth_mm=depth,
             tcp_mm=tcp,
         )
+        query.close()
         self.publish_frames()
         self.publish_truth()
 
