@@ -33,15 +33,16 @@ def visible_circle(mask: np.ndarray, max_rms_px: float = 0.7) -> tuple[float, fl
         return None
     hull = cv2.convexHull(outline.astype(np.float32))
     inside = np.array([cv2.pointPolygonTest(hull, (float(x), float(y)), True) for x, y in outline])
-    rim = outline[inside < HULL_TOLERANCE_PX]
+    on_hull = outline[inside < HULL_TOLERANCE_PX]
+    rim = on_hull
     for _ in range(3):  # drop the occluder's corners, which the hull still touches
         if len(rim) < MIN_RIM_POINTS:
             return None
         cx, cy, r = _fit_circle(rim)
         residual = np.hypot(rim[:, 0] - cx, rim[:, 1] - cy) - r
         rim = rim[np.abs(residual) < 1.0]
-    if len(rim) < MIN_RIM_POINTS or _arc_span(rim, cx, cy) < np.pi:
-        return None
+    if len(rim) < max(MIN_RIM_POINTS, ROUND_SHARE * len(on_hull)) or _arc_span(rim, cx, cy) < np.pi:
+        return None  # a corner-cut blob: too few of its hull points lie on one circle
     residual = np.hypot(rim[:, 0] - cx, rim[:, 1] - cy) - r
     if float(np.sqrt(np.mean(residual**2))) > max_rms_px:
         return None
@@ -50,6 +51,7 @@ def visible_circle(mask: np.ndarray, max_rms_px: float = 0.7) -> tuple[float, fl
 
 MIN_RIM_POINTS = 12
 HULL_TOLERANCE_PX = 0.75  # a pixelated arc lies within about half a pixel of its hull
+ROUND_SHARE = 0.7  # of the hull's outline points, the share a round blob keeps on its circle
 
 
 def _fit_circle(points: np.ndarray) -> tuple[float, float, float]:

@@ -1,5 +1,6 @@
 """The rendered cell end to end: peg inserted, recording with pictures and poses that replays,
-no agent of the method hears ground truth, and an image fault mid-task."""
+no agent of the method hears ground truth, and an image fault mid-task; and the tool's image
+centre, which the wrist half hides in views from above."""
 
 from __future__ import annotations
 
@@ -8,13 +9,24 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
+import numpy as np
+import pybullet as p
+import pytest
 from mcap.reader import make_reader
 
 from agents.cell_runner import run_cell
 from agents.launcher import Cell, free_tcp_port
+from agents.tracking import ColourSpec
+from agents.view_tracker import ViewTracker, colour_spec, visible_circle
 from agents.zenoh_session import open_session, wait_connected
 from netfusion.scenario import ScriptedFault, load_scenario
 from recordings import TRANSFORM_TOPIC
+from sim.pybullet_backend import PybulletBackend, encode_image
+from sim.render import project_mm
+
+SPHERE_ABOVE_TIP_M = 0.0625  # the tool sphere's centre above the peg tip (sim/puma.py)
+RED = ColourSpec(hue_lo=170, hue_hi=8, sat_lo=120, val_lo=60)  # the tool sphere
 
 
 def _schemas(path: str) -> dict[str, set[str]]:
@@ -89,3 +101,83 @@ def test_method_agents_neither_hear_truth_nor_import_the_renderer(tmp_path: Path
     run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip() == "[]"
+
+
+def _disc(centre: tuple[float, float], radius: float, bite: bool) -> np.ndarray:
+    """A disc drawn with sub-pixel precision; `bite`: an ellipse in front hides its top."""
+    shift, scale = 4, 16
+    mask = np.zeros((100, 100), np.uint8)
+    cx, cy = round(centre[0] * scale), round(centre[1] * scale)
+    cv2.circle(mask, (cx, cy), round(radius * scale), 255, -1, cv2.LINE_8, shift)
+    if bite:
+        cv2.ellipse(mask, (cx, cy - round(radius * scale)), (round(1.2 * radius * scale),
+                    round(0.7 * radius * scale)), 0, 0, 360, 0, -1, cv2.LINE_8, shift)
+    return mask
+
+
+@pytest.mark.parametrize("bite", [False, True])
+def test_visible_circle_finds_a_partly_hidden_disc_centre(bite: bool) -> None:
+    mask = _disc((40.3, 50.7), 9.0, bite)
+    circle = visible_circle(mask)
+    assert circle is not None
+    assert np.hypot(circle[0] - 40.3, circle[1] - 50.7) < 0.3, circle
+    assert abs(circle[2] - 9.0) < 0.8
+    if bite:  # the centroid of what is left is pulled away from the bite
+        ys, _ = np.nonzero(mask)
+        assert ys.mean() - 50.7 > 1.5
+
+
+def test_visible_circle_refuses_blobs_that_are_not_round() -> None:
+    square = np.zeros((100, 100), np.uint8)
+    cv2.rectangle(square, (30, 30), (50, 50), 255, -1)
+    ellipse = np.zeros((100, 100), np.uint8)
+    cv2.ellipse(ellipse, ((50, 50), (30, 14), 20), 255, -1)
+    half = _disc((50.0, 50.0), 12.0, False)
+    half[:50] = 0  # less than half the rim left
+    for mask in (square, ellipse, half, np.zeros((100, 100), np.uint8)):
+        assert visible_circle(mask) is None
+
+
+def _sphere_mm(backend: PybulletBackend) -> np.ndarray:
+    w = backend.world
+    state = p.getLinkState(w.arm, w.tcp_link, computeForwardKinematics=True,
+                           physicsClientId=w.client)
+    rot = np.reshape(p.getMatrixFromQuaternion(state[5]), (3, 3))
+    return (np.asarray(state[4]) + rot @ np.array([0.0, 0.0, -SPHERE_ABOVE_TIP_M])) * 1000.0
+
+
+def test_tracked_tool_is_the_sphere_centre_in_rendered_views() -> None:
+    """Found from its motion, then tracked at the goal, where the wrist hides the ball's top:
+    within half a pixel of the projected sphere centre in every view, far nearer than the
+    plain centroid of its colour."""
+    scenario = load_scenario("pybullet")
+    backend = PybulletBackend(scenario)
+    try:
+        trackers = {c: ViewTracker(colour_spec(scenario.tracking.target_colour))
+                    for c in backend.cameras}
+
+        def frames() -> dict[str, np.ndarray]:
+            return {c: cv2.imdecode(np.frombuffer(encode_image(backend.render(c), "jpeg"),
+                                                  np.uint8), cv2.IMREAD_COLOR)
+                    for c in backend.cameras}
+
+        for image_by_cam in (frames(), None):
+            if image_by_cam is None:
+                for k in range(4):  # the IK closes the remaining error in a few moves
+                    backend.move(backend.goal_mm - backend.tcp, now_s=10.0 * (k + 1))
+                image_by_cam = frames()
+            for cam, image in image_by_cam.items():
+                trackers[cam].update(image)
+        assert np.linalg.norm(backend.goal_mm - backend.tcp) < 1.0
+        images = frames()
+        for cam, image in images.items():
+            tracks = trackers[cam].update(image)
+            assert tracks.tool is not None and tracks.tool.ok, (cam, tracks)
+            truth = project_mm(backend.cameras[cam], _sphere_mm(backend)[None])[0]
+            error = np.hypot(*np.subtract(tracks.tool.position_px, truth))
+            ys, xs = np.nonzero(RED.mask_bgr(image))
+            centroid_error = np.hypot(xs.mean() - truth[0], ys.mean() - truth[1])
+            assert error < 0.5, (cam, error)
+            assert centroid_error > 2 * error, (cam, centroid_error, error)
+    finally:
+        backend.close()

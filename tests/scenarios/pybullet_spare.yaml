@@ -1,0 +1,37 @@
+# The rendered cell with a spare: the three views of `pybullet` and a fourth, low one from the
+# +x side; the manager contracts three, the fourth waits as a spare for a camera that fails.
+name: pybullet-spare
+backend: pybullet
+seed: 3
+robot:
+  start_mm: [470.0, -60.0, 240.0]
+  max_step_mm: 250.0
+  workspace_min_mm: [200.0, -450.0, 5.0]
+  workspace_max_mm: [850.0, 450.0, 650.0]
+target:
+  position_mm: [550.0, 100.0, 60.0]   # the hole centre on the cube's top face (x, y place the cube)
+cameras:
+  - {id: cam0, eye_mm: [1299.8, -1083.6, 783.9], look_at_mm: [520.0, 30.0, 150.0]}
+  - {id: cam1, eye_mm: [1706.9, 348.0, 1010.4], look_at_mm: [520.0, 30.0, 150.0]}
+  - {id: cam2, eye_mm: [986.0, 1310.4, 645.9], look_at_mm: [520.0, 30.0, 150.0]}
+  - {id: cam3, eye_mm: [1944.7, -488.5, 472.3], look_at_mm: [520.0, 30.0, 150.0]}
+contracts:
+  max_contractors: 3
+  staffing_timeout_s: 40.0   # first renders are slow; units bid once they track
+tracking:
+  target_colour: {hue_lo: 18, hue_hi: 38, sat_lo: 100, val_lo: 150}   # the yellow rim
+servo:
+  # d_rel: the tracked tool point (the centre of the red tool sphere, 62.5 mm above the peg
+  # tip) goes this far above the tracked target point (the rim's centroid, the hole centre),
+  # which leaves the peg tip 25 mm above the hole.
+  goal_offset_mm: [0.0, 0.0, 87.5]
+  # The vertical test move first, upwards (never into the cube): the offset is projected with
+  # what it taught, and perspective makes that less wrong the nearer the hole axis it was made.
+  test_moves_mm: [[0.0, 0.0, 50.0], [50.0, 0.0, 0.0], [0.0, 50.0, 0.0]]
+  criterion: {estimate_mm: 1.0}
+insert_peg: true
+insert_depth_mm: 60.0
+insert_force_n: 20.0
+render:
+  encoding: jpeg
+  hover_mm: 25.0
