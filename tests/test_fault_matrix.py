@@ -19,7 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from test_cell import cell, records, run_netfusion, scenario_file, wait_iteration, with_changes
+import zenoh
+from test_cell import cell, records, scenario_file, wait_iteration, with_changes
 from test_faults_runtime import (
     CAMERA_FAULTS,
     FEWER_THAN_TWO,
@@ -30,8 +31,12 @@ from test_faults_runtime import (
 
 from agents.cell_runner import CellOutcome, Watcher
 from agents.launcher import Cell
+from agents.zenoh_session import open_session, wait_connected
 from netfusion.cli.inject import parse_params
 from netfusion.scenario import ScriptedFault
+from protocol import CameraFault, SensorFault, Stamper
+from protocol.codec import encode
+from protocol.keys import Keys
 
 SCENARIO = "matrix_four.yaml"
 AT_START_CAMERA = "cam-xz"
@@ -75,10 +80,19 @@ def signal_unit(cell_: Cell, watcher: Watcher, unit: str, signum: int) -> None:
         threading.Thread(target=resume, name="sigcont", daemon=True).start()
 
 
-def inject_argv(case: Case, unit: str) -> list[str]:
-    if case.level == "camera":
-        return [unit.removeprefix("unit-"), case.fault, *CAMERA_FAULTS[case.fault]]
-    return [unit, case.fault, *SENSOR_FAULTS[case.fault], "--level", "sensor"]
+def publish_fault(
+    session: zenoh.Session, keys: Keys, level: str, unit: str, fault: str, params: dict[str, float]
+) -> None:
+    """What `netfusion inject` sends, from a session already open: to the unit's camera (camera
+    level) or to the unit itself (sensor level)."""
+    stamper = Stamper("matrix")
+    if level == "camera":
+        camera = unit.removeprefix("unit-")
+        msg = stamper.make(CameraFault, camera_id=camera, fault=fault, params=params)
+        session.put(keys.cam_fault(camera), encode(msg))
+    else:
+        msg = stamper.make(SensorFault, unit_id=unit, fault=fault, params=params)
+        session.put(keys.sensor_fault(unit), encode(msg))
 
 
 def run_case(case: Case, run_dir: Path) -> tuple[CellOutcome, dict[str, object]]:
@@ -94,19 +108,24 @@ def run_case(case: Case, run_dir: Path) -> tuple[CellOutcome, dict[str, object]]
     def during(cell_: Cell, watcher: Watcher) -> None:
         if case.level == "camera" and case.timing == "start":
             return
-        if case.timing == "mid":
-            assert wait_iteration(watcher, MID_ITERATION), "the task ended before the fault"
-            unit = first_contractor(watcher)
-        elif case.level == "process":
-            assert wait_iteration(watcher, 0), "no telemetry"
-            unit = first_contractor(watcher)
-        else:
-            unit = f"unit-{AT_START_CAMERA}"  # before its first measurement
-        hit["unit"], hit["ns"] = unit, time.time_ns()
-        if case.level == "process":
-            signal_unit(cell_, watcher, unit, PROCESS_SIGNALS[case.fault])
-        else:
-            hit["rc"] = run_netfusion(cell_, "inject", ["inject", *inject_argv(case, unit)])
+        # Opened before the wait: a fault must land at once, not after a process has started.
+        with open_session(cell_.net) as session:
+            assert wait_connected(session, 10.0)
+            if case.timing == "mid":
+                assert wait_iteration(watcher, MID_ITERATION), "the task ended before the fault"
+                unit = first_contractor(watcher)
+            elif case.level == "process":
+                assert wait_iteration(watcher, 0), "no telemetry"
+                unit = first_contractor(watcher)
+            else:
+                unit = f"unit-{AT_START_CAMERA}"  # before its first measurement
+            hit["unit"], hit["ns"] = unit, time.time_ns()
+            if case.level == "process":
+                signal_unit(cell_, watcher, unit, PROCESS_SIGNALS[case.fault])
+            else:
+                table = CAMERA_FAULTS if case.level == "camera" else SENSOR_FAULTS
+                params = parse_params(table[case.fault])
+                publish_fault(session, cell_.net.keys, case.level, unit, case.fault, params)
 
     return cell(scenario, run_dir, during=during), hit
 
@@ -127,12 +146,12 @@ def assert_fault_landed(case: Case, out: CellOutcome, hit: dict[str, object]) ->
         lost = {e["unit_id"] for e in out.events if e["kind"] in LOST_KINDS}
         assert unit in lost or not out.success, (unit, out.events)
     else:
-        assert hit.get("rc") == 0, hit
         key = f"/cam/{unit.removeprefix('unit-')}/fault" if case.level == "camera" else (
             f"/sensor/{unit}/fault"
         )
         faults = records(rec, key)
         assert [f["fault"] for f in faults] == [case.fault], faults
+        hit["ns"] = faults[0]["stamp_ns"]
     if case.timing == "mid":
         result = records(rec, "/result")
         assert result and result[0]["stamp_ns"] > int(str(hit["ns"])), "the fault came after the task"
@@ -182,9 +201,14 @@ def main() -> None:
                 results.setdefault(case, []).append(out)
                 print(f"{case.name} run {n}: {out.success} {out.reason} ({out.wall_time_s:.1f} s)",
                       flush=True)
-    complete = {c: o for c, o in results.items()
-                if Case(c.level, c.fault, "start") in results and Case(c.level, c.fault, "mid") in results}
-    print(matrix_table(complete))
+            if case.timing == "mid":  # a table so far, so that a cut-short run still reports
+                print(matrix_table(complete_rows(results)), flush=True)
+
+
+def complete_rows(results: dict[Case, list[CellOutcome]]) -> dict[Case, list[CellOutcome]]:
+    """The results of faults run at both timings."""
+    return {c: o for c, o in results.items()
+            if {Case(c.level, c.fault, t) for t in ("start", "mid")} <= results.keys()}
 
 
 if __name__ == "__main__":
