@@ -25,6 +25,7 @@ contracts:
   max_contractors: 4
   staffing_timeout_s: 40.0   # first renders are slow; units bid once they track
   move_timeout_ms: 20000     # the force-guarded insertion steps the physics for seconds on a busy host
+  measure_timeout_ms: 3000   # a frame newer than the move: rendered, encoded, decoded and tracked
 tracking:
   target_colour: {hue_lo: 18, hue_hi: 38, sat_lo: 100, val_lo: 150}   # the yellow rim
 servo:
