@@ -46,6 +46,7 @@ from protocol import (
 
 MIN_CONTRACTORS = 2  # the fusion equation needs two views
 MAX_REVEALS = 3  # moves that show the tool to units that have not found it
+RESULT_WAIT_S = 10.0  # how long the result waits for a subscriber (a router coming back)
 
 
 @dataclass
@@ -388,6 +389,7 @@ class ManagerAgent:
 
     def _end(self, success: bool, reason: str) -> Outcome:
         out = Outcome(success, reason, self.servo.iteration, tuple(self._active()), list(self.events))
+        self._await_result_subscriber()
         self.io.publish(
             self.io.keys.manager_result(self.io.id),
             TaskResult,
@@ -402,6 +404,19 @@ class ManagerAgent:
         for unit in list(self._active()):
             self.apply(self.book.cancel(unit, "task ended", time.time_ns()))
         return out
+
+
+    def _await_result_subscriber(self) -> None:
+        """A result put while the router is away is lost for good: wait (bounded) until someone
+        subscribes to it again. In a running cell the recorder and watchers always do."""
+        publisher = self.io.session.declare_publisher(self.io.keys.manager_result(self.io.id))
+        try:
+            deadline = time.monotonic() + RESULT_WAIT_S
+            while not publisher.matching_status.matching and time.monotonic() < deadline:
+                if self.stop.wait(0.02):
+                    return
+        finally:
+            publisher.undeclare()
 
 
 def run_manager(
