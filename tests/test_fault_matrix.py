@@ -80,6 +80,17 @@ def signal_unit(cell_: Cell, watcher: Watcher, unit: str, signum: int) -> None:
         threading.Thread(target=resume, name="sigcont", daemon=True).start()
 
 
+def wait_contracted(watcher: Watcher, timeout_s: float = 60.0) -> str:
+    """The first contractor as soon as telemetry names one (early telemetry may name none)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not watcher.done.is_set():
+        with watcher.lock:
+            if watcher.contractors and watcher.contractors[-1]["ids"]:
+                return str(watcher.contractors[-1]["ids"][0])
+        time.sleep(0.02)
+    raise AssertionError("no contractor named before the task ended")
+
+
 def publish_fault(
     session: zenoh.Session, keys: Keys, level: str, unit: str, fault: str, params: dict[str, float]
 ) -> None:
@@ -115,8 +126,7 @@ def run_case(case: Case, run_dir: Path) -> tuple[CellOutcome, dict[str, object]]
                 assert wait_iteration(watcher, MID_ITERATION), "the task ended before the fault"
                 unit = first_contractor(watcher)
             elif case.level == "process":
-                assert wait_iteration(watcher, 0), "no telemetry"
-                unit = first_contractor(watcher)
+                unit = wait_contracted(watcher)
             else:
                 unit = f"unit-{AT_START_CAMERA}"  # before its first measurement
             hit["unit"], hit["ns"] = unit, time.time_ns()
