@@ -79,7 +79,7 @@ def test_frozen_contractor_is_noticed_within_the_lease(tmp_path: Path) -> None:
     print("SIGSTOP to notice (s):", {k: round(v, 3) for k, v in timings.items()})
     assert out.success, out.reason
     assert timings["token_gone"] < NOTICE_LIMIT_S + 0.5, timings  # the lease, checked at 1/4 of it
-    first = min(v for k, v in timings.items() if k in ("cancel", "leave"))
+    first = min((v for k, v in timings.items() if k in ("cancel", "leave")), default=float("inf"))
     assert first < NOTICE_LIMIT_S, timings
     assert all(code is not None for code in out.exit_codes.values()), out.exit_codes
 
