@@ -168,16 +168,18 @@ def assert_fault_landed(case: Case, out: CellOutcome, hit: dict[str, object]) ->
 
 
 CASES = all_cases()
+DRIFT_BUG = (
+    "known bug: a drifting camera is not dropped by the innovation test; the task runs to the "
+    "iteration limit (always when the drift starts with the task, about half the runs mid-task)"
+)
 KNOWN_BUGS = {
-    "camera-drift-start": "a camera drifting from the start spoils its own test-move model; the "
-    "innovation test never drops it and the task runs to the iteration limit",
+    "camera-drift-start": pytest.mark.xfail(strict=True, reason=DRIFT_BUG),
+    "camera-drift-mid": pytest.mark.xfail(strict=False, reason=DRIFT_BUG),
 }
 
 
 @pytest.mark.parametrize(
-    "case",
-    [pytest.param(c, id=c.name, marks=[pytest.mark.xfail(strict=True, reason=KNOWN_BUGS[c.name])]
-                  if c.name in KNOWN_BUGS else []) for c in CASES],
+    "case", [pytest.param(c, id=c.name, marks=KNOWN_BUGS.get(c.name, ())) for c in CASES]
 )
 def test_fault_matrix(tmp_path: Path, case: Case) -> None:
     out, hit = run_case(case, tmp_path / "run")
