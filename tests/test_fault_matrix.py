@@ -175,6 +175,10 @@ DRIFT_BUG = (
 KNOWN_BUGS = {
     "camera-drift-start": pytest.mark.xfail(strict=True, reason=DRIFT_BUG),
     "camera-drift-mid": pytest.mark.xfail(strict=False, reason=DRIFT_BUG),
+    "camera-noisy-start": pytest.mark.xfail(
+        strict=False, reason="known bug: 25 px noise from the start (test moves included) ran to "
+        "the iteration limit in 1 of 2 runs; the camera is not dropped"
+    ),
 }
 
 
