@@ -173,8 +173,13 @@ class SensorAgent:
         if kind not in FEATURE_FAULTS:
             self.io.log.warning("ignored sensor fault %s", kind)
             return
+        try:
+            made = FeatureFault(kind=kind, params=dict(fault.params))
+        except ValueError as e:
+            self.io.log.warning("ignored sensor fault: %s", e)
+            return
         with self.lock:
-            self.fault = FeatureFault(kind=kind, params=dict(fault.params))
+            self.fault = made
         self.io.log.info("measurement fault %s %s", kind, dict(fault.params))
 
     # --- Contract Net -----------------------------------------------------------------------

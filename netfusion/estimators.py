@@ -48,6 +48,10 @@ class NetfusionFilterConfig(BaseModel):
     noise_floor_px2: float = Field(0.01, gt=0)
     gate: float = Field(CHI2_2DOF_999, gt=0, description="NIS threshold per view (chi-square, 2 dof)")
     misfit_limit: int = Field(3, ge=1, description="consecutive gate failures that mark a view faulty")
+    noise_outlier_ratio: float = Field(
+        25.0, gt=1, description="a view this many times noisier (variance) than the best one is "
+        "marked faulty while two others remain (a drifting or failing camera)"
+    )
     forgetting: float = Field(1.0, gt=0, le=1, description="RLS forgetting of learnt projections")
     refine: bool = Field(True, description="learn projections from every executed move")
     gain: float = Field(1.0, gt=0, le=1, description="share of the estimated remaining move commanded")
@@ -188,13 +192,23 @@ class NetfusionEstimator:
         # than the views is off, and all usable views are taken.
         used = np.where(_determined(I_j, fits)[..., None], fits, usable)
         misfits = np.where(usable & ~fits, views.misfits + 1, np.where(usable, 0, views.misfits))
-        faulty = views.faulty | (misfits >= c.misfit_limit)
+        var = views.position_variance(c.noise_prior_px2, c.noise_prior_weight, c.noise_floor_px2)
+        outliers = _noise_outliers(var, usable, c.noise_outlier_ratio)
+        faulty = views.faulty | (misfits >= c.misfit_limit) | outliers
         w = used[..., None]
         xi, P = kalman.information_update(
             xi, P, np.sum(I_j * w[..., None], axis=-3), np.sum(i_j * w, axis=-2)
         )
         views = replace(views, misfits=misfits, faulty=faulty)
         return FilterState(xi, P), views, StepReport(used=used, nis=nis)
+
+
+def _noise_outliers(var: np.ndarray, usable: np.ndarray, ratio: float) -> np.ndarray:
+    """Usable views whose position variance is `ratio` times the best usable view's, where at
+    least three are usable (so that dropping one leaves the fusion equation two views)."""
+    best = np.min(np.where(usable, var, np.inf), axis=-1, keepdims=True)
+    enough = np.sum(usable, axis=-1, keepdims=True) >= 3
+    return usable & enough & (var > ratio * best)
 
 
 def _determined(info: np.ndarray, use: np.ndarray) -> np.ndarray:

@@ -8,27 +8,23 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from protocol.faults import FaultKind
+
 Pair = tuple[np.ndarray | None, np.ndarray | None]
 
-FEATURE_FAULTS = frozenset(
-    {
-        "same",
-        "constant",
-        "noisy",
-        "dead",
-        "frozen",
-        "intermittent",
-        "offset",
-        "drift",
-        "occlude_tool",
-        "occlude_target",
-        "black",
-        "dropped",
-        "blurred",
-        "distorted",
-        "clear",
-    }
-)
+FEATURE_FAULTS = frozenset(k.value for k in FaultKind)
+
+PARAMS: dict[str, frozenset[str]] = {
+    "same": frozenset({"u", "v"}),
+    "constant": frozenset({"tool_u", "tool_v", "target_u", "target_v"}),
+    "noisy": frozenset({"sigma_px"}),
+    "blurred": frozenset({"sigma_px"}),
+    "offset": frozenset({"du", "dv"}),
+    "drift": frozenset({"du", "dv"}),
+    "intermittent": frozenset({"drop_probability"}),
+    "distorted": frozenset({"k1", "cu", "cv"}),
+}
+"""The parameters each fault takes (px, per frame for drift); the others take none."""
 
 
 @dataclass
@@ -39,6 +35,14 @@ class FeatureFault:
     params: dict[str, float] = field(default_factory=dict)
     frames: int = 0
     frozen: Pair | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in FEATURE_FAULTS:
+            raise ValueError(f"unknown fault {self.kind!r}")
+        unknown = set(self.params) - PARAMS.get(self.kind, frozenset())
+        if unknown:
+            takes = ", ".join(sorted(PARAMS.get(self.kind, ()))) or "no parameters"
+            raise ValueError(f"fault {self.kind} takes {takes}, not {', '.join(sorted(unknown))}")
 
     def p(self, name: str, default: float) -> float:
         return float(self.params.get(name, default))

@@ -31,9 +31,9 @@ CAMERA_FAULTS: dict[str, list[str]] = {
     "noisy": ["sigma_px=25"],
     "dead": [],
     "frozen": [],
-    "intermittent": ["p=0.5"],
-    "offset": ["du_px=40", "dv_px=-30"],
-    "drift": ["du_px=2"],
+    "intermittent": ["drop_probability=0.5"],
+    "offset": ["du=40", "dv=-30"],
+    "drift": ["du=2"],
     "occlude_tool": [],
     "occlude_target": [],
     "black": [],
@@ -47,7 +47,7 @@ SENSOR_FAULTS: dict[str, list[str]] = {
     "dead": [],
     "frozen": [],
     "noisy": ["sigma_px=25"],
-    "offset": ["du_px=40", "dv_px=-30"],
+    "offset": ["du=40", "dv=-30"],
 }
 
 
