@@ -167,19 +167,15 @@ def assert_fault_landed(case: Case, out: CellOutcome, hit: dict[str, object]) ->
         assert result and result[0]["stamp_ns"] > int(str(hit["ns"])), "the fault came after the task"
 
 
-CASES = all_cases()
-DRIFT_BUG = (
-    "known bug: a drifting camera is not dropped by the innovation test; the task runs to the "
-    "iteration limit (always when the drift starts with the task, about half the runs mid-task)"
-)
-KNOWN_BUGS = {
-    "camera-drift-start": pytest.mark.xfail(strict=True, reason=DRIFT_BUG),
-    "camera-drift-mid": pytest.mark.xfail(strict=False, reason=DRIFT_BUG),
-    "camera-noisy-start": pytest.mark.xfail(
-        strict=False, reason="known bug: 25 px noise from the start (test moves included) ran to "
-        "the iteration limit in 1 of 2 runs; the camera is not dropped"
-    ),
-}
+# The whole matrix takes several minutes; by default the suite runs the faults at the start
+# (faults mid-task are also covered one by one in test_faults_runtime.py) for the failures that
+# need the spare or a dropped view. NETFUSION_FULL_MATRIX=1 runs every cell.
+DEFAULT_CASES = {"camera-drift-start", "camera-noisy-start", "camera-dead-start", "process-sigstop-start"}
+CASES = [
+    c for c in all_cases() if os.environ.get("NETFUSION_FULL_MATRIX") == "1" or c.name in DEFAULT_CASES
+]
+KNOWN_BUGS: dict[str, pytest.MarkDecorator] = {}
+"""Cases that fail for a known reason, marked xfail with it (none at present)."""
 
 
 @pytest.mark.parametrize(
