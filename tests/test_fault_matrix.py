@@ -211,7 +211,7 @@ def main() -> None:
     args = parser.parse_args()
     results: dict[Case, list[CellOutcome]] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for case in (c for c in CASES if args.only in c.name):
+        for case in (c for c in all_cases() if args.only in c.name):
             for n in range(args.runs):
                 try:
                     out, _ = run_case(case, Path(tmp) / f"{case.name}-{n}")
