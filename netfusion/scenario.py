@@ -79,7 +79,10 @@ class ContractSpec(_Model):
     max_contractors: int = Field(3, ge=2)
     bid_timeout_ms: int = Field(300, ge=10)
     award_timeout_ms: int = Field(300, ge=10)
-    measure_timeout_ms: int = Field(1000, ge=10)
+    measure_timeout_ms: int = Field(
+        500, ge=10, description="a unit's deadline for a measurement; two missed in a row cancel "
+        "its contract, so a frozen unit is noticed within about 1 s (the lease takes 2 s)"
+    )
     move_timeout_ms: int = Field(5000, ge=10)
     min_move_interval_ms: float = Field(10.0, ge=0, description="the manager's pace limit")
     retender_interval_ms: int = Field(500, ge=10)
