@@ -172,6 +172,12 @@ class RunRecord:
     recording_error: str | None = None
 
 
+def _found(distance_mm: float | None, found_mm: float) -> bool:
+    """With a peg to insert, the hole is found when the tool is above it (the distance is the
+    offset from the hole's axis; the hover height is the insertion's business)."""
+    return distance_mm is not None and distance_mm < found_mm
+
+
 def run_record(
     plan: RunPlan,
     out: CellOutcome,
@@ -203,7 +209,7 @@ def run_record(
         final_distance_mm=dist,
         axis_offset_mm=axis,
         end_offset_mm=offset,
-        hole_found=dist is not None and dist < found_mm,
+        hole_found=_found(axis if insert_peg else dist, found_mm),
         peg_inserted=(truth is not None and truth.peg_inserted) if insert_peg else None,
         wall_time_s=out.wall_time_s,
         task_time_s=task.task_time_s,

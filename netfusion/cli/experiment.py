@@ -42,7 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=DEFAULT_FOUND_MM,
         metavar="D",
-        help=f"a hole counts as found below D mm to the goal (default {DEFAULT_FOUND_MM:g})",
+        help=f"a hole counts as found below D mm to the goal, or off the hole's axis where the "
+        f"scenario inserts a peg (default {DEFAULT_FOUND_MM:g})",
     )
     parser.add_argument("--json", type=Path, metavar="PATH", help="write every run and the summary")
     parser.add_argument("--plot", type=Path, metavar="DIR", help="write end-point and view figures")
