@@ -45,6 +45,7 @@ from protocol import (
 )
 
 MIN_CONTRACTORS = 2  # the fusion equation needs two views
+INITIAL_WAIT_S = 3.0  # at most, for max_contractors units to be alive before the first call
 MAX_REVEALS = 3  # moves that show the tool to units that have not found it
 RESULT_WAIT_S = 10.0  # how long the result waits for a subscriber (a router coming back)
 
@@ -322,6 +323,7 @@ class ManagerAgent:
             servo=self.scenario.servo.model_dump(mode="json"),
         )
         deadline = time.monotonic() + self.terms.task_deadline_s
+        self._await_units()
         short_since: float | None = None
         while not self.stop.is_set():
             if time.monotonic() > deadline:
@@ -359,6 +361,15 @@ class ManagerAgent:
                 return self._end(False, result)
             self.settled_ns, self.executed = result.settled_ns, result.executed_mm
         return self._end(False, "stopped")
+
+    def _await_units(self) -> None:
+        """Give the units a moment to announce themselves before the first call, so that the
+        first round sees the cell rather than whoever started first."""
+        until = time.monotonic() + INITIAL_WAIT_S
+        while len(self.alive) < self.terms.max_contractors and time.monotonic() < until:
+            self._presence()
+            if self.stop.wait(0.05):
+                return
 
     def _staffing(self) -> str:
         alive = ", ".join(sorted(self.alive)) or "none"

@@ -39,6 +39,7 @@ from protocol.contract_net import Failure
 from protocol.image_codec import decode_image_frame
 from sim.feature_faults import FEATURE_FAULTS, FeatureFault, apply_fault
 
+MIN_NOISE_SAMPLES = 10  # frames before the unit reports its noise (the fusion's R follows it)
 RECENT = 10  # frames that judge whether the unit sees tool and target now
 
 
@@ -162,8 +163,9 @@ class SensorAgent:
             )
 
     def _noise_px(self) -> float | None:
-        """The target's observed noise, floored for images (sub-pixel trackers are not that good)."""
-        sigma = self.noise.noise_px
+        """The target's observed noise, floored for images (sub-pixel trackers are not that good);
+        None until enough frames were seen for the figure to mean something."""
+        sigma = self.noise.noise_px if self.noise.count >= MIN_NOISE_SAMPLES else None
         if self.tracking is None or sigma is None:
             return sigma
         return max(sigma, self.tracking.min_noise_px)

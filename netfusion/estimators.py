@@ -49,7 +49,7 @@ class NetfusionFilterConfig(BaseModel):
     gate: float = Field(CHI2_2DOF_999, gt=0, description="NIS threshold per view (chi-square, 2 dof)")
     misfit_limit: int = Field(3, ge=1, description="consecutive gate failures that mark a view faulty")
     noise_outlier_ratio: float = Field(
-        25.0, gt=1, description="a view this many times noisier (variance) than the best one is "
+        25.0, gt=1, description="a view this many times noisier (variance) than the median one is "
         "marked faulty while two others remain (a drifting or failing camera)"
     )
     forgetting: float = Field(1.0, gt=0, le=1, description="RLS forgetting of learnt projections")
@@ -204,11 +204,13 @@ class NetfusionEstimator:
 
 
 def _noise_outliers(var: np.ndarray, usable: np.ndarray, ratio: float) -> np.ndarray:
-    """Usable views whose position variance is `ratio` times the best usable view's, where at
-    least three are usable (so that dropping one leaves the fusion equation two views)."""
-    best = np.min(np.where(usable, var, np.inf), axis=-1, keepdims=True)
-    enough = np.sum(usable, axis=-1, keepdims=True) >= 3
-    return usable & enough & (var > ratio * best)
+    """Usable views whose position variance is `ratio` times the usable views' median, where at
+    least three are usable (so that dropping one leaves the fusion equation two views). The
+    median, not the best, so that one view's lucky low figure does not condemn the others."""
+    count = np.sum(usable, axis=-1, keepdims=True)
+    ranked = np.sort(np.where(usable, var, np.inf), axis=-1)
+    typical = np.take_along_axis(ranked, np.minimum(count // 2, var.shape[-1] - 1), axis=-1)
+    return usable & (count >= 3) & (var > ratio * typical)
 
 
 def _determined(info: np.ndarray, use: np.ndarray) -> np.ndarray:

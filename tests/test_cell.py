@@ -230,9 +230,10 @@ def test_blind_unit_refuses_spare_is_kept(tmp_path: Path) -> None:
         r["payload"] for log in records(rec, "/log/manager/cfp") for r in log["replies"]
         if isinstance(r["payload"], dict)
     ]
-    refusals = [p for p in replies if p["kind"] == "refuse"]
+    # Units may also refuse while they have no frame yet ("tracking is not healthy"); only the
+    # blind one refuses for not seeing the target.
+    refusals = [p for p in replies if p["kind"] == "refuse" and "target" in p["reason"]]
     assert {p["sender"] for p in refusals} == {"unit-cam-blind"}
-    assert "target" in refusals[0]["reason"]
     assert {p["sender"] for p in replies if p["kind"] == "propose"} == {
         "unit-cam-xz", "unit-cam-yz", "unit-cam-xy"
     }
