@@ -121,12 +121,14 @@ class PybulletBackend:
     def move(self, displacement_mm: object, *, now_s: float) -> Executed:
         """Check the envelope, then move; a move stopped by contact or a joint limit is
         accepted with what it executed and why it stopped."""
+        started = time.perf_counter()
         tcp = self.tcp
         reason = self.envelope.refusal(tcp, displacement_mm, since_last_s=now_s - self._last_move_s)
         if reason:
             return Executed(False, reason, (0.0, 0.0, 0.0), _t3(tcp))
         out = self.world.move(np.asarray(displacement_mm, dtype=float))
-        self._last_move_s = now_s
+        # The rate is counted from the end of a move: a rendered move takes a while itself.
+        self._last_move_s = now_s + (time.perf_counter() - started)
         if out.status == "refused":
             return Executed(False, out.reason, (0.0, 0.0, 0.0), out.tcp_mm)
         return Executed(True, out.reason, out.executed_mm, self.world.tcp_fk_mm())
