@@ -128,12 +128,13 @@ def test_sigkilled_contractor_is_replaced_and_a_late_unit_is_contracted(tmp_path
 
 
 def fault_run(tmp_path: Path, target_of, argv_of) -> tuple[object, str, int]:
-    """A 4-camera cell; at iteration 3 `netfusion inject` hits the first contractor."""
+    """A 4-camera cell; from iteration 1 on `netfusion inject` hits the first contractor (the
+    inject process needs a second or more to start, so the fault lands some iterations later)."""
     scenario = scenario_file(FOUR)
     hit: dict[str, object] = {}
 
     def during(cell_: Cell, watcher: Watcher) -> None:
-        assert wait_iteration(watcher, 3)
+        assert wait_iteration(watcher, 1)
         unit = first_contractor(watcher)
         hit["unit"], hit["ns"] = unit, time.time_ns()
         hit["rc"] = run_netfusion(cell_, "inject", ["inject", *argv_of(target_of(unit))])
