@@ -136,18 +136,23 @@ class ManagerAgent:
 
     # --- Contract Net -----------------------------------------------------------------------
     def _presence(self) -> None:
+        """Take joins and leaves; a loss is published at once (telemetry carries its events)."""
+        lost = False
         while True:
             try:
                 unit, up = self.presence.get_nowait()
             except queue.Empty:
-                return
+                break
             now = time.time_ns()
             if up:
                 self.alive.add(unit)
                 self.apply(self.book.on_unit_joined(unit, now))
             else:
+                lost = True
                 self.alive.discard(unit)
                 self.apply(self.book.on_unit_lost(unit, now))
+        if lost:
+            self._telemetry(None)
 
     def _staff(self) -> None:
         """Fill open places: remembered spares first, then a new round (not too often). Units
@@ -265,9 +270,10 @@ class ManagerAgent:
                 self.apply(self.book.on_misfit(unit, time.time_ns()))
 
     def _move(self, move: Move) -> MoveResult | str:
-        wait = self.last_move + self.terms.min_move_interval_ms / 1000 - time.monotonic()
-        if wait > 0:
-            time.sleep(wait)
+        not_before = self.last_move + self.terms.min_move_interval_ms / 1000
+        while (wait := not_before - time.monotonic()) > 0:
+            self._presence()  # a unit lost while pacing is noticed now, not after the move
+            time.sleep(min(wait, 0.02))
         self.last_move = time.monotonic()
         cmd = self.io.make(
             MoveCommand,
