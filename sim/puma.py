@@ -34,7 +34,8 @@ class PumaSpec:
     link_radius: float = 0.05
     flange_offset: float = 0.05625
     """Wrist centre to tool flange along the last axis (the DH table puts frame 6 at the wrist)."""
-    tool_cube: float = 0.035
+    tool_diameter: float = 0.035
+    """Diameter of the red tool sphere the peg hangs from."""
     peg_radius: float = 0.006
     peg_length: float = 0.045
     tool_mass_kg: float = 0.2
@@ -48,13 +49,13 @@ class PumaSpec:
             raise ValueError("PumaSpec: every DH/limit/mass row needs exactly 6 entries")
         if any(lo >= hi for lo, hi in zip(self.lower_deg, self.upper_deg, strict=True)):
             raise ValueError("PumaSpec: each lower joint limit must be below its upper limit")
-        if self.peg_radius <= 0 or self.peg_length <= 0 or self.tool_cube <= 0:
+        if self.peg_radius <= 0 or self.peg_length <= 0 or self.tool_diameter <= 0:
             raise ValueError("PumaSpec: tool dimensions must be positive")
 
     @property
     def tool_length(self) -> float:
         """Distance from DH frame 6 to the tool centre point (peg tip)."""
-        return self.flange_offset + self.tool_cube + self.peg_length
+        return self.flange_offset + self.tool_diameter + self.peg_length
 
     @property
     def lower_rad(self) -> np.ndarray:
@@ -172,7 +173,7 @@ def puma_urdf(spec: PumaSpec | None = None) -> str:
         parent = name
         origin_xyz, origin_rpy = (spec.a[i], 0.0, spec.d[i]), (spec.alpha[i], 0.0, 0.0)
     # The tool link is DH frame 6: the last DH row's fixed part, then flange, sphere, and peg.
-    f, c, pl = spec.flange_offset, spec.tool_cube, spec.peg_length
+    f, c, pl = spec.flange_offset, spec.tool_diameter, spec.peg_length
     tool = (
         _shape(_cylinder(0.4 * spec.link_radius, f), (0, 0, f / 2), (0, 0, 0), "arm")
         + _shape(_sphere(c / 2), (0, 0, f + c / 2), (0, 0, 0), "tool")

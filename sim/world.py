@@ -294,7 +294,7 @@ class PybulletWorld:
         """Corner points (N x 3) of the tool (cube and peg tip) or of the target cube."""
         if part == "tool":
             spec = self.config.puma
-            c, r, pl = spec.tool_cube / 2, spec.peg_radius, spec.peg_length
+            c, r, pl = spec.tool_diameter / 2, spec.peg_radius, spec.peg_length
             local = [(x, y, z) for x in (-c, c) for y in (-c, c) for z in (-pl, -pl - 2 * c)]
             local += [(x, y, 0.0) for x, y in ((r, 0), (-r, 0), (0, r), (0, -r))]
             state = p.getLinkState(self.arm, self.tcp_link, computeForwardKinematics=True,
