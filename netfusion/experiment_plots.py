@@ -12,7 +12,7 @@ matplotlib.use("Agg")  # files only: no display is needed or wanted
 import matplotlib.pyplot as plt
 import numpy as np
 
-from netfusion.plots import end_positions
+from netfusion.plots import end_positions, save_figure
 
 # one run in one view: the tool's and the target's image positions (K, 2) at each fusion step
 ViewPath = tuple[np.ndarray, np.ndarray]
@@ -55,9 +55,4 @@ def view_paths(
         ax.set_ylabel("v (px)")
         ax.set_aspect("equal", adjustable="box")
         ax.grid(alpha=0.3)
-    fig.suptitle(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, title)

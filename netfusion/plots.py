@@ -11,10 +11,21 @@ matplotlib.use("Agg")  # files only: no display is needed or wanted
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
+from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse
 
 _COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink")
 PLANES: tuple[tuple[str, tuple[int, int]], ...] = (("xy", (0, 1)), ("xz", (0, 2)), ("yz", (1, 2)))
+
+
+def save_figure(fig: Figure, path: Path, title: str) -> Path:
+    """Title, lay out and write a figure as PNG (creating its folder), then free it."""
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
 
 
 def sigma_ellipse(points: np.ndarray) -> tuple[np.ndarray, float, float, float]:
@@ -49,9 +60,4 @@ def end_positions(path: Path, title: str, rows: Mapping[str, Mapping[str, np.nda
             _plane(axs[r, c], name, axes, sets)
             axs[r, c].set_title(f"{row_title}: {name} plane")
         axs[r, 0].legend(loc="upper right", fontsize=8)
-    fig.suptitle(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, title)
