@@ -36,7 +36,7 @@ class EncodedFrame:
 
 def world_config(scenario: Scenario, seed: int | None = None) -> WorldConfig:
     """The PyBullet world of a scenario: target cube under `target.position_mm` (x, y), the
-    robot's start, workspace box and longest step, jittered from the seed when asked."""
+    robot's start and its safety envelope, jittered from the seed when asked."""
     r, render = scenario.robot, scenario.render
     jitter = render.randomise
     return WorldConfig(
@@ -46,9 +46,8 @@ def world_config(scenario: Scenario, seed: int | None = None) -> WorldConfig:
         start_tcp_mm=r.start_mm,
         start_jitter_mm=render.start_jitter_mm if jitter else 0.0,
         seed=scenario.seed if seed is None else seed,
-        max_command_mm=r.max_step_mm,
-        workspace_lo_mm=r.workspace_min_mm,
-        workspace_hi_mm=r.workspace_max_mm,
+        envelope=SafetyEnvelope(r.max_step_mm, r.workspace_min_mm, r.workspace_max_mm,
+                                r.max_rate_hz),
         renderer=render.renderer,
     )
 
@@ -88,10 +87,9 @@ class PybulletBackend:
 
     def __init__(self, scenario: Scenario, *, seed: int | None = None) -> None:
         self.scenario = scenario
-        r = scenario.robot
-        self.envelope = SafetyEnvelope(r.max_step_mm, r.workspace_min_mm, r.workspace_max_mm,
-                                       r.max_rate_hz)
         self.world = PybulletWorld(world_config(scenario, seed))
+        # The world's own envelope: the world checks step and box, this backend the rate.
+        self.envelope = self.world.config.envelope
         self.specs = {c.id: c for c in scenario.cameras}
         self.cameras = {c.id: camera_config(c) for c in scenario.cameras}
         base = scenario.seed if seed is None else seed
@@ -119,18 +117,17 @@ class PybulletBackend:
         return self.target + np.array([0.0, 0.0, self.scenario.render.hover_mm])
 
     def move(self, displacement_mm: object, *, now_s: float) -> Executed:
-        """Check the envelope, then move; a move stopped by contact or a joint limit is
-        accepted with what it executed and why it stopped."""
+        """Check the envelope's rate, then move (the world checks step and box); a move stopped
+        by contact or a joint limit is accepted with what it executed and why it stopped."""
         started = time.perf_counter()
-        tcp = self.tcp
-        reason = self.envelope.refusal(tcp, displacement_mm, since_last_s=now_s - self._last_move_s)
+        reason = self.envelope.rate_refusal(since_last_s=now_s - self._last_move_s)
         if reason:
-            return Executed(False, reason, (0.0, 0.0, 0.0), _t3(tcp))
-        out = self.world.move(np.asarray(displacement_mm, dtype=float))
-        # The rate is counted from the end of a move: a rendered move takes a while itself.
-        self._last_move_s = now_s + (time.perf_counter() - started)
+            return Executed(False, reason, (0.0, 0.0, 0.0), _t3(self.tcp))
+        out = self.world.move(displacement_mm)
         if out.status == "refused":
             return Executed(False, out.reason, (0.0, 0.0, 0.0), out.tcp_mm)
+        # The rate is counted from the end of a move: a rendered move takes a while itself.
+        self._last_move_s = now_s + (time.perf_counter() - started)
         return Executed(True, out.reason, out.executed_mm, self.world.tcp_fk_mm())
 
     def insert(self, *, depth_mm: float, force_n: float) -> tuple[bool, str, float]:

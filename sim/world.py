@@ -14,6 +14,7 @@ from typing import Literal
 import numpy as np
 import pybullet as p
 
+from sim.envelope import SafetyEnvelope
 from sim.puma import N_JOINTS, TCP_LINK, PumaSpec, forward_kinematics, puma_urdf
 from sim.render import Backend, attach_renderer
 
@@ -28,6 +29,9 @@ HOME_Q = (0.0, np.pi / 4, -np.pi, 0.0, -np.pi / 4, 0.0)
 PEG_DOWN = p.getQuaternionFromEuler((np.pi, 0.0, 0.0))
 MM = 1e-3
 CONTACT_TOLERANCE_MM = 0.05
+DEFAULT_ENVELOPE = SafetyEnvelope(max_step_mm=300.0, workspace_min_mm=(200.0, -450.0, 5.0),
+                                  workspace_max_mm=(850.0, 450.0, 650.0))
+"""The default envelope: the table's reach in front of the arm, just above its top."""
 
 
 def _vec3(values: tuple[float, float, float] | np.ndarray, what: str) -> np.ndarray:
@@ -56,7 +60,7 @@ class TargetSpec:
 
 @dataclass(frozen=True)
 class WorldConfig:
-    """Scene, start pose, randomisation and safety envelope (mm, degrees, seconds)."""
+    """Scene, start pose, randomisation, safety envelope and physics (mm, degrees, seconds)."""
 
     target_xy_mm: tuple[float, float] = (550.0, 100.0)
     target_yaw_deg: float = 0.0
@@ -67,10 +71,8 @@ class WorldConfig:
     seed: int | None = None
     target: TargetSpec = field(default_factory=TargetSpec)
     puma: PumaSpec = field(default_factory=PumaSpec)
+    envelope: SafetyEnvelope = DEFAULT_ENVELOPE
     ik_step_mm: float = 5.0
-    max_command_mm: float = 300.0
-    workspace_lo_mm: tuple[float, float, float] = (200.0, -450.0, 5.0)
-    workspace_hi_mm: tuple[float, float, float] = (850.0, 450.0, 650.0)
     time_step_s: float = 1 / 240
     position_gain: float = 0.5
     settle_steps: int = 120
@@ -79,14 +81,9 @@ class WorldConfig:
     renderer: Literal["auto", "egl", "tiny"] = "auto"
 
     def __post_init__(self) -> None:
-        lo = _vec3(self.workspace_lo_mm, "workspace_lo_mm")
-        hi = _vec3(self.workspace_hi_mm, "workspace_hi_mm")
-        if np.any(lo >= hi):
-            raise ValueError("WorldConfig: workspace_lo_mm must be below workspace_hi_mm")
         _vec3(self.start_tcp_mm, "start_tcp_mm")
         _vec3((*self.target_xy_mm, 0.0), "target_xy_mm")
-        positive = ("ik_step_mm", "max_command_mm", "time_step_s", "position_gain",
-                    "settle_steps", "insert_step_mm")
+        positive = ("ik_step_mm", "time_step_s", "position_gain", "settle_steps", "insert_step_mm")
         for name in positive:
             if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
                 raise ValueError(f"WorldConfig: {name} must be positive")
@@ -97,11 +94,14 @@ class WorldConfig:
 
 
 MoveStatus = Literal["done", "stopped", "refused"]
+NOT_COMMANDED = (float("nan"),) * 3
+"""The commanded displacement of a refused move: it need not have been a vector at all."""
 
 
 @dataclass(frozen=True)
 class MoveOutcome:
-    """What a move command did: executed displacement and final TCP are the robot's odometry."""
+    """What a move command did: executed displacement and final TCP are the robot's odometry;
+    commanded_mm is NOT_COMMANDED (NaN) for a refused move."""
 
     status: MoveStatus
     commanded_mm: tuple[float, float, float]
@@ -242,7 +242,7 @@ class PybulletWorld:
         p.resetBasePositionAndOrientation(self.target, (*self._target_xy_m, floor_half), orn,
                                           physicsClientId=cid)
         self._set_joints(np.asarray(HOME_Q))
-        if not self._inside_workspace(start):
+        if not cfg.envelope.contains(start):
             raise ValueError(f"start TCP {start.round(1).tolist()} mm is outside the workspace")
         self._teleport_to(start * MM)
 
@@ -333,36 +333,19 @@ class PybulletWorld:
                 return True
         return False
 
-    def _inside_workspace(self, tcp_mm: np.ndarray) -> bool:
-        cfg = self.config
-        return bool(np.all(tcp_mm >= cfg.workspace_lo_mm) and np.all(tcp_mm <= cfg.workspace_hi_mm))
-
     def _within_limits(self, q: np.ndarray) -> bool:
         spec = self.config.puma
         return bool(np.all(q >= spec.lower_rad) and np.all(q <= spec.upper_rad))
 
-    def _refusal(self, displacement_mm: object) -> tuple[np.ndarray | None, str]:
-        try:
-            d = _vec3(displacement_mm, "displacement")  # type: ignore[arg-type]
-        except (ValueError, TypeError) as err:
-            return None, f"refused: {err}"
-        length = float(np.linalg.norm(d))
-        if length > self.config.max_command_mm:
-            return d, (f"refused: command length {length:.1f} mm exceeds the maximum "
-                       f"{self.config.max_command_mm:.1f} mm")
-        goal = np.asarray(self.tcp_mm()) + d
-        if not self._inside_workspace(goal):
-            return d, f"refused: goal {goal.round(1).tolist()} mm is outside the workspace box"
-        return d, ""
-
-    def move(self, displacement_mm: tuple[float, float, float] | np.ndarray) -> MoveOutcome:
-        """Move the TCP by a Cartesian displacement, peg kept pointing down; never raises."""
+    def move(self, displacement_mm: object) -> MoveOutcome:
+        """Move the TCP by a Cartesian displacement, peg kept pointing down; never raises.
+        The envelope's step and box are checked here; its rate is the caller's, who knows time."""
         start = np.asarray(self.tcp_mm())
-        d, refusal = self._refusal(displacement_mm)
-        commanded = _t3(d) if d is not None else (float("nan"),) * 3
+        refusal = self.config.envelope.step_refusal(start, displacement_mm)
         if refusal:
-            return MoveOutcome("refused", commanded, (0.0, 0.0, 0.0), _t3(start), refusal)
-        assert d is not None
+            return MoveOutcome("refused", NOT_COMMANDED, (0.0, 0.0, 0.0), _t3(start), refusal)
+        d = np.asarray(displacement_mm, dtype=float)
+        commanded = _t3(d)
         goal_m = (start + d) * MM
         n = max(1, int(np.ceil(np.linalg.norm(d) / self.config.ik_step_mm)))
         reason = ""
@@ -399,7 +382,7 @@ class PybulletWorld:
             return self._insert_outcome(0.0, "refused: depth and force must be positive")
         start = np.asarray(self.tcp_mm())
         goal = start - (0.0, 0.0, max_depth_mm)
-        if not self._inside_workspace(goal):
+        if not self.config.envelope.contains(goal):
             return self._insert_outcome(0.0, "refused: insertion would leave the workspace box")
         n = int(np.ceil(max_depth_mm / self.config.insert_step_mm))
         peak, reason = 0.0, "reached max depth"

@@ -3,7 +3,7 @@
 A router and a real sim process; a rogue client session (no manager anywhere) sends
 MoveCommands straight to the robot's queryable. Every refused command leaves the robot where it
 was and says why in MoveResult.reason. The PyBullet joint limits are covered at world level in
-test_sim_pybullet.
+test_sim_pybullet. SafetyEnvelope itself is checked first, without processes.
 """
 
 from __future__ import annotations
@@ -23,12 +23,66 @@ from agents.launcher import Cell
 from agents.zenoh_session import open_session, wait_connected
 from netfusion.scenario import Scenario, load_scenario, parse_scenario
 from protocol import MoveCommand, MoveResult, Stamper, Truth, decode, encode
+from sim.envelope import SafetyEnvelope
+from sim.pybullet_backend import world_config
 
 MAX_STEP_MM = 40.0
 LOW = (100.0, 200.0, -50.0)
 HIGH = (200.0, 300.0, 50.0)
 START = (150.0, 250.0, 0.0)
 RATE_HZ = 2.0  # slow enough that a rendered move still counts as "too fast" after it
+
+
+ENVELOPE = SafetyEnvelope(MAX_STEP_MM, LOW, HIGH, RATE_HZ)
+NEAR_TOP = (150.0, 250.0, 20.0)  # 30 mm below the box's top face
+
+
+@pytest.mark.parametrize("fields, why", [
+    ({"max_step_mm": 0.0}, "max_step_mm must be a positive finite number"),
+    ({"max_step_mm": float("inf")}, "max_step_mm must be a positive finite number"),
+    ({"max_rate_hz": -1.0}, "max_rate_hz must be a positive finite number"),
+    ({"max_rate_hz": "fast"}, "max_rate_hz must be a positive finite number"),
+    ({"workspace_min_mm": (0.0, float("nan"), 0.0)}, "workspace_min_mm must be 3 finite numbers"),
+    ({"workspace_max_mm": (1.0, 2.0)}, "workspace_max_mm must be 3 finite numbers"),
+    ({"workspace_max_mm": (200.0, 200.0, 50.0)}, "workspace_min_mm must be below workspace_max_mm"),
+])
+def test_bad_envelope_is_refused_at_construction(fields: dict, why: str) -> None:
+    values = {"max_step_mm": MAX_STEP_MM, "workspace_min_mm": LOW, "workspace_max_mm": HIGH,
+              "max_rate_hz": RATE_HZ, **fields}
+    with pytest.raises(ValueError, match=why):
+        SafetyEnvelope(**values)
+
+
+@pytest.mark.parametrize("displacement, why", [
+    ((MAX_STEP_MM + 1.0, 0.0, 0.0), "step of 41.0 mm exceeds the limit of 40.0 mm"),
+    ((0.0, 0.0, 39.0), "goal [150.0, 250.0, 59.0] mm is outside the workspace box"),
+    ((0.0, float("inf"), 0.0), "displacement must be a finite 3-vector"),
+    ([[1.0, 2.0, 3.0]], "displacement must be a finite 3-vector"),
+    ("left", "displacement is not numeric"),
+    ((None, 0.0, 0.0), "must be a finite 3-vector"),  # None converts to NaN
+])
+def test_step_refusal_says_why(displacement: object, why: str) -> None:
+    reason = ENVELOPE.step_refusal(np.asarray(NEAR_TOP), displacement)
+    assert reason.startswith("refused: ") and why in reason, reason
+    assert ENVELOPE.refusal(NEAR_TOP, displacement, since_last_s=np.inf) == reason
+
+
+def test_envelope_accepts_a_sound_step_and_limits_the_rate() -> None:
+    assert ENVELOPE.step_refusal(NEAR_TOP, (0.0, 0.0, 30.0)) == ""  # onto the box's face
+    assert ENVELOPE.contains(HIGH) and not ENVELOPE.contains(np.add(HIGH, (0.0, 0.0, 0.01)))
+    assert ENVELOPE.rate_refusal(since_last_s=1.0 / RATE_HZ) == ""
+    too_soon = ENVELOPE.rate_refusal(since_last_s=0.9 / RATE_HZ)
+    assert too_soon == f"refused: commands faster than {RATE_HZ:g} per second"
+    # Too soon and too long at once: the rate is named, as the PyBullet backend (which leaves
+    # the step to its world) names it.
+    assert ENVELOPE.refusal(START, (100.0, 0.0, 0.0), since_last_s=0.0) == too_soon
+
+
+def test_pybullet_world_gets_the_scenarios_envelope() -> None:
+    scenario = tight_scenario("pybullet")
+    r = scenario.robot
+    assert world_config(scenario).envelope == SafetyEnvelope(
+        r.max_step_mm, r.workspace_min_mm, r.workspace_max_mm, r.max_rate_hz)
 
 
 def tight_scenario(backend: str) -> Scenario:

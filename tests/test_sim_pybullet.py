@@ -7,6 +7,7 @@ import pybullet as p
 import pytest
 
 from sim import render
+from sim.envelope import SafetyEnvelope
 from sim.image_faults import (
     OCCLUDER_GREY,
     FaultInjector,
@@ -56,7 +57,9 @@ def test_bad_spec_and_config_are_refused_clearly() -> None:
     with pytest.raises(ValueError, match="6 entries"):
         PumaSpec(d=(0.1, 0.2))
     with pytest.raises(ValueError, match="workspace"):
-        WorldConfig(workspace_lo_mm=(0, 0, 0), workspace_hi_mm=(0, 1, 1))
+        WorldConfig(envelope=SafetyEnvelope(300.0, (0, 0, 0), (0, 1, 1)))
+    with pytest.raises(ValueError, match="ik_step_mm must be positive"):
+        WorldConfig(ik_step_mm=0.0)
     with pytest.raises(ValueError, match="finite"):
         forward_kinematics(PumaSpec(), np.full(6, np.nan))
     with pytest.raises(ValueError, match="outside the workspace"):
@@ -81,19 +84,19 @@ def test_move_is_accurate_and_reports_odometry(world: PybulletWorld, move: tuple
 
 
 @pytest.mark.parametrize("command, reason", [
-    ((400.0, 0.0, 0.0), "exceeds the maximum"),
-    ((0.0, 0.0, -250.0), "outside the workspace"),
-    ((float("nan"), 0.0, 0.0), "finite"),
-    ((1.0, 2.0), "3 finite numbers"),
-    ("left", "could not convert"),
+    ((400.0, 0.0, 0.0), "step of 400.0 mm exceeds the limit of 300.0 mm"),
+    ((0.0, 0.0, -250.0), "outside the workspace box"),
+    ((float("nan"), 0.0, 0.0), "must be a finite 3-vector"),
+    ((1.0, 2.0), "must be a finite 3-vector"),
+    ("left", "is not numeric"),
 ])
 def test_envelope_refuses_without_moving(world: PybulletWorld, command: object,
                                          reason: str) -> None:
     world.reset()
     before = world.tcp_mm()
-    outcome = world.move(command)  # type: ignore[arg-type]
+    outcome = world.move(command)
     assert outcome.status == "refused"
-    assert reason in outcome.reason
+    assert outcome.reason.startswith("refused: ") and reason in outcome.reason
     assert outcome.executed_mm == (0.0, 0.0, 0.0)
     assert np.allclose(world.tcp_mm(), before, atol=1e-6)
 
