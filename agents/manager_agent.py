@@ -259,6 +259,7 @@ class ManagerAgent:
             command_mm=None if isinstance(command, Done) else command.displacement_mm,
             reason=command.reason if isinstance(command, Done) else "",
             xi=None if f is None else tuple(map(float, f.xi)),
+            pinhole_offset=self.servo.pinhole_offset,
         )
         self.steps += 1
         return command

@@ -68,7 +68,7 @@ def check_recording(path: Path) -> CheckReport:
         want = (msg.decision, msg.command_mm, msg.reason)
         est = servo.estimate
         xi = None if est is None else tuple(map(float, est.xi))
-        if got != want or xi != msg.xi:
+        if got != want or xi != msg.xi or servo.pinhole_offset != msg.pinhole_offset:
             report.mismatches.append(
                 f"step {msg.step} of {task}: recorded {want} xi {msg.xi}, re-run {got} xi {xi}"
             )

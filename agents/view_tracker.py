@@ -51,7 +51,7 @@ def visible_circle(mask: np.ndarray, max_rms_px: float = 0.7) -> tuple[float, fl
 
 MIN_RIM_POINTS = 12
 HULL_TOLERANCE_PX = 0.75  # a pixelated arc lies within about half a pixel of its hull
-ROUND_SHARE = 0.7  # of the hull's outline points, the share a round blob keeps on its circle
+ROUND_SHARE = 0.55  # of the hull's outline points, the share a round blob keeps on its circle
 
 
 def _fit_circle(points: np.ndarray) -> tuple[float, float, float]:

@@ -107,10 +107,12 @@ class PaperEstimator:
         usable: np.ndarray,
         moved_xi: np.ndarray | None,
         goal_offset_xi: np.ndarray,
+        goal_offset_px: np.ndarray | None = None,
     ) -> tuple[FilterState, Views, StepReport]:
         del moved_xi  # the paper lumps the executed motion into the random walk
         F = views.projections()
-        H, z = fusion_equation(F, goal_residual(tool_px, target_px, F, goal_offset_xi), usable)
+        z = goal_residual(tool_px, target_px, F, goal_offset_xi, goal_offset_px)
+        H, z = fusion_equation(F, z, usable)
         xi, P = kalman.predict(state.xi, state.P, self.config.q * np.eye(3))
         # R = r I is block-diagonal, so the stacked update equals the sum of per-view information
         # (tests check the two forms agree); its 3x3 inverses are closed-form, unlike a 2J x 2J solve.
@@ -175,6 +177,7 @@ class NetfusionEstimator:
         usable: np.ndarray,
         moved_xi: np.ndarray | None,
         goal_offset_xi: np.ndarray,
+        goal_offset_px: np.ndarray | None = None,
     ) -> tuple[FilterState, Views, StepReport]:
         c = self.config
         xi, P = state.xi, state.P
@@ -183,7 +186,7 @@ class NetfusionEstimator:
             Q = (c.q + c.q_motion**2 * motion) * np.eye(3)
             xi, P = kalman.predict(xi, P, Q, shift=-moved_xi)
         F = views.projections()
-        z = goal_residual(tool_px, target_px, F, goal_offset_xi)
+        z = goal_residual(tool_px, target_px, F, goal_offset_xi, goal_offset_px)
         R = self.measurement_noise(views, xi - goal_offset_xi, P)
         nis = kalman.nis(xi[..., None, :], P[..., None, :, :], F, z, R)
         fits = usable & (nis < c.gate)

@@ -25,10 +25,20 @@ def test_move_projections(tool_px: np.ndarray) -> np.ndarray:
 
 
 def goal_residual(
-    tool_px: np.ndarray, target_px: np.ndarray, F: np.ndarray, goal_offset_xi: np.ndarray
+    tool_px: np.ndarray,
+    target_px: np.ndarray,
+    F: np.ndarray,
+    goal_offset_xi: np.ndarray,
+    goal_offset_px: np.ndarray | None = None,
 ) -> np.ndarray:
-    """f_e^j: target minus tool, plus the robot-frame goal offset projected by the parallel model (eq. 4)."""
-    return target_px - tool_px + np.einsum("...jab,...b->...ja", F, goal_offset_xi)
+    """f_e^j: target minus tool, plus the robot-frame goal offset's image (eq. 4).
+
+    The offset is projected by the parallel model, F_j xi_goal, unless its image per view is given
+    (`goal_offset_px`, ..., J, 2: from a pinhole model, see netfusion.projective).
+    """
+    if goal_offset_px is None:
+        goal_offset_px = np.einsum("...jab,...b->...ja", F, goal_offset_xi)
+    return target_px - tool_px + goal_offset_px
 
 
 def fusion_equation(F: np.ndarray, residual: np.ndarray, usable: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

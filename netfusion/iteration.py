@@ -59,6 +59,7 @@ def iterate(
     image_motion: np.ndarray | None,
     goal_offset_xi: np.ndarray,
     max_step_mm: float,
+    goal_offset_px: np.ndarray | None = None,
 ) -> Iteration:
     """Fuse the views' residuals into xi (eqs. 7-8) and command the down-scaled correction."""
     state, views, report = estimator.step(
@@ -69,6 +70,7 @@ def iterate(
         usable=usable,
         moved_xi=moved_xi,
         goal_offset_xi=goal_offset_xi,
+        goal_offset_px=goal_offset_px,
     )
     if image_motion is None:
         motion_px = np.full(usable.shape[:-1], np.nan)

@@ -11,6 +11,9 @@ return under the same id). A camera that joins learns its projections from the e
 moves again from where it is when fewer than `min_cameras` usable views remain, and when a camera
 is waiting to join while the views in use barely see one direction (their fusion equation's
 condition number is above `retest_condition`): near the goal the moves are too small to teach it.
+A goal offset is projected into each image with a pinhole model the camera's own tool images
+and the executed moves determine (netfusion.projective), where one fits; else with the parallel
+model of the test moves, as in the paper.
 """
 
 from __future__ import annotations
@@ -29,12 +32,19 @@ from netfusion.estimators import (
     PaperFilterConfig,
     make_estimator,
 )
-from netfusion.fusion import PAPER_TEST_MOVES_MM, fusion_condition, test_move_matrix
+from netfusion.fusion import PAPER_TEST_MOVES_MM, fusion_condition, fusion_equation, test_move_matrix
 from netfusion.iteration import iterate, learn
+from netfusion.projective import MIN_SAMPLES, fit_projective, triangulate
 from netfusion.termination import Criterion, fired, parse_criterion
 from netfusion.views import Views
 
 Vec3 = tuple[float, float, float]
+
+MAX_SAMPLES = 64
+"""Tool positions kept per camera for its pinhole fit (the most recent)."""
+PINHOLE_AGREEMENT = 0.15
+"""Share of the parallel model's offset image by which a pinhole fit's may differ (perspective
+changes it by a few per cent; more means the fit is wrong)."""
 
 
 class ServoConfig(BaseModel):
@@ -58,6 +68,14 @@ class ServoConfig(BaseModel):
     )
     retest_condition: float = Field(
         4.0, gt=1, description="condition number above which a joining camera gets test moves"
+    )
+    offset_model: Literal["parallel", "pinhole"] = Field(
+        "pinhole",
+        description="how the goal offset is projected: 'parallel' with the test moves (the paper), "
+        "'pinhole' with each camera's projection fitted to the executed moves where it fits",
+    )
+    pinhole_max_rms_px: float = Field(
+        1.5, gt=0, description="reprojection error above which a camera's pinhole fit is not used"
     )
 
 
@@ -126,9 +144,11 @@ class FusionServo:
         self._travelled_mm = np.zeros(3)  # odometry since the start
         self._test_site_mm = np.zeros(3)  # where the last test moves began
         self._history = _History()
+        self._samples: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
         self._corrections = 0
         self._done: Done | None = None
         self.used: tuple[str, ...] = ()
+        self._pinhole: dict[str, np.ndarray] = {}  # fixed pinhole images of the goal offset
 
     # --- read-only views for telemetry -------------------------------------------------------
     @property
@@ -148,6 +168,11 @@ class FusionServo:
         if self._done is not None:
             return "done"
         return "test" if self._test_index < 3 or self._filter is None else "servo"
+
+    @property
+    def pinhole_offset(self) -> tuple[str, ...]:
+        """The cameras whose goal offset is projected with a pinhole fit (the rest: parallel)."""
+        return tuple(self._pinhole)
 
     @property
     def estimate(self) -> FilterState | None:
@@ -179,6 +204,9 @@ class FusionServo:
         motion, both = self._learn_last_move(tool, seen)
         self._views = self._views.observe_target(target, seen).report_noise(noise)
         self._last_tool = {cam: t for cam, (t, _) in seen_now.items()}
+        for cam, (t, _) in seen_now.items():
+            kept = self._samples.setdefault(cam, [])[-(MAX_SAMPLES - 1):]
+            self._samples[cam] = [*kept, (self._travelled_mm.copy(), t)]
 
         if self._test_index < 3:
             return self._test_move()
@@ -201,6 +229,7 @@ class FusionServo:
         else:
             moved_xi = self._unfused_xi
         was_correction = self._pending is not None and self._pending.kind == "correction"
+        offset_px = self._goal_offset_px(target, usable)  # may shift the filter: before iterate
         it = iterate(
             self._estimator,
             self._filter,
@@ -213,6 +242,7 @@ class FusionServo:
             image_motion=np.where(both[:, None], motion, 0.0) if was_correction else None,
             goal_offset_xi=self._goal_xi,
             max_step_mm=self.config.max_step_mm,
+            goal_offset_px=offset_px,
         )
         self._filter, self._views, self._unfused_xi = it.filter, it.views, np.zeros(3)
         self.used = tuple(i for i, u in zip(self._ids, it.used, strict=True) if u)
@@ -310,6 +340,55 @@ class FusionServo:
         d = tuple(float(x) for x in command_mm)
         self._pending = Move(displacement_mm=d, kind="correction", iteration=self._corrections)
         return self._pending
+
+    def _goal_offset_px(self, target: np.ndarray, usable: np.ndarray) -> np.ndarray | None:
+        """The goal offset's image per view: pinhole where fixed, the parallel model elsewhere
+        (None: parallel everywhere)."""
+        if not self._pinhole:
+            self._fix_pinhole_offset(target, usable)
+        if not self._pinhole:
+            return None
+        offset = np.einsum("jab,b->ja", self._views.projections(), self._goal_xi)
+        for j, cam in enumerate(self._ids):
+            if cam in self._pinhole:
+                offset[j] = self._pinhole[cam]
+        return offset
+
+    def _fix_pinhole_offset(self, target: np.ndarray, usable: np.ndarray) -> None:
+        """Project the offset with pinhole fits, once, when two or more usable views have one and
+        the test moves were made here (so the fits know this place). Fixed, the goal's images do
+        not jitter as fits change; the switch from the parallel images is a known move of the
+        goal, which shifts the filter's estimate with it. A fit must agree with the parallel
+        model to within perspective's few per cent, so a bad fit cannot lead the servo astray."""
+        c = self.config
+        if c.offset_model != "pinhole" or not np.any(self._goal_xi) or self._test_moves_too_far():
+            return
+        fits = {}
+        for j, cam in enumerate(self._ids):
+            if usable[j] and len(self._samples.get(cam, ())) >= MIN_SAMPLES:
+                points, pixels = zip(*self._samples[cam], strict=True)
+                model = fit_projective(np.array(points), np.array(pixels))
+                if model is not None and model.rms_px <= c.pinhole_max_rms_px:
+                    fits[j] = model
+        if len(fits) < 2:
+            return
+        target_mm = triangulate(list(fits.values()), target[list(fits)])
+        goal_mm = target_mm + np.asarray(c.goal_offset_mm)
+        F = self._views.projections()
+        parallel = np.einsum("jab,b->ja", F, self._goal_xi)
+        change = np.zeros_like(parallel)
+        for j, model in fits.items():
+            pinhole = model.project(goal_mm) - model.project(target_mm)
+            if np.linalg.norm(pinhole - parallel[j]) <= PINHOLE_AGREEMENT * np.linalg.norm(parallel[j]) + 1.0:
+                self._pinhole[self._ids[j]] = pinhole
+                change[j] = pinhole - parallel[j]
+        if len(self._pinhole) < 2:
+            self._pinhole = {}
+            return
+        # The residuals all change by `change`: in xi, the least-squares move of the goal.
+        H, z = fusion_equation(F, change, usable)
+        shift = np.linalg.lstsq(H, z, rcond=None)[0]
+        self._filter = replace(self._filter, xi=self._filter.xi + shift)
 
     def _test_moves_too_far(self) -> bool:
         limit = self.config.local_retest_mm

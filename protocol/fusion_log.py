@@ -41,3 +41,5 @@ class FusionStep(Message):
     command_mm: Vec3 | None
     reason: str = ""
     xi: Vec3 | None = None
+    pinhole_offset: tuple[Ident, ...] = ()
+    """Cameras whose goal offset this step projected with a pinhole fit (the rest: parallel)."""

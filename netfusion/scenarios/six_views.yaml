@@ -33,8 +33,8 @@ servo:
   # tip) goes this far above the tracked target point (the rim's centroid, the hole centre),
   # which leaves the peg tip 25 mm above the hole.
   goal_offset_mm: [0.0, 0.0, 87.5]
-  # The vertical test move first, upwards (never into the cube): the offset is projected with
-  # what it taught, and perspective makes that less wrong the nearer the hole axis it was made.
+  # Projected with each camera's pinhole fit to the executed moves; the fallback, the test
+  # moves' parallel model, wants the vertical test move first, upwards (never into the cube).
   test_moves_mm: [[0.0, 0.0, 50.0], [50.0, 0.0, 0.0], [0.0, 50.0, 0.0]]
   criterion: {estimate_mm: 1.0}
 insert_peg: true

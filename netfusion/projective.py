@@ -1,0 +1,96 @@
+"""Pinhole models learnt from the robot's known motion (the paper's future work, section 5).
+
+The parallel model (eq. 2) projects a goal offset with one image Jacobian. Perspective makes that
+Jacobian change along the offset: about 4 % over the 87.5 mm from a hole to the point above it, seen
+from 1.5 m, which is 3-4 mm of error. Every executed move is a known 3D displacement of the tool, so
+a camera's 3x4 projection can be fitted to the tool's image positions (direct linear transform) and
+the offset projected with it. Nothing here is calibrated beforehand: the model is learnt online, per
+camera, from the task's own moves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MIN_SAMPLES = 8
+"""Points a fit needs: 6 determine the 11 parameters; more make the perspective row trustworthy."""
+
+
+@dataclass(frozen=True)
+class ProjectiveModel:
+    """u ~ P [x; 1] for robot-frame points x (mm); `rms_px` is the fit's reprojection error."""
+
+    P: np.ndarray
+    rms_px: float
+    samples: int
+
+    def project(self, points_mm: np.ndarray) -> np.ndarray:
+        x = np.asarray(points_mm, dtype=float)
+        h = x @ self.P[:, :3].T + self.P[:, 3]
+        return h[..., :2] / h[..., 2:3]
+
+
+def _normaliser(points: np.ndarray) -> np.ndarray:
+    """Similarity moving the points' centroid to 0 and their mean distance to sqrt(dim) (Hartley)."""
+    dim = points.shape[1]
+    centre = points.mean(axis=0)
+    spread = np.mean(np.linalg.norm(points - centre, axis=1))
+    s = np.sqrt(dim) / spread
+    T = np.eye(dim + 1)
+    T[:dim, :dim] *= s
+    T[:dim, dim] = -s * centre
+    return T
+
+
+def fit_projective(
+    points_mm: np.ndarray, pixels: np.ndarray, *, min_spread_mm: float = 5.0
+) -> ProjectiveModel | None:
+    """Normalised DLT of a 3x4 projection from N >= MIN_SAMPLES point/pixel pairs.
+
+    None when the data are not finite or the points' RMS spread in their thinnest direction is
+    below `min_spread_mm` (nearly coplanar points leave the projection undetermined).
+    """
+    X = np.asarray(points_mm, dtype=float)
+    u = np.asarray(pixels, dtype=float)
+    if X.ndim != 2 or X.shape[1] != 3 or u.shape != (len(X), 2) or len(X) < MIN_SAMPLES:
+        return None
+    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(u))):
+        return None
+    if np.linalg.svd(X - X.mean(axis=0), compute_uv=False)[-1] / np.sqrt(len(X)) < min_spread_mm:
+        return None
+    if np.ptp(u, axis=0).max() <= 0:
+        return None
+    T, U = _normaliser(X), _normaliser(u)
+    Xh = np.c_[X, np.ones(len(X))] @ T.T
+    uh = np.c_[u, np.ones(len(u))] @ U.T
+    zero = np.zeros_like(Xh)
+    A = np.concatenate(
+        [
+            np.c_[Xh, zero, -uh[:, :1] * Xh],
+            np.c_[zero, Xh, -uh[:, 1:2] * Xh],
+        ]
+    )
+    P = np.linalg.inv(U) @ np.linalg.svd(A)[2][-1].reshape(3, 4) @ T
+    depth = np.c_[X, np.ones(len(X))] @ P[2]
+    if np.any(depth == 0) or np.any(np.sign(depth) != np.sign(depth[0])):
+        return None  # some sample would lie on or behind the fitted camera's focal plane
+    model = ProjectiveModel(P=P / np.linalg.norm(P[2, :3]), rms_px=0.0, samples=len(X))
+    rms = float(np.sqrt(np.mean(np.sum((model.project(X) - u) ** 2, axis=1))))
+    return ProjectiveModel(P=model.P, rms_px=rms, samples=len(X))
+
+
+def triangulate(models: list[ProjectiveModel], pixels: np.ndarray) -> np.ndarray:
+    """The robot-frame point (mm) whose images best match `pixels` (K x 2), K >= 2 models (linear
+    least squares; each model is scaled so its rows weigh a pixel alike at similar depths)."""
+    if len(models) < 2:
+        raise ValueError("triangulation needs two views")
+    rows, rhs = [], []
+    for m, (a, b) in zip(models, np.asarray(pixels, dtype=float), strict=True):
+        P = m.P
+        for r in (a * P[2] - P[0], b * P[2] - P[1]):
+            rows.append(r[:3])
+            rhs.append(-r[3])
+    x, *_ = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)
+    return x
