@@ -16,13 +16,14 @@ from typing import Literal
 import numpy as np
 import pybullet as p
 
-from sim.image_faults import PixelBox, gaussian_blur, noisy, radial_distort
+from sim.image_faults import PixelBox, gaussian_blur, radial_distort
 
 MM = 1e-3
 Backend = Literal["egl", "tiny"]
 TINY_SHIFT_PX = (0.5, -0.5)
 """Measured: TinyRenderer draws the scene this far off the matrices' projection (columns, rows)."""
 LIGHT_DIRECTION = (0.4, -0.3, 1.0)
+NOISE_MARGIN_PX = 64
 
 
 @dataclass(frozen=True)
@@ -201,6 +202,7 @@ class Renderer:
         self.backend = backend
         self.cameras: dict[str, CameraConfig] = {}
         self._rng = np.random.default_rng(seed)
+        self._noise: dict[str, np.ndarray] = {}
         self._matrices: dict[str, tuple[list[float], list[float]]] = {}
         for cam in cameras:
             self.set_camera(cam)
@@ -209,6 +211,7 @@ class Renderer:
         """Add or replace a camera (PyBullet takes column-major matrices)."""
         shift = (0.0, 0.0) if self.backend == "egl" else (-TINY_SHIFT_PX[0], -TINY_SHIFT_PX[1])
         self.cameras[cam.name] = cam
+        self._noise.pop(cam.name, None)
         self._matrices[cam.name] = (view_matrix(cam).T.ravel().tolist(),
                                     projection_matrix(cam, shift).T.ravel().tolist())
 
@@ -232,8 +235,22 @@ class Renderer:
         if cam.blur_sigma_px:
             image = gaussian_blur(image, cam.blur_sigma_px)
         if cam.noise_sigma:
-            image = noisy(image, cam.noise_sigma, self._rng)
+            image = self._sensor_noise(cam, image)
         return image
+
+    def _sensor_noise(self, cam: CameraConfig, image: np.ndarray) -> np.ndarray:
+        """Gaussian pixel noise, i.i.d. within a frame: a window at a random offset into a field
+        of noise drawn once per camera. Drawing 0.9 million normals per frame took 16 ms, more
+        than a third of the render; a window is a fraction of a millisecond, and two frames
+        share a window's offset with a chance of one in NOISE_MARGIN_PX squared."""
+        h, w = image.shape[:2]
+        field = self._noise.get(cam.name)
+        if field is None or field.shape[:2] != (h + NOISE_MARGIN_PX, w + NOISE_MARGIN_PX):
+            shape = (h + NOISE_MARGIN_PX, w + NOISE_MARGIN_PX, image.shape[2])
+            field = np.round(self._rng.normal(0.0, cam.noise_sigma, shape)).astype(np.int16)
+            self._noise[cam.name] = field
+        dy, dx = self._rng.integers(0, NOISE_MARGIN_PX, 2)
+        return np.clip(image + field[dy:dy + h, dx:dx + w], 0, 255).astype(np.uint8)
 
     def _camera(self, name: str) -> CameraConfig:
         if name not in self.cameras:

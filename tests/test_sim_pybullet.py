@@ -225,6 +225,17 @@ def test_default_cameras_see_tool_and_target(world: PybulletWorld) -> None:
     assert np.sum((target[:, 2] > 120) & (target[:, 0] < 80)) > 50
 
 
+def test_sensor_noise_is_gaussian_and_new_in_every_frame(world: PybulletWorld) -> None:
+    world.reset()
+    cam = CameraConfig("noisy", (1300.0, -1000.0, 800.0), (520.0, 30.0, 150.0), noise_sigma=2.0)
+    renderer = Renderer(world.client, [cam], world.render_backend, seed=1)
+    bare = renderer.render_bare("noisy").astype(int)
+    first, second = (renderer.render("noisy").astype(int) - bare for _ in range(2))
+    mid = (bare > 10) & (bare < 245)  # away from clipping
+    assert abs(first[mid].mean()) < 0.05 and abs(first[mid].std() - 2.0) < 0.1
+    assert abs(np.corrcoef(first[mid], second[mid])[0, 1]) < 0.02  # not the same noise again
+
+
 def test_camera_config_rejects_bad_values() -> None:
     with pytest.raises(ValueError, match="look-at"):
         CameraConfig("c", (1, 2, 3), (1, 2, 3))
