@@ -69,6 +69,17 @@ def _arc_span(points: np.ndarray, cx: float, cy: float) -> float:
     return float(2 * np.pi - gaps.max())
 
 
+def filled_outline(mask: np.ndarray) -> np.ndarray:
+    """The mask with its pieces joined and every outer outline filled: a ring's centroid is
+    then its outer edge's, whatever of its inner wall shows through the opening (which slides
+    the plain centroid away from the camera)."""
+    joined = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    contours, _ = cv2.findContours(joined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    filled = np.zeros_like(mask)
+    cv2.drawContours(filled, contours, -1, 255, cv2.FILLED)
+    return filled
+
+
 class ColourCentroid:
     """Centroid of every pixel of a colour in a window around the prediction: a thin, small
     marker (the rim around the hole) falls apart into pieces, each too small to track alone.
@@ -84,7 +95,7 @@ class ColourCentroid:
         image = validate_image(image)
         predicted = predicted or self._locate(image)
         for x0, y0, x1, y1 in search_windows(image.shape, predicted, self.window_px):
-            m = cv2.moments(self.spec.mask_bgr(image[y0:y1, x0:x1]), binaryImage=True)
+            m = cv2.moments(filled_outline(self.spec.mask_bgr(image[y0:y1, x0:x1])), binaryImage=True)
             if m["m00"] >= self.min_pixels:
                 break
         else:

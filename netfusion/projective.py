@@ -5,7 +5,7 @@ Jacobian change along the offset: about 4 % over the 87.5 mm from a hole to the 
 from 1.5 m, which is 3-4 mm of error. Every executed move is a known 3D displacement of the tool, so
 a camera's 3x4 projection can be fitted to the tool's image positions (direct linear transform) and
 the offset projected with it. Nothing here is calibrated beforehand: the model is learnt online, per
-camera, from the task's own moves.
+camera, from the task's own moves, and says how well it knows what it projects.
 """
 
 from __future__ import annotations
@@ -20,16 +20,44 @@ MIN_SAMPLES = 8
 
 @dataclass(frozen=True)
 class ProjectiveModel:
-    """u ~ P [x; 1] for robot-frame points x (mm); `rms_px` is the fit's reprojection error."""
+    """u ~ P [x; 1] for robot-frame points x (mm), P = U^-1 P_n T with P_n fitted to normalised
+    data (`matrix` is P); `cov` is P_n's covariance (12 x 12, row-major), `rms_px` the
+    reprojection error."""
 
-    P: np.ndarray
+    P_n: np.ndarray
+    T: np.ndarray
+    U: np.ndarray
+    cov: np.ndarray
     rms_px: float
     samples: int
 
+    @property
+    def matrix(self) -> np.ndarray:
+        """P, scaled so its third row's direction part is a unit vector."""
+        P = np.linalg.solve(self.U, self.P_n @ self.T)
+        return P / np.linalg.norm(P[2, :3])
+
     def project(self, points_mm: np.ndarray) -> np.ndarray:
-        x = np.asarray(points_mm, dtype=float)
-        h = x @ self.P[:, :3].T + self.P[:, 3]
-        return h[..., :2] / h[..., 2:3]
+        return _project(self.matrix, points_mm)
+
+    def difference_cov(self, a_mm: np.ndarray, b_mm: np.ndarray) -> np.ndarray:
+        """Covariance (2 x 2, px^2) of the image of b minus the image of a, from the fit's."""
+        def difference(p_n: np.ndarray) -> np.ndarray:
+            P = np.linalg.solve(self.U, p_n.reshape(3, 4) @ self.T)
+            return _project(P, b_mm) - _project(P, a_mm)
+
+        p, eps = self.P_n.ravel(), 1e-7
+        J = np.stack(
+            [(difference(p + eps * e) - difference(p - eps * e)) / (2 * eps) for e in np.eye(12)],
+            axis=1,
+        )
+        return J @ self.cov @ J.T
+
+
+def _project(P: np.ndarray, points_mm: np.ndarray) -> np.ndarray:
+    x = np.asarray(points_mm, dtype=float)
+    h = x @ P[:, :3].T + P[:, 3]
+    return h[..., :2] / h[..., 2:3]
 
 
 def _normaliser(points: np.ndarray) -> np.ndarray:
@@ -50,7 +78,9 @@ def fit_projective(
     """Normalised DLT of a 3x4 projection from N >= MIN_SAMPLES point/pixel pairs.
 
     None when the data are not finite or the points' RMS spread in their thinnest direction is
-    below `min_spread_mm` (nearly coplanar points leave the projection undetermined).
+    below `min_spread_mm` (nearly coplanar points leave the projection undetermined). The
+    parameters' covariance is the algebraic residual's variance through the pseudo-inverse of
+    the design matrix, on the unit sphere the solution is constrained to.
     """
     X = np.asarray(points_mm, dtype=float)
     u = np.asarray(pixels, dtype=float)
@@ -66,19 +96,19 @@ def fit_projective(
     Xh = np.c_[X, np.ones(len(X))] @ T.T
     uh = np.c_[u, np.ones(len(u))] @ U.T
     zero = np.zeros_like(Xh)
-    A = np.concatenate(
-        [
-            np.c_[Xh, zero, -uh[:, :1] * Xh],
-            np.c_[zero, Xh, -uh[:, 1:2] * Xh],
-        ]
-    )
-    P = np.linalg.inv(U) @ np.linalg.svd(A)[2][-1].reshape(3, 4) @ T
-    depth = np.c_[X, np.ones(len(X))] @ P[2]
+    A = np.concatenate([np.c_[Xh, zero, -uh[:, :1] * Xh], np.c_[zero, Xh, -uh[:, 1:2] * Xh]])
+    _, s, Vt = np.linalg.svd(A, full_matrices=False)
+    p = Vt[-1]
+    if s[-2] <= 0:
+        return None
+    residual_var = float(np.sum((A @ p) ** 2)) / max(len(A) - 11, 1)
+    cov = residual_var * (Vt[:-1].T / s[:-1] ** 2) @ Vt[:-1]
+    model = ProjectiveModel(P_n=p.reshape(3, 4), T=T, U=U, cov=cov, rms_px=0.0, samples=len(X))
+    depth = np.c_[X, np.ones(len(X))] @ model.matrix[2]
     if np.any(depth == 0) or np.any(np.sign(depth) != np.sign(depth[0])):
         return None  # some sample would lie on or behind the fitted camera's focal plane
-    model = ProjectiveModel(P=P / np.linalg.norm(P[2, :3]), rms_px=0.0, samples=len(X))
     rms = float(np.sqrt(np.mean(np.sum((model.project(X) - u) ** 2, axis=1))))
-    return ProjectiveModel(P=model.P, rms_px=rms, samples=len(X))
+    return ProjectiveModel(P_n=model.P_n, T=T, U=U, cov=cov, rms_px=rms, samples=len(X))
 
 
 def triangulate(models: list[ProjectiveModel], pixels: np.ndarray) -> np.ndarray:
@@ -88,7 +118,7 @@ def triangulate(models: list[ProjectiveModel], pixels: np.ndarray) -> np.ndarray
         raise ValueError("triangulation needs two views")
     rows, rhs = [], []
     for m, (a, b) in zip(models, np.asarray(pixels, dtype=float), strict=True):
-        P = m.P
+        P = m.matrix
         for r in (a * P[2] - P[0], b * P[2] - P[1]):
             rows.append(r[:3])
             rhs.append(-r[3])

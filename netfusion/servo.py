@@ -42,6 +42,8 @@ Vec3 = tuple[float, float, float]
 
 MAX_SAMPLES = 64
 """Tool positions kept per camera for its pinhole fit (the most recent)."""
+SURE_PX = 0.6
+"""1-sigma (px) to which a view's fit must know the offset's image to help place the target."""
 PINHOLE_AGREEMENT = 0.15
 """Share of the parallel model's offset image by which a pinhole fit's may differ (perspective
 changes it by a few per cent; more means the fit is wrong)."""
@@ -73,9 +75,6 @@ class ServoConfig(BaseModel):
         "pinhole",
         description="how the goal offset is projected: 'parallel' with the test moves (the paper), "
         "'pinhole' with each camera's projection fitted to the executed moves where it fits",
-    )
-    pinhole_max_rms_px: float = Field(
-        1.5, gt=0, description="reprojection error above which a camera's pinhole fit is not used"
     )
 
 
@@ -358,8 +357,9 @@ class FusionServo:
         """Project the offset with pinhole fits, once, when two or more usable views have one and
         the test moves were made here (so the fits know this place). Fixed, the goal's images do
         not jitter as fits change; the switch from the parallel images is a known move of the
-        goal, which shifts the filter's estimate with it. A fit must agree with the parallel
-        model to within perspective's few per cent, so a bad fit cannot lead the servo astray."""
+        goal, which shifts the filter's estimate with it. A view's pinhole image is used only if
+        it agrees with the parallel one to within perspective's few per cent, so a bad fit
+        cannot lead the servo astray."""
         c = self.config
         if c.offset_model != "pinhole" or not np.any(self._goal_xi) or self._test_moves_too_far():
             return
@@ -368,18 +368,28 @@ class FusionServo:
             if usable[j] and len(self._samples.get(cam, ())) >= MIN_SAMPLES:
                 points, pixels = zip(*self._samples[cam], strict=True)
                 model = fit_projective(np.array(points), np.array(pixels))
-                if model is not None and model.rms_px <= c.pinhole_max_rms_px:
+                if model is not None:
                     fits[j] = model
         if len(fits) < 2:
             return
-        target_mm = triangulate(list(fits.values()), target[list(fits)])
-        goal_mm = target_mm + np.asarray(c.goal_offset_mm)
+        # Views whose fit extrapolates well from the tool's samples down to the target project
+        # the offset from target to goal and place the target; the others know the goal, which
+        # lies among their samples, and take its image there, against their measured target.
+        offset_mm = np.asarray(c.goal_offset_mm)
+        rough = triangulate(list(fits.values()), target[list(fits)])
+        sure = {j: m for j, m in fits.items()
+                if np.trace(m.difference_cov(rough, rough + offset_mm)) <= SURE_PX**2}
+        if len(sure) < 2:
+            return
+        target_mm = triangulate(list(sure.values()), target[list(sure)])
+        goal_mm = target_mm + offset_mm
         F = self._views.projections()
         parallel = np.einsum("jab,b->ja", F, self._goal_xi)
         change = np.zeros_like(parallel)
         for j, model in fits.items():
-            pinhole = model.project(goal_mm) - model.project(target_mm)
-            if np.linalg.norm(pinhole - parallel[j]) <= PINHOLE_AGREEMENT * np.linalg.norm(parallel[j]) + 1.0:
+            pinhole = model.project(goal_mm) - (model.project(target_mm) if j in sure else target[j])
+            limit = PINHOLE_AGREEMENT * np.linalg.norm(parallel[j]) + 1.0
+            if np.linalg.norm(pinhole - parallel[j]) <= limit:
                 self._pinhole[self._ids[j]] = pinhole
                 change[j] = pinhole - parallel[j]
         if len(self._pinhole) < 2:

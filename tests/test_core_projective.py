@@ -91,6 +91,26 @@ def test_noisy_fits_project_the_goal_offset_better_than_the_test_moves() -> None
     assert np.mean(pinhole_err) < 0.25 * np.mean(parallel_err)
 
 
+def test_the_fit_knows_how_well_it_projects_the_offset() -> None:
+    """The offset image's covariance from the fit matches its real scatter (mean NIS ~ 2 for
+    2 dof), and fewer samples near the goal make it larger."""
+    rng = np.random.default_rng(4)
+    cams = _views_from_above()
+    nis, sigma = [], {}
+    for n in (8, 14):
+        for _ in range(60):
+            X = _trajectory(rng, n=n)
+            for cam in cams.values():
+                model = fit_projective(X, cam.project(X) + rng.normal(0.0, 0.15, (len(X), 2)))
+                error = (model.project(HOLE + OFFSET) - model.project(HOLE)
+                         - (cam.project(HOLE + OFFSET) - cam.project(HOLE)))
+                C = model.difference_cov(HOLE, HOLE + OFFSET)
+                nis.append(error @ np.linalg.solve(C, error))
+                sigma.setdefault(n, []).append(np.sqrt(np.trace(C)))
+    assert 1.5 < np.mean(nis) < 2.8
+    assert np.median(sigma[8]) > np.median(sigma[14])
+
+
 @pytest.mark.parametrize("model", ["parallel", "pinhole"])
 def test_the_servo_reaches_a_goal_above_the_target(model: str) -> None:
     """Noise-free pinhole cameras: the pinhole offset model brings the tool to the goal to well
@@ -106,3 +126,17 @@ def test_the_servo_reaches_a_goal_above_the_target(model: str) -> None:
         assert error < 0.1 and set(servo.pinhole_offset) == {"a", "b", "c"}
     else:
         assert error > 1.0 and servo.pinhole_offset == ()
+
+
+def test_a_view_that_joined_late_takes_the_goal_image_from_its_own_fit() -> None:
+    """A view that missed the first test moves has few samples far from the goal, but its fit
+    knows the goal, where the tool has been: with 0.15 px of tracking noise the servo ends
+    within a millimetre of the goal (the parallel model: 5 mm)."""
+    rng = np.random.default_rng(0)
+    servo = FusionServo(ServoConfig(goal_offset_mm=tuple(OFFSET)))
+    start = HOLE + OFFSET + np.array([-80.0, -160.0, 90.0])
+    done, tool, _ = drive(servo, _views_from_above(), start, HOLE,
+                          noise=lambda: rng.normal(0.0, 0.15, 2),
+                          visible=lambda step: {"a", "b"} | ({"c"} if step >= 3 else set()))
+    assert done.converged and "c" in servo.pinhole_offset
+    assert np.linalg.norm(tool - (HOLE + OFFSET)) < 1.0
