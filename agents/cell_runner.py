@@ -20,7 +20,7 @@ import numpy as np
 import yaml
 import zenoh
 
-from agents.launcher import Cell, free_tcp_port
+from agents.launcher import Cell, Processes, free_tcp_port
 from agents.zenoh_session import open_session, wait_connected
 from netfusion.scenario import Scenario
 from protocol import FusionStep, TaskResult, Telemetry, Truth
@@ -152,7 +152,8 @@ def run_cell(
             cell.start("manager", ["manager", "--scenario", scenario_file])
             if during is not None:
                 during(cell, watcher)
-            finished = watcher.done.wait(limit)
+            finished = _await_result(watcher, cell, limit)
+            crashed = _crashed(cell)
             with contextlib.suppress(subprocess.TimeoutExpired):
                 cell.process("manager").wait(5.0)  # let it cancel its contracts
             for name in cell.names:
@@ -168,11 +169,14 @@ def run_cell(
         distance = float(np.linalg.norm(np.subtract(truth.tcp_mm, truth.goal_mm)))
         axis = float(np.linalg.norm(np.subtract(truth.tcp_mm, truth.goal_mm)[:2]))
     if result is None:
-        reason = f"no task result within {limit:g} s" if not finished else "no task result"
+        timed_out = not finished and not crashed
+        reason = f"no task result within {limit:g} s" if timed_out else "no task result"
         success, iterations, events = False, 0, []
     else:
         reason, success, iterations = result.reason, result.success, result.iterations
         events = [e.model_dump(mode="json") for e in result.events]
+    if crashed:
+        reason = f"{reason}; {'; '.join(crashed)}"
     return CellOutcome(
         success=success,
         reason=reason,
@@ -189,6 +193,29 @@ def run_cell(
         run_dir=str(run_dir),
         exit_codes=exit_codes,
     )
+
+
+def _await_result(watcher: Watcher, cell: Processes, limit_s: float) -> bool:
+    """Wait for the task's result; give up early when the sim crashed (not when it was
+    stopped by a signal): without the robot no task can end well, and waiting for the
+    manager's deadlines would only hide why."""
+    deadline = time.monotonic() + limit_s
+    while not watcher.done.wait(min(0.2, max(deadline - time.monotonic(), 0.0))):
+        code = cell.process("sim").poll() if "sim" in cell.names else None
+        if (code is not None and code > 0) or time.monotonic() >= deadline:
+            return False
+    return True
+
+
+def _crashed(cell: Processes) -> list[str]:
+    """Agents that ended on their own with an error code before the cell was stopped, each
+    with the last line of its log (a manager that failed its task exits 1 after its result)."""
+    out = []
+    for name in cell.names:
+        code = cell.process(name).poll()
+        if name not in ("manager", Cell.ROUTER) and code is not None and code > 0:
+            out.append(f"{name} exited with code {code}:{cell.log_tail(name, 1)}")
+    return out
 
 
 def _await(watcher: Watcher, key: str, timeout_s: float) -> None:

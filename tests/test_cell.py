@@ -8,6 +8,8 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
+import sys
+import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,8 +20,8 @@ import yaml
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from agents.cell_runner import CellOutcome, Watcher, run_cell
-from agents.launcher import Cell, free_tcp_port, netfusion_command
+from agents.cell_runner import CellOutcome, Watcher, _await_result, _crashed, run_cell
+from agents.launcher import Cell, Processes, free_tcp_port, netfusion_command
 from agents.replay_check import check_recording
 from netfusion.estimators import make_estimator
 from netfusion.montecarlo import MonteCarloConfig, evaluate, simulate
@@ -253,3 +255,15 @@ def test_run_folder_alone_repeats_the_run(up_runs: list[dict], tmp_path: Path) -
     assert load_scenario(copy / "scenario.yaml").seed == UP_SEEDS[0]
     assert {p.name for p in (copy / "logs").iterdir()} >= {"manager.log", "sim.log", "router.log"}
     assert check_recording(copy / "recording.mcap").ok
+
+
+def test_a_crashed_sim_ends_the_wait_and_is_named_in_the_reason(tmp_path: Path) -> None:
+    """A sim that dies of an error is not waited for until the manager's deadlines: the cell
+    stops waiting at once and says which process ended and its last words."""
+    with Processes(log_dir=tmp_path) as procs:
+        procs.start_command("sim", [sys.executable, "-c", "raise SystemExit('scenario broke the sim')"])
+        procs.start_command("sensor-cam0", [sys.executable, "-c", "import time; time.sleep(30)"])
+        t0 = time.monotonic()
+        assert _await_result(Watcher(), procs, 60.0) is False
+        assert time.monotonic() - t0 < 10.0
+        assert _crashed(procs) == ["sim exited with code 1:\n  sim: scenario broke the sim"]
