@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from netfusion.errors import ConfigError
 from netfusion.servo import ServoConfig
+from protocol.faults import FaultKind
 
 Vec3 = tuple[float, float, float]
 
@@ -65,12 +66,27 @@ class TargetSpec(_Model):
 
 
 class ScriptedFault(_Model):
-    """A fault applied when the manager reaches an iteration (reproducible runs)."""
+    """A fault applied when the manager reaches an iteration (reproducible runs).
+
+    `parse` reads the command line's short form, CAMERA:FAULT[@ITERATION].
+    """
 
     camera: str
-    fault: str
+    fault: FaultKind
     at_iteration: int = Field(0, ge=0, description="applied after this many corrections")
     params: dict[str, float] = Field(default_factory=dict)
+
+    @classmethod
+    def parse(cls, text: str) -> ScriptedFault:
+        where, _, when = text.partition("@")
+        camera, _, fault = where.partition(":")
+        try:
+            return cls(camera=camera, fault=fault, at_iteration=int(when or 0))
+        except (ValueError, ValidationError) as e:
+            raise ConfigError(
+                f"fault {text!r}: want CAMERA:FAULT[@ITERATION], FAULT one of "
+                f"{', '.join(k.value for k in FaultKind)}"
+            ) from e
 
 
 class ContractSpec(_Model):

@@ -13,7 +13,7 @@ import yaml
 from agents.experiment import derive_scenario, plan_runs, read_task
 from netfusion.cli import EXIT_FAILED, EXIT_OK, EXIT_USAGE, main
 from netfusion.errors import ConfigError
-from netfusion.scenario import Scenario, shipped_scenario
+from netfusion.scenario import Scenario, ScriptedFault, shipped_scenario
 from recordings import RecordingError
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -86,6 +86,14 @@ def test_a_recording_that_is_not_mcap_is_a_recording_error(tmp_path: Path) -> No
         read_task(bad)
 
 
+def test_a_fault_on_the_command_line_is_a_scripted_fault() -> None:
+    assert ScriptedFault.parse("cam1:occlude_tool@4") == ScriptedFault(
+        camera="cam1", fault="occlude_tool", at_iteration=4)
+    assert ScriptedFault.parse("cam1:black").at_iteration == 0
+    with pytest.raises(ConfigError, match="CAMERA:FAULT"):
+        ScriptedFault.parse("frozen")
+
+
 @pytest.mark.parametrize(
     "argv",
     [
@@ -97,6 +105,9 @@ def test_a_recording_that_is_not_mcap_is_a_recording_error(tmp_path: Path) -> No
         ["--timeout", "-5"],
         ["--scenario", "no-such-scenario"],
         ["--json", "."],
+        ["--fault", "cam0:melted@2"],
+        ["--fault", "cam0:frozen@soon"],
+        ["--fault", "cam9:frozen@2"],
     ],
 )
 def test_bad_arguments_exit_2_before_any_cell_starts(tmp_path: Path, argv: list[str]) -> None:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from netfusion.cli import EXIT_FAILED, EXIT_OK
 from netfusion.errors import ConfigError
-from netfusion.scenario import load_scenario, shipped_names
+from netfusion.scenario import ScriptedFault, load_scenario, parse_scenario, shipped_names
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -49,6 +49,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plot", type=Path, metavar="DIR", help="write end-point and view figures")
     parser.add_argument(
         "--out", type=Path, metavar="DIR", help="folder of the run folders (default runs/NAME-TIME)"
+    )
+    parser.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="CAMERA:FAULT[@ITERATION]",
+        help="inject a camera fault in every run after that many corrections (default 0), for "
+        "example cam0:frozen@3; repeat for more (added to the scenario's own faults)",
     )
     parser.add_argument("--timeout", type=float, metavar="S", help="give up a run after S seconds")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -125,6 +133,9 @@ def run(args: argparse.Namespace) -> int:
 
     _check(args)
     scenario = load_scenario(args.scenario)
+    if args.fault:
+        faults = scenario.faults + tuple(ScriptedFault.parse(f) for f in args.fault)
+        scenario = parse_scenario({**scenario.model_dump(), "faults": faults}, "--fault")
     out_dir = args.out or Path("runs") / f"experiment-{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     print(
         f"netfusion experiment: scenario {scenario.name!r}, {args.runs} runs, seed {args.seed}, "
