@@ -6,7 +6,7 @@ arrays batched over leading axes, so the same code drives one servo or a thousan
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from netfusion import kalman
 from netfusion.fusion import fusion_equation, goal_residual
-from netfusion.smallmatrix import det3, inv
+from netfusion.smallmatrix import det3
 from netfusion.views import Views
 
 CHI2_2DOF_999 = 13.815510557964274  # -2 ln(0.001): 0.1 % false alarms per view and step
@@ -46,8 +46,13 @@ class NetfusionFilterConfig(BaseModel):
     noise_prior_px2: float = Field(5.0, gt=0, description="position variance assumed before measured")
     noise_prior_weight: float = Field(3.0, ge=0)
     noise_floor_px2: float = Field(0.01, gt=0)
-    gate: float = Field(CHI2_2DOF_999, gt=0, description="NIS threshold per view (chi-square, 2 dof)")
-    misfit_limit: int = Field(3, ge=1, description="consecutive gate failures that mark a view faulty")
+    gate: float = Field(
+        CHI2_2DOF_999, gt=0, description="NIS threshold per view (chi-square, 2 dof), of the "
+        "innovation and of the motion test"
+    )
+    misfit_limit: int = Field(
+        3, ge=1, description="consecutive failures of either test that mark a view faulty"
+    )
     noise_outlier_ratio: float = Field(
         25.0, gt=1, description="a view this many times noisier (variance) than the median one is "
         "marked faulty while two others remain (a drifting or failing camera)"
@@ -97,6 +102,13 @@ class PaperEstimator:
     def initial(self, batch: tuple[int, ...]) -> FilterState:
         return _initial(self.config, batch)
 
+    def check_motion(
+        self, views: Views, *, moved_xi: np.ndarray, image_motion: np.ndarray, seen: np.ndarray
+    ) -> tuple[Views, np.ndarray]:
+        """The paper has no motion test: every view is kept, and learns from every test move."""
+        del moved_xi, image_motion
+        return views, np.ones(seen.shape, dtype=bool)
+
     def step(
         self,
         state: FilterState,
@@ -130,7 +142,8 @@ class NetfusionEstimator:
     only model error (growing with the motion). R_j is twice the view's measured position variance
     (tool and target), inflated by the uncertainty of the learnt projections at the current xi.
     Each view's residual is gated by its NIS against chi-square(2) before it enters the update,
-    which is written in information form: a sum of per-view contributions.
+    which is written in information form: a sum of per-view contributions. After every executed
+    move, each view's tool motion is tested against its learnt projection (`check_motion`).
     """
 
     config: NetfusionFilterConfig = field(default_factory=NetfusionFilterConfig)
@@ -157,15 +170,84 @@ class NetfusionEstimator:
         F_j xi is off by var_j E[xi^T info_j^-1 xi] = var_j (xi^T info_j^-1 xi + tr(info_j^-1 P)):
         while xi is still uncertain, so is what a wrong F_j makes of it.
         """
+        P_j = None if P is None else P[..., None, :, :]
+        return self._view_noise(views, xi_rel[..., None, :], P_j)[..., None, None] * np.eye(2)
+
+    def _view_noise(self, views: Views, v: np.ndarray, P: np.ndarray | None) -> np.ndarray:
+        """2 var_j (1 + v_j^T info_j^-1 v_j + tr(info_j^-1 P_j)) (..., J), the variance per image
+        axis of a difference of two image positions against F_j v_j, with v_j (..., J, 3) known
+        with covariance P_j (or exactly)."""
         c = self.config
         var = views.position_variance(c.noise_prior_px2, c.noise_prior_weight, c.noise_floor_px2)
-        learnt = views.learnt()
-        A = inv(np.where(learnt[..., None, None], views.info, np.eye(3)))
-        v = np.broadcast_to(xi_rel[..., None, :], A.shape[:-1])
+        A = views.info_inverse()
+        v = np.broadcast_to(v, np.broadcast_shapes(v.shape, A.shape[:-1]))
         spread = np.einsum("...i,...ij,...j->...", v, A, v)
         if P is not None:
-            spread = spread + np.einsum("...ij,...ji->...", A, P[..., None, :, :])
-        return (2.0 * var * (1.0 + spread))[..., None, None] * np.eye(2)
+            spread = spread + np.einsum("...ij,...ji->...", A, P)
+        return 2.0 * var * (1.0 + spread)
+
+    def motion_error(self, moved_xi: np.ndarray) -> np.ndarray:
+        """q(c) = q + q_motion^2 |c|^2 (...): the variance per axis, Q = q(c) I, by which an executed
+        move c takes xi from where the known-motion model says; model error grows with the motion."""
+        c = self.config
+        return c.q + c.q_motion**2 * _dot(moved_xi, moved_xi)
+
+    def check_motion(
+        self, views: Views, *, moved_xi: np.ndarray, image_motion: np.ndarray, seen: np.ndarray
+    ) -> tuple[Views, np.ndarray]:
+        """Motion test: a view's tool must follow the robot's executed moves. Returns the views
+        and which of them may learn from the move.
+
+        Since a position where the view's tool agreed, the robot moved by C_j (test-move
+        coefficients, this move `moved_xi` included) and the tool's image by m_j (this move's
+        `image_motion` included); the learnt projection predicts F_j C_j. The innovation
+        nu_j = m_j - F_j C_j has covariance F_j Q(C_j) F_j^T + R_j(C_j): the move known up to the
+        filter's model error, two image positions of the view's variance, F_j's own uncertainty
+        along C_j. The move fails when the NIS exceeds the chi-square(2) gate both from the last
+        agreeing position and from the one before it (one wild position that happened to pass
+        must not become the reference). Only views with learnt projections whose tool was seen
+        before and after the move (`seen`) are tested; `misfit_limit` failures in a row mark the
+        view faulty. While a view fails its reference stays, so a tool that jumped and then
+        stands still keeps failing, while one wild position passes once the next agrees. A tested
+        view learns from the move only where both of its positions agreed (gated least squares):
+        a frozen tool's moves would otherwise teach its projection that the tool does not move.
+        """
+        c = self.config
+        C_last, m_last = views.lag_xi + moved_xi[..., None, :], views.lag_px + image_motion
+        C_before, m_before = C_last + views.agreed_xi, m_last + views.agreed_px
+        C, m = np.stack([C_last, C_before]), np.stack([m_last, m_before])  # both stretches at once
+        F = views.projections()
+        nu = m - (F @ C[..., None])[..., 0]
+        # S = r I + q F F^T with scalar r and q: only the Gram matrix of F's two rows is needed.
+        r, q = self._view_noise(views, C, None), self.motion_error(C)
+        u, v = F[..., 0, :], F[..., 1, :]
+        nis_last, nis_before = _nis_2x2(nu, r + q * _dot(u, u), q * _dot(u, v), r + q * _dot(v, v))
+        last_agrees = nis_last < c.gate
+        checked = views.usable(seen)
+        fails = checked & ~last_agrees & (nis_before >= c.gate)
+
+        def follow(last: np.ndarray, before: np.ndarray, agreed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """(lag, agreed) after the move, of the moves or of the image motion: after a pass this
+            position is the reference and the stretch that agreed leads to it; after a failure
+            both references stay; an untested move breaks the chain of positions."""
+            stretch = np.where(last_agrees[..., None], last, before)
+            hold, kept = fails[..., None], checked[..., None]
+            return np.where(hold, last, 0.0), np.where(hold, agreed, np.where(kept, stretch, 0.0))
+
+        lag_xi, agreed_xi = follow(C_last, C_before, views.agreed_xi)
+        lag_px, agreed_px = follow(m_last, m_before, views.agreed_px)
+        misfits = np.where(checked, np.where(fails, views.motion_misfits + 1, 0), views.motion_misfits)
+        # Something carried means the last move failed: the position it ended at is suspect.
+        carried = np.any(views.lag_xi != 0.0, axis=-1) | np.any(views.lag_px != 0.0, axis=-1)
+        trusted = ~checked | (last_agrees & ~carried)
+        return views.update(
+            lag_xi=lag_xi,
+            lag_px=lag_px,
+            agreed_xi=agreed_xi,
+            agreed_px=agreed_px,
+            motion_misfits=misfits,
+            faulty=views.faulty | (misfits >= c.misfit_limit),
+        ), trusted
 
     def step(
         self,
@@ -182,8 +264,7 @@ class NetfusionEstimator:
         c = self.config
         xi, P = state.xi, state.P
         if moved_xi is not None:
-            motion = np.sum(moved_xi**2, axis=-1)[..., None, None]
-            Q = (c.q + c.q_motion**2 * motion) * np.eye(3)
+            Q = self.motion_error(moved_xi)[..., None, None] * np.eye(3)
             xi, P = kalman.predict(xi, P, Q, shift=-moved_xi)
         F = views.projections()
         z = goal_residual(tool_px, target_px, F, goal_offset_xi, goal_offset_px)
@@ -202,8 +283,19 @@ class NetfusionEstimator:
         xi, P = kalman.information_update(
             xi, P, np.sum(I_j * w[..., None], axis=-3), np.sum(i_j * w, axis=-2)
         )
-        views = replace(views, misfits=misfits, faulty=faulty)
+        views = views.update(misfits=misfits, faulty=faulty)
         return FilterState(xi, P), views, StepReport(used=used, nis=nis)
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Dot products over the last axis (einsum is the quickest for these three-element axes)."""
+    return np.einsum("...i,...i->...", a, b)
+
+
+def _nis_2x2(nu: np.ndarray, s11: np.ndarray, s12: np.ndarray, s22: np.ndarray) -> np.ndarray:
+    """nu^T S^-1 nu for the symmetric 2x2 S = [[s11, s12], [s12, s22]], in closed form."""
+    x, y = nu[..., 0], nu[..., 1]
+    return (s22 * x * x - 2.0 * s12 * x * y + s11 * y * y) / (s11 * s22 - s12 * s12)
 
 
 def _noise_outliers(var: np.ndarray, usable: np.ndarray, ratio: float) -> np.ndarray:

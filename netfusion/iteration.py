@@ -34,10 +34,13 @@ def learn(
     seen: np.ndarray,
     test_move: bool,
 ) -> Views:
-    """Test moves always teach the projections; later moves only if the estimator refines."""
+    """Test the move against the views' learnt projections (the estimator's motion test), then
+    learn from it where the test trusts it: test moves always teach the projections; later
+    moves only if the estimator refines."""
+    views, trusted = estimator.check_motion(views, moved_xi=moved_xi, image_motion=image_motion, seen=seen)
     if not (test_move or estimator.refines):
         return views
-    return views.learn_motion(moved_xi, image_motion, seen, estimator.forgetting)
+    return views.learn_motion(moved_xi, image_motion, seen & trusted, estimator.forgetting)
 
 
 def clip_step(step_mm: np.ndarray, max_step_mm: float) -> np.ndarray:

@@ -4,6 +4,8 @@ Both are batched over leading axes and stacked over cameras on the axis before t
 The test-move projections F_j = [f1 f2 f3] (eq. 6) are kept as a recursive least-squares fit of
 image motion against the executed move in test-move coefficients: the three test moves are the
 first three samples (unit coefficients), and every later move known from odometry can be another.
+Each view also keeps, for the motion test of netfusion's estimator, the executed moves and its
+tool's image motion since the last two positions where the tool agreed with its projection.
 """
 
 from __future__ import annotations
@@ -28,8 +30,13 @@ class Views:
     noise_mean: np.ndarray  # (..., J, 2)
     noise_m2: np.ndarray  # (..., J, 2) Welford sums of squared deviations
     misfits: np.ndarray  # (..., J) consecutive innovation-test failures
-    faulty: np.ndarray  # (..., J) bool, declared failed by the innovation test
+    faulty: np.ndarray  # (..., J) bool, declared failed by the innovation or the motion test
     reported_px2: np.ndarray  # (..., J) position variance the sensor reported, nan where none
+    lag_xi: np.ndarray  # (..., J, 3) executed moves (test-move coefficients) since the tool last agreed
+    lag_px: np.ndarray  # (..., J, 2) the tool's image motion since then
+    agreed_xi: np.ndarray  # (..., J, 3) executed moves between its two last agreeing positions
+    agreed_px: np.ndarray  # (..., J, 2) the tool's image motion between them
+    motion_misfits: np.ndarray  # (..., J) consecutive motion-test failures
 
     @classmethod
     def empty(cls, batch: tuple[int, ...], cameras: int) -> Views:
@@ -43,6 +50,11 @@ class Views:
             misfits=np.zeros(s, dtype=int),
             faulty=np.zeros(s, dtype=bool),
             reported_px2=np.full(s, np.nan),
+            lag_xi=np.zeros((*s, 3)),
+            lag_px=np.zeros((*s, 2)),
+            agreed_xi=np.zeros((*s, 3)),
+            agreed_px=np.zeros((*s, 2)),
+            motion_misfits=np.zeros(s, dtype=int),
         )
 
     def projections(self) -> np.ndarray:
@@ -55,17 +67,34 @@ class Views:
             return self._learnt
         return positive_definite_above(self.info, min_eigenvalue)
 
+    def update(self, **changes: np.ndarray) -> Views:
+        """`dataclasses.replace`, keeping the cached fit (learnt, info^-1, F) when neither info
+        nor moments change: the filter and the motion test read it again after each update."""
+        new = replace(self, **changes)
+        if not {"info", "moments"} & changes.keys():
+            for name in ("_learnt", "_info_inverse", "_projections"):
+                if name in self.__dict__:
+                    new.__dict__[name] = self.__dict__[name]
+        return new
+
+    def info_inverse(self) -> np.ndarray:
+        """info_j^-1 (..., J, 3, 3), identity where not learnt: F_j's error covariance per unit
+        of image-motion noise."""
+        return self._info_inverse
+
     # The fusion asks for these several times per iteration of the same (immutable) state.
     @cached_property
     def _learnt(self) -> np.ndarray:
         return positive_definite_above(self.info, LEARNT_EIGENVALUE)
 
     @cached_property
+    def _info_inverse(self) -> np.ndarray:
+        return inv(np.where(self._learnt[..., None, None], self.info, np.eye(3)))
+
+    @cached_property
     def _projections(self) -> np.ndarray:
-        ok = self._learnt
-        safe = np.where(ok[..., None, None], self.info, np.eye(3))
-        Ft = inv(safe) @ self.moments
-        return np.where(ok[..., None, None], np.swapaxes(Ft, -1, -2), 0.0)
+        Ft = self._info_inverse @ self.moments
+        return np.where(self._learnt[..., None, None], np.swapaxes(Ft, -1, -2), 0.0)
 
     def usable(self, seen: np.ndarray) -> np.ndarray:
         """Views that enter the fusion now: seen, with determined projections, not declared faulty."""
@@ -91,11 +120,11 @@ class Views:
         delta = target_px - self.noise_mean
         mean = self.noise_mean + np.where(seen[..., None], delta / np.maximum(n, 1)[..., None], 0.0)
         m2 = self.noise_m2 + np.where(seen[..., None], delta * (target_px - mean), 0.0)
-        return replace(self, noise_n=n, noise_mean=mean, noise_m2=m2)
+        return self.update(noise_n=n, noise_mean=mean, noise_m2=m2)
 
     def report_noise(self, variance_px2: np.ndarray) -> Views:
         """Take the sensors' own noise estimates where they give one (nan: keep the previous)."""
-        return replace(self, reported_px2=np.where(np.isnan(variance_px2), self.reported_px2, variance_px2))
+        return self.update(reported_px2=np.where(np.isnan(variance_px2), self.reported_px2, variance_px2))
 
     def position_variance(self, prior_px2: float, prior_weight: float, floor_px2: float) -> np.ndarray:
         """Per-view variance of one image position (px^2): the sensor's own figure where it gave

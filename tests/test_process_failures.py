@@ -156,21 +156,17 @@ def test_router_restarted_mid_task(tmp_path: Path) -> None:
     assert_ended_well(out, deadline_s())
 
 
-SAME_NOT_CAUGHT = pytest.mark.xfail(
-    strict=True,
-    reason="known bug: a unit reporting the tool on the target (zero residual) passes the "
-    "innovation test and keeps its contract to the end",
-)
-
-
-@pytest.mark.parametrize("garbage", ["constant", pytest.param("same", marks=SAME_NOT_CAUGHT)])
+@pytest.mark.parametrize("garbage", ["constant", "same"])
 def test_rogue_contractor_loses_its_contract_by_the_innovation_test(
     tmp_path: Path, garbage: str
 ) -> None:
     """A contractor that bid well starts reporting garbage mid-task (fixed positions whatever
-    the robot does, or the tool on the target): the filter's innovation test marks it, its
-    contract is cancelled, and the others finish the task. (An offset of tool and target
-    together leaves their difference, which is all the servo uses, unchanged: not garbage.)"""
+    the robot does, or the tool on the target): the filter's innovation test or its motion test
+    marks it (its tool jumps and then stands still while the robot moves; the residual of the
+    tool on the target is zero, which the innovation test alone takes for a camera at the goal),
+    its contract is cancelled, and the others finish the task. Both tests report the same
+    innovation event. (An offset of tool and target together leaves their difference, which is
+    all the fusion uses, unchanged: not garbage, though the motion test sees it jump.)"""
     hit: dict[str, object] = {}
 
     def during(cell_: Cell, watcher: Watcher) -> None:
