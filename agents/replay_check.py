@@ -13,6 +13,8 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pydantic import ValidationError
+
 from netfusion.servo import Done, FusionServo, Observation, ServoConfig
 from protocol import FusionStep, ProtocolError, TaskStart
 from protocol.codec import decode
@@ -41,6 +43,7 @@ def check_recording(path: Path) -> CheckReport:
     """Replay every task's fusion steps through a fresh servo and compare."""
     report = CheckReport()
     servos: dict[tuple[str, str], FusionServo] = {}
+    incompatible: set[tuple[str, str]] = set()
     for rec in read_records(path):
         if rec.message_encoding != "json":
             continue
@@ -51,8 +54,17 @@ def check_recording(path: Path) -> CheckReport:
             continue
         task = (msg.manager_id, msg.task_id)
         if isinstance(msg, TaskStart):
-            servos[task] = FusionServo(ServoConfig.model_validate(msg.servo))
             report.tasks += 1
+            try:
+                servos[task] = FusionServo(ServoConfig.model_validate(msg.servo))
+            except ValidationError as e:
+                incompatible.add(task)
+                report.mismatches.append(
+                    f"task {task} was recorded with a servo configuration this version cannot "
+                    f"run ({e.error_count()} field(s), first: {e.errors()[0]['loc']}): not re-run"
+                )
+            continue
+        if task in incompatible:
             continue
         servo = servos.get(task)
         if servo is None:
@@ -70,7 +82,8 @@ def check_recording(path: Path) -> CheckReport:
         xi = None if est is None else tuple(map(float, est.xi))
         if got != want or xi != msg.xi or servo.pinhole_offset != msg.pinhole_offset:
             report.mismatches.append(
-                f"step {msg.step} of {task}: recorded {want} xi {msg.xi}, re-run {got} xi {xi}"
+                f"step {msg.step} of {task}: recorded {want} xi {msg.xi} pinhole "
+                f"{msg.pinhole_offset}, re-run {got} xi {xi} pinhole {servo.pinhole_offset}"
             )
         report.steps += 1
     return report

@@ -164,14 +164,15 @@ class NetfusionEstimator:
         return _initial(self.config, batch)
 
     def measurement_noise(self, views: Views, xi_rel: np.ndarray, P: np.ndarray | None = None) -> np.ndarray:
-        """R_j (..., J, 2, 2) at the error coefficients xi_rel, known with covariance P.
+        """R_j (..., J, 2, 2) at each view's error coefficients xi_rel (..., J, 3), known with
+        covariance P (..., 3, 3).
 
         A learnt projection F_j is off by noise of variance var_j info_j^-1 per image axis, so
         F_j xi is off by var_j E[xi^T info_j^-1 xi] = var_j (xi^T info_j^-1 xi + tr(info_j^-1 P)):
         while xi is still uncertain, so is what a wrong F_j makes of it.
         """
         P_j = None if P is None else P[..., None, :, :]
-        return self._view_noise(views, xi_rel[..., None, :], P_j)[..., None, None] * np.eye(2)
+        return self._view_noise(views, xi_rel, P_j)[..., None, None] * np.eye(2)
 
     def _view_noise(self, views: Views, v: np.ndarray, P: np.ndarray | None) -> np.ndarray:
         """2 var_j (1 + v_j^T info_j^-1 v_j + tr(info_j^-1 P_j)) (..., J), the variance per image
@@ -268,7 +269,13 @@ class NetfusionEstimator:
             xi, P = kalman.predict(xi, P, Q, shift=-moved_xi)
         F = views.projections()
         z = goal_residual(tool_px, target_px, F, goal_offset_xi, goal_offset_px)
-        R = self.measurement_noise(views, xi - goal_offset_xi, P)
+        # A learnt projection's error reaches the residual through what it projects: the
+        # remaining move and, where it also projects the goal offset, less that offset.
+        xi_rel = np.broadcast_to((xi - goal_offset_xi)[..., None, :], (*F.shape[:-2], 3))
+        if goal_offset_px is not None:
+            pinhole = np.isfinite(goal_offset_px[..., :1])
+            xi_rel = np.where(pinhole, xi[..., None, :], xi_rel)
+        R = self.measurement_noise(views, xi_rel, P)
         nis = kalman.nis(xi[..., None, :], P[..., None, :, :], F, z, R)
         fits = usable & (nis < c.gate)
         I_j, i_j = kalman.information_contribution(F, z, R)

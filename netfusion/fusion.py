@@ -24,6 +24,11 @@ def test_move_projections(tool_px: np.ndarray) -> np.ndarray:
     return np.moveaxis(np.diff(tool_px, axis=-3), -3, -1)
 
 
+def parallel_offset(F: np.ndarray, goal_offset_xi: np.ndarray) -> np.ndarray:
+    """The robot-frame goal offset's image in each view by the parallel model, F_j xi_goal (eq. 4)."""
+    return np.einsum("...jab,...b->...ja", F, goal_offset_xi)
+
+
 def goal_residual(
     tool_px: np.ndarray,
     target_px: np.ndarray,
@@ -31,14 +36,15 @@ def goal_residual(
     goal_offset_xi: np.ndarray,
     goal_offset_px: np.ndarray | None = None,
 ) -> np.ndarray:
-    """f_e^j: target minus tool, plus the robot-frame goal offset's image (eq. 4).
+    """f_e^j: target minus tool, plus the goal offset's image (eq. 4).
 
-    The offset is projected by the parallel model, F_j xi_goal, unless its image per view is given
-    (`goal_offset_px`, ..., J, 2: from a pinhole model, see netfusion.projective).
+    The offset is projected by the parallel model, F_j xi_goal, except in views where
+    `goal_offset_px` (..., J, 2) gives a finite image of it (a pinhole fit's, netfusion.projective).
     """
-    if goal_offset_px is None:
-        goal_offset_px = np.einsum("...jab,...b->...ja", F, goal_offset_xi)
-    return target_px - tool_px + goal_offset_px
+    offset = parallel_offset(F, goal_offset_xi)
+    if goal_offset_px is not None:
+        offset = np.where(np.isfinite(goal_offset_px), goal_offset_px, offset)
+    return target_px - tool_px + offset
 
 
 def fusion_equation(F: np.ndarray, residual: np.ndarray, usable: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -10,7 +10,7 @@ camera, from the task's own moves, and says how well it knows what it projects.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -18,7 +18,7 @@ MIN_SAMPLES = 8
 """Points a fit needs: 6 determine the 11 parameters; more make the perspective row trustworthy."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ProjectiveModel:
     """u ~ P [x; 1] for robot-frame points x (mm), P = U^-1 P_n T with P_n fitted to normalised
     data (`matrix` is P); `cov` is P_n's covariance (12 x 12, row-major), `rms_px` the
@@ -55,6 +55,7 @@ class ProjectiveModel:
 
 
 def _project(P: np.ndarray, points_mm: np.ndarray) -> np.ndarray:
+    """Pixel positions (..., 2) of points (..., 3) under the 3x4 projection P."""
     x = np.asarray(points_mm, dtype=float)
     h = x @ P[:, :3].T + P[:, 3]
     return h[..., :2] / h[..., 2:3]
@@ -99,16 +100,16 @@ def fit_projective(
     A = np.concatenate([np.c_[Xh, zero, -uh[:, :1] * Xh], np.c_[zero, Xh, -uh[:, 1:2] * Xh]])
     _, s, Vt = np.linalg.svd(A, full_matrices=False)
     p = Vt[-1]
-    if s[-2] <= 0:
-        return None
-    residual_var = float(np.sum((A @ p) ** 2)) / max(len(A) - 11, 1)
+    if s[-2] <= 1e-9 * s[0]:
+        return None  # more than one solution: the points do not determine the projection
+    residual_var = float(np.sum((A @ p) ** 2)) / (len(A) - 11)
     cov = residual_var * (Vt[:-1].T / s[:-1] ** 2) @ Vt[:-1]
     model = ProjectiveModel(P_n=p.reshape(3, 4), T=T, U=U, cov=cov, rms_px=0.0, samples=len(X))
     depth = np.c_[X, np.ones(len(X))] @ model.matrix[2]
     if np.any(depth == 0) or np.any(np.sign(depth) != np.sign(depth[0])):
         return None  # some sample would lie on or behind the fitted camera's focal plane
     rms = float(np.sqrt(np.mean(np.sum((model.project(X) - u) ** 2, axis=1))))
-    return ProjectiveModel(P_n=model.P_n, T=T, U=U, cov=cov, rms_px=rms, samples=len(X))
+    return replace(model, rms_px=rms)
 
 
 def triangulate(models: list[ProjectiveModel], pixels: np.ndarray) -> np.ndarray:

@@ -32,9 +32,15 @@ from netfusion.estimators import (
     PaperFilterConfig,
     make_estimator,
 )
-from netfusion.fusion import PAPER_TEST_MOVES_MM, fusion_condition, fusion_equation, test_move_matrix
+from netfusion.fusion import (
+    PAPER_TEST_MOVES_MM,
+    fusion_condition,
+    fusion_equation,
+    parallel_offset,
+    test_move_matrix,
+)
 from netfusion.iteration import iterate, learn
-from netfusion.projective import MIN_SAMPLES, fit_projective, triangulate
+from netfusion.projective import fit_projective, triangulate
 from netfusion.termination import Criterion, fired, parse_criterion
 from netfusion.views import Views
 
@@ -43,7 +49,10 @@ Vec3 = tuple[float, float, float]
 MAX_SAMPLES = 64
 """Tool positions kept per camera for its pinhole fit (the most recent)."""
 SURE_PX = 0.6
-"""1-sigma (px) to which a view's fit must know the offset's image to help place the target."""
+"""RMS error (px, the root of the covariance's trace) to which a view's fit must know the
+offset's image to help place the target."""
+AGREEMENT_PX = 1.0
+"""Pixels a pinhole image of the offset may differ from the parallel one beyond its share."""
 PINHOLE_AGREEMENT = 0.15
 """Share of the parallel model's offset image by which a pinhole fit's may differ (perspective
 changes it by a few per cent; more means the fit is wrong)."""
@@ -228,7 +237,7 @@ class FusionServo:
         else:
             moved_xi = self._unfused_xi
         was_correction = self._pending is not None and self._pending.kind == "correction"
-        offset_px = self._goal_offset_px(target, usable)  # may shift the filter: before iterate
+        self._fix_pinhole_offset(usable)  # may shift the filter: before iterate
         it = iterate(
             self._estimator,
             self._filter,
@@ -241,7 +250,7 @@ class FusionServo:
             image_motion=np.where(both[:, None], motion, 0.0) if was_correction else None,
             goal_offset_xi=self._goal_xi,
             max_step_mm=self.config.max_step_mm,
-            goal_offset_px=offset_px,
+            goal_offset_px=self._goal_offset_px(),
         )
         self._filter, self._views, self._unfused_xi = it.filter, it.views, np.zeros(3)
         self.used = tuple(i for i, u in zip(self._ids, it.used, strict=True) if u)
@@ -305,6 +314,8 @@ class FusionServo:
             return self._finish(False, f"fewer than two usable cameras: {why}")
         self._retests += 1
         self._test_index = 0
+        # Fixed pinhole images stay: they depend on the cameras and the target, not on where
+        # the test moves are made.
         self._views = replace(
             self._views, info=np.zeros_like(self._views.info), moments=np.zeros_like(self._views.moments)
         )
@@ -340,41 +351,41 @@ class FusionServo:
         self._pending = Move(displacement_mm=d, kind="correction", iteration=self._corrections)
         return self._pending
 
-    def _goal_offset_px(self, target: np.ndarray, usable: np.ndarray) -> np.ndarray | None:
-        """The goal offset's image per view: pinhole where fixed, the parallel model elsewhere
-        (None: parallel everywhere)."""
-        if not self._pinhole:
-            self._fix_pinhole_offset(target, usable)
+    def _goal_offset_px(self) -> np.ndarray | None:
+        """The goal offset's image per view where a pinhole fit gives it, nan where the parallel
+        model does (None: parallel everywhere)."""
         if not self._pinhole:
             return None
-        offset = np.einsum("jab,b->ja", self._views.projections(), self._goal_xi)
-        for j, cam in enumerate(self._ids):
-            if cam in self._pinhole:
-                offset[j] = self._pinhole[cam]
-        return offset
+        return np.array([self._pinhole.get(cam, (np.nan, np.nan)) for cam in self._ids], dtype=float)
 
-    def _fix_pinhole_offset(self, target: np.ndarray, usable: np.ndarray) -> None:
-        """Project the offset with pinhole fits, once, when two or more usable views have one and
-        the test moves were made here (so the fits know this place). Fixed, the goal's images do
-        not jitter as fits change; the switch from the parallel images is a known move of the
-        goal, which shifts the filter's estimate with it. A view's pinhole image is used only if
-        it agrees with the parallel one to within perspective's few per cent, so a bad fit
-        cannot lead the servo astray."""
+    def _fix_pinhole_offset(self, usable: np.ndarray) -> None:
+        """Fix, once, the goal offset's image in each view by pinhole fits to the executed moves.
+
+        Tried at each step after test moves made where the servo now is (or anywhere, once no
+        retest is left), until two usable views have fits that extrapolate well down to the
+        target (SURE_PX): those place the target (from its mean image) and project the offset;
+        the other views take their fit's image of the goal, which lies among their samples,
+        against their mean target. Fixed, the images do not jitter as fits change; the switch
+        from the parallel images moves the goal, and the filter's estimate with it. A view keeps
+        the parallel image where its pinhole one differs by more than PINHOLE_AGREEMENT of it
+        plus a pixel: perspective changes it by a few per cent, more means a bad fit.
+        """
         c = self.config
-        if c.offset_model != "pinhole" or not np.any(self._goal_xi) or self._test_moves_too_far():
+        if self._pinhole or c.offset_model != "pinhole" or not np.any(self._goal_xi):
+            return
+        if self._test_moves_too_far():
             return
         fits = {}
         for j, cam in enumerate(self._ids):
-            if usable[j] and len(self._samples.get(cam, ())) >= MIN_SAMPLES:
-                points, pixels = zip(*self._samples[cam], strict=True)
+            samples = self._samples.get(cam)
+            if usable[j] and samples:
+                points, pixels = zip(*samples, strict=True)
                 model = fit_projective(np.array(points), np.array(pixels))
                 if model is not None:
                     fits[j] = model
         if len(fits) < 2:
             return
-        # Views whose fit extrapolates well from the tool's samples down to the target project
-        # the offset from target to goal and place the target; the others know the goal, which
-        # lies among their samples, and take its image there, against their measured target.
+        target = self._views.noise_mean  # the static target's mean image, not one frame's
         offset_mm = np.asarray(c.goal_offset_mm)
         rough = triangulate(list(fits.values()), target[list(fits)])
         sure = {j: m for j, m in fits.items()
@@ -384,11 +395,11 @@ class FusionServo:
         target_mm = triangulate(list(sure.values()), target[list(sure)])
         goal_mm = target_mm + offset_mm
         F = self._views.projections()
-        parallel = np.einsum("jab,b->ja", F, self._goal_xi)
+        parallel = parallel_offset(F, self._goal_xi)
         change = np.zeros_like(parallel)
         for j, model in fits.items():
             pinhole = model.project(goal_mm) - (model.project(target_mm) if j in sure else target[j])
-            limit = PINHOLE_AGREEMENT * np.linalg.norm(parallel[j]) + 1.0
+            limit = PINHOLE_AGREEMENT * np.linalg.norm(parallel[j]) + AGREEMENT_PX
             if np.linalg.norm(pinhole - parallel[j]) <= limit:
                 self._pinhole[self._ids[j]] = pinhole
                 change[j] = pinhole - parallel[j]

@@ -137,8 +137,9 @@ def test_netfusion_noise_counts_the_projection_error_at_the_uncertain_state() ->
     views = views.report_noise(np.array([4.0, 1.0]))
     est = NetfusionEstimator()
     xi, P = np.array([1.0, 2.0, 0.0]), np.diag([0.5, 0.25, 0.25])
-    R = est.measurement_noise(views, xi, P)
+    R = est.measurement_noise(views, np.broadcast_to(xi, (2, 3)), P)
     # info = I: 2 var (1 + |xi|^2 + tr P) on each image axis
     np.testing.assert_allclose(R[:, 0, 0], 2.0 * np.array([4.0, 1.0]) * (1 + 5 + 1), rtol=1e-12)
-    np.testing.assert_allclose(est.measurement_noise(views, xi)[:, 1, 1], 2.0 * np.array([4.0, 1.0]) * 6)
+    np.testing.assert_allclose(est.measurement_noise(views, np.broadcast_to(xi, (2, 3)))[:, 1, 1],
+                               2.0 * np.array([4.0, 1.0]) * 6)
     np.testing.assert_array_equal(R[:, 0, 1], 0.0)
