@@ -94,8 +94,10 @@ class SimAgent:
             settled_ns=time.time_ns(),
         )
         query.close()  # the manager's move ends here, not after the frames below
-        self.publish_frames()
+        # Truth before frames: the frames lead to the measurements and the servo's verdict, so
+        # an evaluator that takes the truth current at the verdict gets this move's.
         self.publish_truth()
+        self.publish_frames()
 
     def _script(self, corrections: int) -> None:
         """Apply the scenario's scripted faults due after this many corrections."""
@@ -126,8 +128,8 @@ class SimAgent:
             tcp_mm=tcp,
         )
         query.close()
-        self.publish_frames()
         self.publish_truth()
+        self.publish_frames()
 
     def on_fault(self, fault: CameraFault) -> None:
         kind = str(fault.fault)
@@ -237,8 +239,8 @@ def run_sim(
                     if agent.serve_for(max(0.0, next_frame - time.monotonic())):
                         next_frame = time.monotonic() + 1.0 / rate  # the move published frames
                         continue
-                    agent.publish_frames()
                     agent.publish_truth()
+                    agent.publish_frames()
                     next_frame = time.monotonic() + 1.0 / rate
             finally:
                 io.close()
