@@ -48,6 +48,7 @@ MIN_CONTRACTORS = 2  # the fusion equation needs two views
 INITIAL_WAIT_S = 3.0  # at most, for max_contractors units to be alive before the first call
 MAX_REVEALS = 3  # moves that show the tool to units that have not found it
 RESULT_WAIT_S = 10.0  # how long the result waits for a subscriber (a router coming back)
+MOVE_ATTEMPT_S = 2.0  # a move query unanswered this long is asked again (same id: never moved twice)
 
 
 @dataclass
@@ -283,15 +284,18 @@ class ManagerAgent:
             displacement_mm=move.displacement_mm,
             test_move=move.kind == "test",
         )
-        got = self.io.ask(
+        # Asked again, same command id, while the deadline lasts: a query lost to a router
+        # restart is not the robot's silence, and the sim answers a repeated id without moving.
+        deadline = time.monotonic() + self.terms.move_timeout_ms / 1000
+        while not (got := self.io.ask(
             self.io.keys.robot_move(),
             cmd,
             MoveResult,
-            timeout_s=self.terms.move_timeout_ms / 1000,
+            timeout_s=min(MOVE_ATTEMPT_S, max(deadline - time.monotonic(), 0.001)),
             topic="move",
-        )
-        if not got:
-            return f"the robot did not answer within {self.terms.move_timeout_ms} ms"
+        )):
+            if time.monotonic() >= deadline:
+                return f"the robot did not answer within {self.terms.move_timeout_ms} ms"
         result = got[0][1]
         if not result.accepted:
             return f"the robot refused the move: {result.reason}"

@@ -36,6 +36,10 @@ if TYPE_CHECKING:
 World = Union[KinematicWorld, "PybulletBackend"]
 
 
+ANSWERS_KEPT = 16
+"""Recent move replies kept for retries of the same command."""
+
+
 class SimAgent:
     """Moves messages between Zenoh and the world."""
 
@@ -49,6 +53,7 @@ class SimAgent:
         self.frame_seq = dict.fromkeys(world.cameras, 0)
         self.corrections = 0
         self.inserted = False
+        self.answered: dict[str, dict[str, Any]] = {}  # recent moves' replies, by command id
         self._script(0)
 
     def start(self) -> None:
@@ -76,6 +81,12 @@ class SimAgent:
         return True
 
     def on_move(self, query: Request, cmd: MoveCommand) -> None:
+        answered = self.answered.get(cmd.command_id)
+        if answered is not None:
+            # A retry whose first reply was lost (a router restart): moves are relative, so
+            # executing it again would move the robot twice. Answer what was done.
+            self.io.reply(query, MoveResult, **answered)
+            return
         with self.lock:
             ex = self.world.move(cmd.displacement_mm, now_s=time.monotonic())
             if ex.accepted and not cmd.test_move:
@@ -83,16 +94,12 @@ class SimAgent:
                 self._script(self.corrections)
         if not ex.accepted:
             self.io.log.warning("move %s %s", cmd.command_id, ex.reason)
-        self.io.reply(
-            query,
-            MoveResult,
-            command_id=cmd.command_id,
-            accepted=ex.accepted,
-            reason=ex.reason,
-            executed_mm=ex.executed_mm,
-            tcp_mm=ex.tcp_mm,
-            settled_ns=time.time_ns(),
-        )
+        answered = dict(command_id=cmd.command_id, accepted=ex.accepted, reason=ex.reason,
+                        executed_mm=ex.executed_mm, tcp_mm=ex.tcp_mm, settled_ns=time.time_ns())
+        self.answered[cmd.command_id] = answered
+        while len(self.answered) > ANSWERS_KEPT:
+            self.answered.pop(next(iter(self.answered)))
+        self.io.reply(query, MoveResult, **answered)
         query.close()  # the manager's move ends here, not after the frames below
         # Truth before frames: the frames lead to the measurements and the servo's verdict, so
         # an evaluator that takes the truth current at the verdict gets this move's.

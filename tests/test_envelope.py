@@ -198,3 +198,27 @@ def test_every_command_outside_the_envelope_is_refused(robot: tuple[Robot, Cell,
     np.testing.assert_allclose(rogue.tcp(), fast[0].tcp_mm, atol=0.5)
     log = (cell.log_path("sim") or Path()).read_text(encoding="utf-8")
     assert log.count("refused: ") >= 8, log[-2000:]
+
+
+def test_a_repeated_command_id_is_answered_without_moving_again(robot: tuple[Robot, Cell, str]) -> None:
+    """A manager asks again when a reply is lost (a router restart); moves are relative, so the
+    sim must answer a command id it has executed with what it did, not execute it twice."""
+    rogue, _, sender = robot
+    cmd = Stamper(sender).make(MoveCommand, command_id=f"again-{uuid.uuid4().hex[:6]}",
+                               manager_id=sender, displacement_mm=(0.0, 0.0, 10.0), test_move=False)
+    tcp = rogue.tcp()
+    up = tcp + np.array([0.0, 0.0, 10.0])
+    replies = []
+    for _ in range(2):
+        got = [r.ok for r in rogue.session.get(rogue.keys.robot_move(), payload=encode(cmd), timeout=20.0)
+               if r.ok is not None]
+        replies.append(decode(got[0].payload.to_bytes(), MoveResult))
+    fields = ("command_id", "accepted", "executed_mm", "tcp_mm", "settled_ns")
+    first, again = ([getattr(r, f) for f in fields] for r in replies)
+    assert first == again
+    assert replies[0].accepted
+    np.testing.assert_allclose(replies[1].tcp_mm, up, atol=0.05)
+    deadline = time.monotonic() + 5.0
+    while np.linalg.norm(rogue.tcp() - replies[1].tcp_mm) > 0.05 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    np.testing.assert_allclose(rogue.tcp(), up, atol=0.05)
