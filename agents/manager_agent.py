@@ -80,6 +80,7 @@ class ManagerAgent:
         self.task_id = task_id
         self.presence: queue.Queue[tuple[str, bool]] = queue.Queue()
         self.alive: set[str] = set()
+        self.world_id: str | None = None  # the sim that answered the first move
         self.called: set[str] = set()  # units alive at some call for proposals
         self.events: list[Event] = []
         self.unsent_events: list[Event] = []
@@ -297,6 +298,12 @@ class ManagerAgent:
             if time.monotonic() >= deadline:
                 return f"the robot did not answer within {self.terms.move_timeout_ms} ms"
         result = got[0][1]
+        if self.world_id is None:
+            self.world_id = result.world_id
+        elif result.world_id != self.world_id:
+            # A restarted sim is a robot back at its start: servoing on would trust odometry
+            # that no longer holds.
+            return "the robot restarted mid-task (a new sim answered): its position is unknown"
         if not result.accepted:
             return f"the robot refused the move: {result.reason}"
         return result

@@ -10,6 +10,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
+import uuid
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Union
 
@@ -54,6 +55,7 @@ class SimAgent:
         self.corrections = 0
         self.inserted = False
         self.answered: dict[str, dict[str, Any]] = {}  # recent moves' replies, by command id
+        self.world_id = uuid.uuid4().hex[:12]
         self._script(0)
 
     def start(self) -> None:
@@ -95,7 +97,8 @@ class SimAgent:
         if not ex.accepted:
             self.io.log.warning("move %s %s", cmd.command_id, ex.reason)
         answered = dict(command_id=cmd.command_id, accepted=ex.accepted, reason=ex.reason,
-                        executed_mm=ex.executed_mm, tcp_mm=ex.tcp_mm, settled_ns=time.time_ns())
+                        executed_mm=ex.executed_mm, tcp_mm=ex.tcp_mm, settled_ns=time.time_ns(),
+                        world_id=self.world_id)
         self.answered[cmd.command_id] = answered
         while len(self.answered) > ANSWERS_KEPT:
             self.answered.pop(next(iter(self.answered)))

@@ -27,6 +27,8 @@ class MoveResult(Message):
     executed_mm: Vec3
     tcp_mm: Vec3
     settled_ns: NonNegInt
+    world_id: str = ""
+    """Drawn when the sim starts: a new one means a robot whose position the servo does not know."""
 
 
 class InsertCommand(Message):
