@@ -21,6 +21,7 @@ import yaml
 import zenoh
 
 from agents.launcher import Cell, Processes, free_tcp_port
+from agents.truth_ledger import TruthLedger
 from agents.zenoh_session import open_session, wait_connected
 from netfusion.scenario import Scenario
 from protocol import FusionStep, TaskResult, Telemetry, Truth
@@ -61,8 +62,9 @@ class Watcher:
     def __init__(self, on_telemetry: Callable[[Telemetry], None] | None = None) -> None:
         self.on_telemetry = on_telemetry
         self.result: TaskResult | None = None
-        self.truth: Truth | None = None
-        self.truth_at_done: Truth | None = None  # where the servo said done, before any insertion
+        self.truth: Truth | None = None  # the last heard: for watching, never for evaluation
+        self.truths = TruthLedger()
+        self.last_step: FusionStep | None = None  # the done step, else the last one heard
         self.contractors: list[dict[str, object]] = []
         self.alive: set[str] = set()
         self.done = threading.Event()
@@ -76,9 +78,10 @@ class Watcher:
         with self.lock:
             if isinstance(msg, Truth):
                 self.truth = msg
+                self.truths.add(msg)
             elif isinstance(msg, FusionStep):
-                if msg.decision == "done":
-                    self.truth_at_done = self.truth
+                if self.last_step is None or self.last_step.decision != "done":
+                    self.last_step = msg
             elif isinstance(msg, Telemetry):
                 if not self.contractors or self.contractors[-1]["ids"] != list(msg.contractors):
                     self.contractors.append({"iteration": msg.iteration, "ids": list(msg.contractors)})
@@ -87,6 +90,19 @@ class Watcher:
             else:
                 self.result = msg
                 self.done.set()
+
+    @property
+    def truth_at_end(self) -> Truth | None:
+        """The truth of the step where the servo said done (before any insertion), else of its
+        last step; None when that truth was not heard."""
+        with self.lock:
+            return None if self.last_step is None else self.truths.of_step(self.last_step)
+
+    @property
+    def peg_inserted(self) -> bool:
+        """Whether the robot that served the task reported the peg in the hole."""
+        with self.lock:
+            return self.last_step is not None and self.truths.any_inserted(self.last_step.world_id)
 
     def presence(self, sample: zenoh.Sample) -> None:
         with self.lock:
@@ -163,7 +179,7 @@ def run_cell(
                 exit_codes["recorder"] = cell.stop("recorder")
             for s in subs:
                 s.undeclare()
-    result, truth = watcher.result, watcher.truth_at_done or watcher.truth
+    result, truth = watcher.result, watcher.truth_at_end
     distance = axis = None
     if truth is not None:
         distance = float(np.linalg.norm(np.subtract(truth.tcp_mm, truth.goal_mm)))
@@ -184,9 +200,7 @@ def run_cell(
         final_distance_mm=distance,
         wall_time_s=time.monotonic() - t0,
         axis_offset_mm=axis,
-        peg_inserted=(watcher.truth is not None and watcher.truth.peg_inserted)
-        if scenario.insert_peg
-        else None,
+        peg_inserted=watcher.peg_inserted if scenario.insert_peg else None,
         contractors=watcher.contractors,
         events=events,
         recording=None if recording is None else str(recording),

@@ -18,6 +18,7 @@ import numpy as np
 
 from agents.cell_runner import CellOutcome, Watcher, run_cell
 from agents.launcher import Cell, free_tcp_port
+from agents.truth_ledger import TruthLedger
 from netfusion.errors import ConfigError
 from netfusion.scenario import Scenario, Vec3
 from protocol import FusionStep, ProtocolError, TaskResult, TaskStart, Truth
@@ -117,7 +118,8 @@ def read_task(recording: str | Path) -> RecordedTask:
     time from TaskStart to TaskResult; RecordingError when the file is unreadable."""
     task = RecordedTask()
     start_ns = end_ns = None
-    truth: Truth | None = None
+    truths = TruthLedger()
+    done: FusionStep | None = None
     for rec in read_records(recording):
         if rec.message_encoding != "json" or not rec.topic.endswith(_TASK_TOPICS):
             continue
@@ -126,7 +128,7 @@ def read_task(recording: str | Path) -> RecordedTask:
         except ProtocolError:
             continue
         if isinstance(msg, Truth):
-            truth = msg
+            truths.add(msg)
         elif isinstance(msg, TaskStart):
             start_ns = rec.log_time_ns
         elif isinstance(msg, TaskResult):
@@ -134,13 +136,15 @@ def read_task(recording: str | Path) -> RecordedTask:
         else:
             task.fusion_steps += 1
             if msg.decision == "done":
-                task.truth_at_done = truth
+                done = msg
             for o in msg.observations:
                 track = task.tracks.setdefault(o.camera_id, CameraTrack())
                 track.tool_px.append(o.tool_px)
                 track.target_px.append(o.target_px)
     if start_ns is not None and end_ns is not None:
         task.task_time_s = (end_ns - start_ns) / 1e9
+    if done is not None:
+        task.truth_at_done = truths.of_step(done)
     return task
 
 
@@ -329,7 +333,7 @@ def run_experiment(
                 task = read_task(out.recording)
             except RecordingError as e:
                 error = str(e)
-        truth = watchers[0].truth if watchers else None
+        truth = watchers[0].truth_at_end if watchers else None
         record = run_record(
             plan, out, truth, task, insert_peg=scenario.insert_peg, found_mm=found_mm,
             recording_error=error,

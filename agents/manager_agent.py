@@ -9,6 +9,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
+import uuid
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,6 +35,7 @@ from protocol import (
     InsertResult,
     MeasureRequest,
     MoveCommand,
+    MoveRefusal,
     MoveResult,
     Propose,
     Refuse,
@@ -81,6 +83,10 @@ class ManagerAgent:
         self.presence: queue.Queue[tuple[str, bool]] = queue.Queue()
         self.alive: set[str] = set()
         self.world_id: str | None = None  # the sim that answered the first move
+        self.last_command = ""  # the last command the robot executed: it keys the ground truth
+        # Drawn per run: a restarted manager of the same id must not send a command id the sim
+        # has executed already (it would answer the old move's result without moving).
+        self.run_id = uuid.uuid4().hex[:8]
         self.called: set[str] = set()  # units alive at some call for proposals
         self.events: list[Event] = []
         self.unsent_events: list[Event] = []
@@ -91,6 +97,7 @@ class ManagerAgent:
         self.misfits_reported: set[str] = set()
         self.steps = 0
         self.reveals = 0
+        self.rate_waits = 0  # moves the robot refused as too soon, sent again after its wait
 
     # --- plumbing ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -262,6 +269,8 @@ class ManagerAgent:
             reason=command.reason if isinstance(command, Done) else "",
             xi=None if f is None else tuple(map(float, f.xi)),
             pinhole_offset=self.servo.pinhole_offset,
+            command_id=self.last_command,
+            world_id=self.world_id or "",
         )
         self.steps += 1
         return command
@@ -276,37 +285,58 @@ class ManagerAgent:
         not_before = self.last_move + self.terms.min_move_interval_ms / 1000
         while (wait := not_before - time.monotonic()) > 0:
             self._presence()  # a unit lost while pacing is noticed now, not after the move
-            time.sleep(min(wait, 0.02))
+            if self.stop.wait(min(wait, 0.02)):
+                return "stopped"
         self.last_move = time.monotonic()
         cmd = self.io.make(
             MoveCommand,
-            command_id=f"{self.io.id}.m{self.servo.iteration}.{self.io.stamper.next_seq}",
+            command_id=f"{self.io.id}.{self.run_id}.m{self.servo.iteration}.{self.io.stamper.next_seq}",
             manager_id=self.io.id,
             displacement_mm=move.displacement_mm,
             test_move=move.kind == "test",
         )
         # Asked again, same command id, while the deadline lasts: a query lost to a router
         # restart is not the robot's silence, and the sim answers a repeated id without moving.
+        # A move refused as too soon is sent again once the robot says it may run.
         deadline = time.monotonic() + self.terms.move_timeout_ms / 1000
-        while not (got := self.io.ask(
-            self.io.keys.robot_move(),
-            cmd,
-            MoveResult,
-            timeout_s=min(MOVE_ATTEMPT_S, max(deadline - time.monotonic(), 0.001)),
-            topic="move",
-        )):
-            if time.monotonic() >= deadline:
-                return f"the robot did not answer within {self.terms.move_timeout_ms} ms"
-        result = got[0][1]
-        if self.world_id is None:
-            self.world_id = result.world_id
-        elif result.world_id != self.world_id:
-            # A restarted sim is a robot back at its start: servoing on would trust odometry
-            # that no longer holds.
-            return "the robot restarted mid-task (a new sim answered): its position is unknown"
-        if not result.accepted:
-            return f"the robot refused the move: {result.reason}"
-        return result
+        while True:
+            got = self.io.ask(
+                self.io.keys.robot_move(),
+                cmd,
+                MoveResult,
+                timeout_s=min(MOVE_ATTEMPT_S, max(deadline - time.monotonic(), 0.001)),
+                topic="move",
+            )
+            if not got:
+                if time.monotonic() >= deadline:
+                    return f"the robot did not answer within {self.terms.move_timeout_ms} ms"
+                continue
+            result = got[0][1]
+            if self.world_id is None:
+                self.world_id = result.world_id
+            elif result.world_id != self.world_id:
+                # A restarted sim is a robot back at its start: servoing on would trust odometry
+                # that no longer holds.
+                return "the robot restarted mid-task (a new sim answered): its position is unknown"
+            if result.accepted:
+                self.last_command = cmd.command_id
+                return result
+            if result.refusal is not MoveRefusal.RATE:
+                return f"the robot refused the move: {result.reason}"
+            self.rate_waits += 1
+            if not self._pause_until(time.monotonic() + result.retry_after_s, deadline):
+                return f"the robot kept refusing the move as too soon: {result.reason}"
+
+    def _pause_until(self, until: float, deadline: float) -> bool:
+        """Wait until `until`, taking joins and leaves; False if that passes `deadline` or the
+        agent is stopped."""
+        if until >= deadline:
+            return False
+        while (wait := until - time.monotonic()) > 0:
+            self._presence()
+            if self.stop.wait(min(wait, 0.02)):
+                return False
+        return True
 
     def _telemetry(self, move: Move | None) -> None:
         f = self.servo.estimate
@@ -398,7 +428,7 @@ class ManagerAgent:
             return self._end(True, done.reason)
         cmd = self.io.make(
             InsertCommand,
-            command_id=f"{self.io.id}.insert",
+            command_id=f"{self.io.id}.{self.run_id}.insert",
             manager_id=self.io.id,
             depth_mm=self.scenario.insert_depth_mm,
             max_force_n=self.scenario.insert_force_n,

@@ -37,8 +37,10 @@ if TYPE_CHECKING:
 World = Union[KinematicWorld, "PybulletBackend"]
 
 
-ANSWERS_KEPT = 16
-"""Recent move replies kept for retries of the same command."""
+ANSWER_MIN_KEEP_S = 30.0
+"""Executed moves' replies are kept at least this long (and twice the move deadline) for
+retries of the same command: a manager retries only within its move deadline, so no retry
+finds its move forgotten and runs it twice. The rate limit bounds how many that can be."""
 
 
 class SimAgent:
@@ -54,8 +56,11 @@ class SimAgent:
         self.frame_seq = dict.fromkeys(world.cameras, 0)
         self.corrections = 0
         self.inserted = False
-        self.answered: dict[str, dict[str, Any]] = {}  # recent moves' replies, by command id
+        # Executed moves' replies by command id, with the monotonic time they were made.
+        self.answered: dict[str, tuple[float, dict[str, Any]]] = {}
+        self.keep_answers_s = max(ANSWER_MIN_KEEP_S, 2 * world.scenario.contracts.move_timeout_ms / 1000)
         self.world_id = uuid.uuid4().hex[:12]
+        self.last_command = ""  # the last command the robot executed: ground truth names it
         self._script(0)
 
     def start(self) -> None:
@@ -83,31 +88,42 @@ class SimAgent:
         return True
 
     def on_move(self, query: Request, cmd: MoveCommand) -> None:
-        answered = self.answered.get(cmd.command_id)
-        if answered is not None:
+        now = time.monotonic()
+        self._forget_answers(now)
+        kept = self.answered.get(cmd.command_id)
+        if kept is not None:
             # A retry whose first reply was lost (a router restart): moves are relative, so
             # executing it again would move the robot twice. Answer what was done.
-            self.io.reply(query, MoveResult, **answered)
+            self.io.reply(query, MoveResult, **kept[1])
             return
         with self.lock:
-            ex = self.world.move(cmd.displacement_mm, now_s=time.monotonic())
-            if ex.accepted and not cmd.test_move:
-                self.corrections += 1
-                self._script(self.corrections)
+            ex = self.world.move(cmd.displacement_mm, now_s=now)
+            if ex.accepted:
+                self.last_command = cmd.command_id
+                if not cmd.test_move:
+                    self.corrections += 1
+                    self._script(self.corrections)
         if not ex.accepted:
             self.io.log.warning("move %s %s", cmd.command_id, ex.reason)
-        answered = dict(command_id=cmd.command_id, accepted=ex.accepted, reason=ex.reason,
-                        executed_mm=ex.executed_mm, tcp_mm=ex.tcp_mm, settled_ns=time.time_ns(),
-                        world_id=self.world_id)
-        self.answered[cmd.command_id] = answered
-        while len(self.answered) > ANSWERS_KEPT:
-            self.answered.pop(next(iter(self.answered)))
-        self.io.reply(query, MoveResult, **answered)
+        answer = dict(command_id=cmd.command_id, accepted=ex.accepted, reason=ex.reason,
+                      executed_mm=ex.executed_mm, tcp_mm=ex.tcp_mm, settled_ns=time.time_ns(),
+                      world_id=self.world_id, refusal=ex.refusal, retry_after_s=ex.retry_after_s)
+        if ex.accepted:  # a refused move did nothing: sending it again is safe
+            self.answered[cmd.command_id] = (time.monotonic(), answer)
+        self.io.reply(query, MoveResult, **answer)
         query.close()  # the manager's move ends here, not after the frames below
         # Truth before frames: the frames lead to the measurements and the servo's verdict, so
         # an evaluator that takes the truth current at the verdict gets this move's.
         self.publish_truth()
         self.publish_frames()
+
+    def _forget_answers(self, now: float) -> None:
+        """Drop executed moves' replies older than the retry window (insertion order is age)."""
+        while self.answered:
+            first = next(iter(self.answered))
+            if now - self.answered[first][0] < self.keep_answers_s:
+                break
+            del self.answered[first]
 
     def _script(self, corrections: int) -> None:
         """Apply the scenario's scripted faults due after this many corrections."""
@@ -126,6 +142,7 @@ class SimAgent:
                     depth_mm=cmd.depth_mm, force_n=cmd.max_force_n
                 )
             self.inserted = inserted
+            self.last_command = cmd.command_id
             tcp = tuple(self.world.tcp)
         self.io.log.info("insert %s: %s", cmd.command_id, reason)
         self.io.reply(
@@ -207,6 +224,7 @@ class SimAgent:
         w = self.world
         with self.lock:
             tcp, target, goal = tuple(w.tcp), tuple(w.target), tuple(w.goal_mm)
+            command = self.last_command
         self.io.publish(
             self.io.keys.sim_truth(),
             Truth,
@@ -214,6 +232,8 @@ class SimAgent:
             target_mm=target,
             goal_mm=goal,
             peg_inserted=self.inserted,
+            command_id=command,
+            world_id=self.world_id,
         )
 
 

@@ -281,8 +281,14 @@ class NetfusionEstimator:
         I_j, i_j = kalman.information_contribution(F, z, R)
         # Views that fit must still determine xi on their own; if they do not, the filter rather
         # than the views is off, and all usable views are taken.
-        used = np.where(_determined(I_j, fits)[..., None], fits, usable)
-        misfits = np.where(usable & ~fits, views.misfits + 1, np.where(usable, 0, views.misfits))
+        determined = _determined(I_j, fits)[..., None]
+        used = np.where(determined, fits, usable)
+        # A view is blamed for a failed test only where the views that pass outvote it; where
+        # they cannot, nobody is (several healthy views failing together is the filter's fault).
+        misfits = np.where(
+            usable & ~fits, np.where(determined, views.misfits + 1, views.misfits),
+            np.where(usable, 0, views.misfits),
+        )
         var = views.position_variance(c.noise_prior_px2, c.noise_prior_weight, c.noise_floor_px2)
         outliers = _noise_outliers(var, usable, c.noise_outlier_ratio)
         faulty = views.faulty | (misfits >= c.misfit_limit) | outliers

@@ -76,6 +76,15 @@ def paper_cameras(config: MonteCarloConfig, count: int) -> list[PinholeCamera | 
 
 
 @dataclass(frozen=True)
+class FixedTask:
+    """One task, the same in every run: a scenario's cameras, its start and its goal."""
+
+    cameras: tuple[PinholeCamera | ParallelCamera, ...]
+    start_mm: tuple[float, float, float]
+    goal_mm: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
 class Trajectories:
     """Per update k = 0..K (k corrections executed before it): metrics (N, K+1) and end points."""
 
@@ -151,15 +160,27 @@ def simulate(
     cameras: int,
     defect: Defect = "none",
     seed: int | None = None,
+    task: FixedTask | None = None,
 ) -> Trajectories:
-    """Run `config.runs` tasks at once for the full iteration budget."""
+    """Run `config.runs` tasks at once for the full iteration budget.
+
+    With `task`, every run has that task's cameras, start and goal, and only the noise is
+    drawn (`cameras` must be its camera count); otherwise the paper's set-up is drawn.
+    """
     rng = np.random.default_rng(config.seed if seed is None else seed)
     N, K = config.runs, config.max_iterations
     D = config.test_move_mm * np.eye(3)
-    cams = paper_cameras(config, cameras)
-    goal = rng.uniform(-config.goal_spread_mm, config.goal_spread_mm, (N, 3))
-    direction = rng.standard_normal((N, 3))
-    m = goal + config.distance_mm * direction / np.linalg.norm(direction, axis=1, keepdims=True)
+    if task is None:
+        cams = paper_cameras(config, cameras)
+        goal = rng.uniform(-config.goal_spread_mm, config.goal_spread_mm, (N, 3))
+        direction = rng.standard_normal((N, 3))
+        m = goal + config.distance_mm * direction / np.linalg.norm(direction, axis=1, keepdims=True)
+    else:
+        if len(task.cameras) != cameras:
+            raise ValueError(f"the task has {len(task.cameras)} cameras, not {cameras}")
+        cams = list(task.cameras)
+        goal = np.broadcast_to(np.asarray(task.goal_mm, float), (N, 3)).copy()
+        m = np.broadcast_to(np.asarray(task.start_mm, float), (N, 3)).copy()
     eyes = _Eyes(config, cams, defect, rng, goal)
     seen = np.broadcast_to(eyes.seen, (N, cameras))
 

@@ -38,7 +38,7 @@ from protocol.measurement import (
 )
 from protocol.presence import UnitDescription, UnitState
 from protocol.registry import BY_KIND, MESSAGE_TYPES, kind_of
-from protocol.robot import InsertCommand, InsertResult, MoveCommand, MoveResult, Truth
+from protocol.robot import InsertCommand, InsertResult, MoveCommand, MoveRefusal, MoveResult, Truth
 from protocol.schemas import PUBLISHED, model_for_key, schema_for, schema_name
 from protocol.telemetry import Event, EventKind, QueryLog, QueryReply, TaskResult, Telemetry
 
@@ -73,6 +73,7 @@ __all__ = [
     "MeasureRequest",
     "Message",
     "MoveCommand",
+    "MoveRefusal",
     "MoveResult",
     "ProposalReply",
     "Propose",

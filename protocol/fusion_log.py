@@ -43,3 +43,7 @@ class FusionStep(Message):
     xi: Vec3 | None = None
     pinhole_offset: tuple[Ident, ...] = ()
     """Cameras whose goal offset this step projected with a pinhole fit (the rest: parallel)."""
+    command_id: str = ""
+    """The robot command executed last before this step's observations ('' before any move)."""
+    world_id: str = ""
+    """The sim (robot) that executed it: with `command_id`, the key of this step's ground truth."""

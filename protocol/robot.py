@@ -2,9 +2,20 @@
 
 from __future__ import annotations
 
+from enum import StrEnum
 from typing import Literal
 
-from protocol.base import Ident, Message, NonNegInt, PosFloat, Vec3
+from protocol.base import Ident, Message, NonNegFloat, NonNegInt, PosFloat, Vec3
+
+
+class MoveRefusal(StrEnum):
+    """Why a robot did not execute a move: the code decides, the reason explains."""
+
+    RATE = "rate"
+    """Too soon after the last executed move: the same command may be sent again after
+    `retry_after_s`."""
+    LIMITS = "limits"
+    """The step or its end point breaks the safety envelope: sending it again cannot help."""
 
 
 class MoveCommand(Message):
@@ -29,6 +40,10 @@ class MoveResult(Message):
     settled_ns: NonNegInt
     world_id: str = ""
     """Drawn when the sim starts: a new one means a robot whose position the servo does not know."""
+    refusal: MoveRefusal | None = None
+    """None when accepted; else what kind of refusal it is."""
+    retry_after_s: NonNegFloat = 0.0
+    """For a RATE refusal: how long to wait before the command may run."""
 
 
 class InsertCommand(Message):
@@ -53,10 +68,17 @@ class InsertResult(Message):
 
 
 class Truth(Message):
-    """Ground truth from the simulator, for evaluation and recording only, never for control."""
+    """Ground truth from the simulator, for evaluation and recording only, never for control.
+
+    `command_id` names the last command the robot executed (empty before the first): the truth
+    that belongs to a servo step is the one of the step's world and executed command, whatever
+    truth was heard last.
+    """
 
     kind: Literal["truth"] = "truth"
     tcp_mm: Vec3
     target_mm: Vec3
     goal_mm: Vec3
     peg_inserted: bool
+    command_id: str = ""
+    world_id: str = ""

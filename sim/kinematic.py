@@ -10,6 +10,7 @@ import numpy as np
 
 from netfusion.cameras import PinholeCamera
 from netfusion.scenario import CameraSpec, Scenario
+from protocol.robot import MoveRefusal
 from sim.envelope import SafetyEnvelope
 from sim.feature_faults import FeatureFault, apply_fault
 
@@ -22,6 +23,17 @@ class Executed:
     reason: str
     executed_mm: tuple[float, float, float]
     tcp_mm: tuple[float, float, float]
+    refusal: MoveRefusal | None = None
+    retry_after_s: float = 0.0
+
+
+def rate_refused(envelope: SafetyEnvelope, tcp_mm: np.ndarray, since_last_s: float) -> Executed | None:
+    """The refusal of a move that comes too soon after the last one, with how long to wait."""
+    reason = envelope.rate_refusal(since_last_s=since_last_s)
+    if not reason:
+        return None
+    wait = max(1.0 / envelope.max_rate_hz - since_last_s, 0.0)
+    return Executed(False, reason, (0.0, 0.0, 0.0), _t3(tcp_mm), MoveRefusal.RATE, wait)
 
 
 @dataclass(frozen=True)
@@ -64,9 +76,12 @@ class KinematicWorld:
         return self.target + np.asarray(self.scenario.servo.goal_offset_mm)
 
     def move(self, displacement_mm: object, *, now_s: float) -> Executed:
-        reason = self.envelope.refusal(self.tcp, displacement_mm, since_last_s=now_s - self._last_move_s)
+        too_soon = rate_refused(self.envelope, self.tcp, now_s - self._last_move_s)
+        if too_soon is not None:
+            return too_soon
+        reason = self.envelope.step_refusal(self.tcp, displacement_mm)
         if reason:
-            return Executed(False, reason, (0.0, 0.0, 0.0), _t3(self.tcp))
+            return Executed(False, reason, (0.0, 0.0, 0.0), _t3(self.tcp), MoveRefusal.LIMITS)
         d = np.asarray(displacement_mm, dtype=float)
         self.tcp = self.tcp + d
         self._last_move_s = now_s

@@ -12,9 +12,10 @@ import cv2
 import numpy as np
 
 from netfusion.scenario import CameraSpec, Scenario
+from protocol.robot import MoveRefusal
 from sim.envelope import SafetyEnvelope
 from sim.image_faults import FAULT_KINDS, FaultInjector, ImageFault
-from sim.kinematic import Executed
+from sim.kinematic import Executed, rate_refused
 from sim.render import CameraConfig, Renderer, projected_box
 from sim.world import PybulletWorld, WorldConfig
 
@@ -120,12 +121,12 @@ class PybulletBackend:
         """Check the envelope's rate, then move (the world checks step and box); a move stopped
         by contact or a joint limit is accepted with what it executed and why it stopped."""
         started = time.perf_counter()
-        reason = self.envelope.rate_refusal(since_last_s=now_s - self._last_move_s)
-        if reason:
-            return Executed(False, reason, (0.0, 0.0, 0.0), _t3(self.tcp))
+        too_soon = rate_refused(self.envelope, self.tcp, now_s - self._last_move_s)
+        if too_soon is not None:
+            return too_soon
         out = self.world.move(displacement_mm)
         if out.status == "refused":
-            return Executed(False, out.reason, (0.0, 0.0, 0.0), out.tcp_mm)
+            return Executed(False, out.reason, (0.0, 0.0, 0.0), out.tcp_mm, MoveRefusal.LIMITS)
         # The rate is counted from the end of a move: a rendered move takes a while itself.
         self._last_move_s = now_s + (time.perf_counter() - started)
         return Executed(True, out.reason, out.executed_mm, self.world.tcp_fk_mm())

@@ -22,7 +22,7 @@ from agents.cell_runner import write_scenario
 from agents.launcher import Cell
 from agents.zenoh_session import open_session, wait_connected
 from netfusion.scenario import Scenario, load_scenario, parse_scenario
-from protocol import MoveCommand, MoveResult, Stamper, Truth, decode, encode
+from protocol import MoveCommand, MoveRefusal, MoveResult, Stamper, Truth, decode, encode
 from sim.envelope import SafetyEnvelope
 from sim.pybullet_backend import world_config
 
@@ -175,6 +175,7 @@ def test_every_command_outside_the_envelope_is_refused(robot: tuple[Robot, Cell,
     too_long = MAX_STEP_MM + 0.5
     [long_step] = rogue.send(stamper, (too_long / np.sqrt(3),) * 3)
     assert_refused(long_step, "exceeds the limit", tcp)
+    assert long_step.refusal is MoveRefusal.LIMITS
     for axis in range(3):
         for sign in (-1.0, 1.0):
             d = [0.0, 0.0, 0.0]
@@ -187,12 +188,15 @@ def test_every_command_outside_the_envelope_is_refused(robot: tuple[Robot, Cell,
             here = np.asarray(first.tcp_mm)
             [beyond] = rogue.send(stamper, tuple(d))
             assert_refused(beyond, "outside the workspace box", here)
+            assert beyond.refusal is MoveRefusal.LIMITS
             back = rogue.send(stamper, tuple(-x for x in out))
             assert back[0].accepted, back[0].reason
             time.sleep(1.2 / RATE_HZ)
     fast = rogue.send(stamper, (5.0, 0.0, 0.0), (-5.0, 0.0, 0.0))
     assert fast[0].accepted, fast[0].reason
     assert_refused(fast[1], f"faster than {RATE_HZ:g} per second", np.asarray(fast[0].tcp_mm))
+    # The code tells the sender it may send the same command again, and when.
+    assert fast[1].refusal is MoveRefusal.RATE and 0.0 < fast[1].retry_after_s <= 1.0 / RATE_HZ
     assert cell.process("sim").poll() is None
     time.sleep(0.6)  # a truth published after the last command shows where the robot really is
     np.testing.assert_allclose(rogue.tcp(), fast[0].tcp_mm, atol=0.5)
