@@ -24,9 +24,10 @@ from agents.cell_runner import CellOutcome, Watcher, _await_result, _crashed, ru
 from agents.launcher import Cell, Processes, free_tcp_port, netfusion_command
 from agents.replay_check import check_recording
 from netfusion.estimators import make_estimator
-from netfusion.montecarlo import MonteCarloConfig, evaluate, simulate
+from netfusion.montecarlo import FixedTask, MonteCarloConfig, evaluate, simulate
 from netfusion.scenario import Scenario, load_scenario, parse_scenario
 from recordings import find_gaps, read_json
+from sim.kinematic import camera_model
 
 SCENARIOS = Path(__file__).parent / "scenarios"
 UP_SEEDS = (1, 2, 3)
@@ -130,38 +131,77 @@ def up_runs(tmp_path_factory: pytest.TempPathFactory) -> list[dict]:
     return outcomes
 
 
+MC_RUNS = 20_000
+TAIL = 2e-5
+"""Chance that a correct cell's median of three runs falls below (or above) its band, per
+statistic and side: 4 x 2e-5 < 1e-4 for the whole test."""
+
+
+def median_of_three_band(samples: np.ndarray, tail: float) -> tuple[float, float]:
+    """[lo, hi] such that the median of three independent draws from `samples`' law lies below
+    lo, or above hi, with chance at most `tail` each.
+
+    The median of three is <= x with chance G(F) = F^3 + 3 F^2 (1 - F) = 3F^2 - 2F^3, F the law's
+    CDF at x; so the band is the samples' quantiles at the p with G(p) = tail (p = 0.26 % for
+    2e-5). A median's tail needs only the 0.26 % quantile, which 20,000 runs estimate well
+    (about 50 samples lie beyond it), where a single run's 1e-5 quantile would need millions.
+    """
+    lo, hi = 0.0, 0.5
+    for _ in range(60):  # G is increasing on [0, 1/2]: bisect G(p) = tail
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if 3 * mid**2 - 2 * mid**3 < tail else (lo, mid)
+    p = lo
+    # method="lower"/"higher" keep the band on observed values (iterations are integers).
+    return (float(np.quantile(samples, p, method="lower")),
+            float(np.quantile(samples, 1 - p, method="higher")))
+
+
+def test_median_of_three_band_holds_its_tail() -> None:
+    """The band's promise, checked by drawing: medians of three from the same law leave it at
+    about the stated rate (here with a coarse tail, so that the check is sharp)."""
+    rng = np.random.default_rng(3)
+    samples = rng.normal(size=200_000)
+    lo, hi = median_of_three_band(samples, 0.01)
+    medians = np.median(rng.normal(size=(200_000, 3)), axis=1)
+    # Binomial(200,000, 0.01): mean 2,000, sd 44.5; +-300 is 6.7 sd (false failure < 1e-10).
+    assert abs(np.sum(medians < lo) - 2000) < 300 and abs(np.sum(medians > hi) - 2000) < 300
+
+
 def test_up_default_agrees_with_montecarlo(up_runs: list[dict]) -> None:
-    """The networked cell behaves like the Monte Carlo of the same set-up.
+    """The networked cell behaves like the Monte Carlo of the same task.
 
     The reference is netfusion.montecarlo's `simulate` + `evaluate` (what `netfusion
-    montecarlo` runs) with the default scenario's settings: its estimator and criterion, its
-    camera intrinsics and noise, its largest step, and its start-goal distance (273 mm). The
-    geometry is the Monte Carlo's own (three cameras 2 m away on the axes, goals spread in a
-    cube): the scenario's cameras see the same three planes from the same distance, only
-    centred on the scene. So each networked run must lie inside the Monte Carlo's spread
-    (0.5th to 99.5th percentile of iterations and final distance over 1000 runs).
+    montecarlo` runs) on the default scenario's own task: its three cameras, its start and
+    goal, its camera noise, estimator, criterion and largest step; only the noise is drawn,
+    20,000 times. The cell differs in what a network adds (which frames a measurement takes,
+    the units' measured noise), which a correct cell must not show. So the median of the three
+    networked runs, of iterations and of the final distance, must lie in the band a median of
+    three Monte Carlo runs leaves with chance 2e-5 per side: a correct cell fails this test
+    less than once in 10,000 runs.
     """
     s = load_scenario()
     cam = s.cameras[0]
+    goal = np.add(s.target.position_mm, s.servo.goal_offset_mm)
+    task = FixedTask(tuple(camera_model(c) for c in s.cameras), s.robot.start_mm, tuple(goal))
     config = MonteCarloConfig(
-        runs=1000,
+        runs=MC_RUNS,
         seed=7,
-        distance_mm=float(np.linalg.norm(np.subtract(s.robot.start_mm, s.target.position_mm))),
-        focal_mm=cam.focal_mm,
-        px_per_mm=cam.px_per_mm,
         noise_var_px2=cam.noise_px**2,
         max_step_mm=s.servo.max_step_mm,
+        max_iterations=60,  # every run ends by about 30; 60 keeps the simulation quick
     )
-    mc = evaluate(simulate(make_estimator(s.servo.estimator), config, cameras=3), s.servo.criterion)
-    assert mc.terminated.mean() > 0.99
-    it_lo, it_hi = np.percentile(mc.iterations, [0.5, 99.5])
-    d_lo, d_hi = np.percentile(mc.distance_mm, [0.5, 99.5])
+    simulated = simulate(make_estimator(s.servo.estimator), config, cameras=3, task=task)
+    mc = evaluate(simulated, s.servo.criterion)
+    assert mc.terminated.all(), f"{np.sum(~mc.terminated)} Monte Carlo runs did not end"
     for run in up_runs:
         assert run["success"], run["reason"]
-        assert it_lo <= run["iterations"] <= it_hi, (run["iterations"], it_lo, it_hi)
-        assert d_lo <= run["final_distance_mm"] <= d_hi, (run["final_distance_mm"], d_lo, d_hi)
-    cells_median = float(np.median([r["iterations"] for r in up_runs]))
-    assert abs(cells_median - float(np.median(mc.iterations))) <= float(np.std(mc.iterations)) * 2
+    for name, values, reference in (
+        ("iterations", [r["iterations"] for r in up_runs], mc.iterations),
+        ("final distance (mm)", [r["final_distance_mm"] for r in up_runs], mc.distance_mm),
+    ):
+        lo, hi = median_of_three_band(reference, TAIL)
+        median = float(np.median(values))
+        assert lo <= median <= hi, f"{name}: median {median} of {values} outside [{lo}, {hi}]"
 
 
 def test_up_recordings_have_no_gaps_and_replay(up_runs: list[dict]) -> None:
