@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
+from agents.clock import steady_ns
 from agents.cnp_initiator import ContractBook, ContractStatus, Step, TenderTerms
 from agents.frames import TOOL_UNKNOWN
 from agents.runtime import AgentIO
@@ -141,7 +142,7 @@ class ManagerAgent:
         for msg, got in zip(messages, answers, strict=True):
             if isinstance(msg, AcceptProposal):
                 for _, agree in got:
-                    self.apply(self.book.on_agree(agree, time.time_ns()))
+                    self.apply(self.book.on_agree(agree, steady_ns()))
 
     # --- Contract Net -----------------------------------------------------------------------
     def _presence(self) -> None:
@@ -152,7 +153,7 @@ class ManagerAgent:
                 unit, up = self.presence.get_nowait()
             except queue.Empty:
                 break
-            now = time.time_ns()
+            now = steady_ns()
             if up:
                 self.alive.add(unit)
                 self.apply(self.book.on_unit_joined(unit, now))
@@ -166,21 +167,21 @@ class ManagerAgent:
     def _staff(self) -> None:
         """Fill open places: remembered spares first, then a new round (not too often). Units
         that joined since the last round are called too, so they are known as spares."""
-        self.apply(self.book.expire(time.time_ns()))
+        self.apply(self.book.expire(steady_ns()))
         due = (time.monotonic() - self.last_tender) * 1000 >= self.terms.retender_interval_ms
         if not self.book.needs_tender():
             if due and self.alive - self.called and self.book.round is None:
                 self._tender()
             return
         if self.book.spares:
-            self.apply(self.book.award_spares(time.time_ns()))
+            self.apply(self.book.award_spares(steady_ns()))
         if self.book.needs_tender() and due:
             self._tender()
 
     def _tender(self) -> None:
         self.last_tender = time.monotonic()
         self.called |= self.alive
-        step = self.book.open_round(time.time_ns(), self.terms.bid_timeout_ms)
+        step = self.book.open_round(steady_ns(), self.terms.bid_timeout_ms)
         self.apply(step)
         cfp = next(m for m in step.messages if isinstance(m, CallForProposals))
         replies = self.io.ask(
@@ -191,8 +192,8 @@ class ManagerAgent:
             topic="cfp",
         )
         for _, reply in replies:
-            self.apply(self.book.on_reply(reply, time.time_ns()))
-        self.apply(self.book.close_round(time.time_ns()))
+            self.apply(self.book.on_reply(reply, steady_ns()))
+        self.apply(self.book.close_round(steady_ns()))
 
     def _active(self) -> dict[str, tuple[str, str]]:
         """unit -> (contract id, camera id) of the active contracts."""
@@ -221,7 +222,7 @@ class ManagerAgent:
         observations: dict[str, Observation] = {}
         failures: list[str] = []
         for (unit, (_, camera)), got in zip(active.items(), answers, strict=True):
-            now = time.time_ns()
+            now = steady_ns()
             informs = [m for _, m in got if isinstance(m, Inform)]
             if informs and informs[0].target_px is not None:
                 m = informs[0]
@@ -279,7 +280,7 @@ class ManagerAgent:
         for unit, (_, camera) in self._active().items():
             if camera in self.servo.faulty and unit not in self.misfits_reported:
                 self.misfits_reported.add(unit)
-                self.apply(self.book.on_misfit(unit, time.time_ns()))
+                self.apply(self.book.on_misfit(unit, steady_ns()))
 
     def _move(self, move: Move) -> MoveResult | str:
         not_before = self.last_move + self.terms.min_move_interval_ms / 1000
@@ -461,7 +462,7 @@ class ManagerAgent:
             events=tuple(self.events),
         )
         for unit in list(self._active()):
-            self.apply(self.book.cancel(unit, "task ended", time.time_ns()))
+            self.apply(self.book.cancel(unit, "task ended", steady_ns()))
         return out
 
 

@@ -14,6 +14,7 @@ import uuid
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Union
 
+from agents.clock import steady_ns
 from agents.runtime import AgentIO, Request
 from agents.zenoh_session import NetworkConfig, open_session
 from netfusion.scenario import Scenario
@@ -106,7 +107,7 @@ class SimAgent:
         if not ex.accepted:
             self.io.log.warning("move %s %s", cmd.command_id, ex.reason)
         answer = dict(command_id=cmd.command_id, accepted=ex.accepted, reason=ex.reason,
-                      executed_mm=ex.executed_mm, tcp_mm=ex.tcp_mm, settled_ns=time.time_ns(),
+                      executed_mm=ex.executed_mm, tcp_mm=ex.tcp_mm, settled_ns=steady_ns(),
                       world_id=self.world_id, refusal=ex.refusal, retry_after_s=ex.retry_after_s)
         if ex.accepted:  # a refused move did nothing: sending it again is safe
             self.answered[cmd.command_id] = (time.monotonic(), answer)
@@ -184,7 +185,7 @@ class SimAgent:
         for cam in self.world.cameras:
             with self.lock:
                 frame = self.world.encoded(cam)  # type: ignore[union-attr]
-                capture_ns = time.time_ns()
+                capture_ns = steady_ns()
                 seq = self.frame_seq[cam]
                 self.frame_seq[cam] += 1
             if frame.data is None:
@@ -213,7 +214,7 @@ class SimAgent:
                 FeatureFrame,
                 camera_id=cam,
                 frame_seq=seq,
-                capture_ns=time.time_ns(),
+                capture_ns=steady_ns(),
                 width=spec.width,
                 height=spec.height,
                 tool_px=f.tool_px,

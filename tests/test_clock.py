@@ -1,0 +1,23 @@
+"""The clock that decides deadlines and frame freshness does not step with the wall clock."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from agents.clock import steady_ns
+
+
+def test_steady_time_reads_like_wall_time_and_never_goes_back() -> None:
+    assert abs(steady_ns() - time.time_ns()) < 5e9  # a date, as stamps are read
+    reads = [steady_ns() for _ in range(10_000)]
+    assert all(b >= a for a, b in zip(reads, reads[1:], strict=False))
+
+
+def test_a_wall_clock_stepped_back_does_not_move_steady_time(monkeypatch: pytest.MonkeyPatch) -> None:
+    before = steady_ns()
+    real = time.time_ns
+    monkeypatch.setattr(time, "time_ns", lambda: real() - 3_600 * 10**9)  # an hour back
+    after = steady_ns()
+    assert after >= before and after - before < 10**9
