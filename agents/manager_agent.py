@@ -184,15 +184,15 @@ class ManagerAgent:
         step = self.book.open_round(steady_ns(), self.terms.bid_timeout_ms)
         self.apply(step)
         cfp = next(m for m in step.messages if isinstance(m, CallForProposals))
-        replies = self.io.ask(
+        replies = self.io.ask_timed(
             self.io.keys.sensor_cfp_all(),
             cfp,
             (Propose, Refuse),
             timeout_s=self.terms.bid_timeout_ms / 1000,
             topic="cfp",
         )
-        for _, reply in replies:
-            self.apply(self.book.on_reply(reply, steady_ns()))
+        for _, reply, arrived_ns in replies:
+            self.apply(self.book.on_reply(reply, arrived_ns))
         self.apply(self.book.close_round(steady_ns()))
 
     def _active(self) -> dict[str, tuple[str, str]]:

@@ -12,6 +12,7 @@ from typing import Any, TypeVar
 
 import zenoh
 
+from agents.clock import steady_ns
 from protocol import Keys, Message, ProtocolError, QueryLog, QueryReply, Stamper
 from protocol.codec import decode, encode, payload_as_json
 
@@ -117,11 +118,24 @@ class AgentIO:
         """Query `key`; (replying key, message) for every reply that decodes."""
         return self.ask_many([(key, request)], replies, timeout_s=timeout_s, topic=topic)[0]
 
+    def ask_timed(
+        self, key: str, request: Message, replies: Any, *, timeout_s: float, topic: str
+    ) -> list[tuple[str, Any, int]]:
+        """As `ask`, with each reply's arrival (steady ns): a reply that came in time is in
+        time, however long the query went on waiting for the others."""
+        return self._collect([(key, request)], replies, timeout_s=timeout_s, topic=topic)[0]
+
     def ask_many(
         self, requests: list[tuple[str, Message]], replies: Any, *, timeout_s: float, topic: str
     ) -> list[list[tuple[str, Any]]]:
         """Send every query at once, then collect each one's replies; each exchange is
         published as a QueryLog so the recorder sees it (subscribers never see queries)."""
+        answers = self._collect(requests, replies, timeout_s=timeout_s, topic=topic)
+        return [[(where, msg) for where, msg, _ in got] for got in answers]
+
+    def _collect(
+        self, requests: list[tuple[str, Message]], replies: Any, *, timeout_s: float, topic: str
+    ) -> list[list[tuple[str, Any, int]]]:
         t0 = time.perf_counter()
         pending = []
         for key, request in requests:
@@ -130,17 +144,18 @@ class AgentIO:
                 key, payload=payload, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE
             )
             pending.append((key, payload, handler))
-        answers: list[list[tuple[str, Any]]] = []
+        answers: list[list[tuple[str, Any, int]]] = []
         for key, payload, handler in pending:
-            got: list[tuple[str, Any]] = []
+            got: list[tuple[str, Any, int]] = []
             log: list[QueryReply] = []
             for reply in handler:
+                arrived = steady_ns()
                 sample = reply.ok if reply.ok is not None else reply.err
                 raw = sample.payload.to_bytes()
                 where = str(reply.ok.key_expr) if reply.ok is not None else key
                 log.append(QueryReply(key=where, ok=reply.ok is not None, payload=payload_as_json(raw)))
                 if reply.ok is not None and (msg := self.decode(raw, replies, where)) is not None:
-                    got.append((where, msg))
+                    got.append((where, msg, arrived))
             self._log_query(key, payload, log, (time.perf_counter() - t0) * 1e3, topic)
             answers.append(got)
         return answers
