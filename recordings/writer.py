@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -18,7 +18,7 @@ from mcap.well_known import MessageEncoding
 from mcap.writer import CompressionType, Writer
 
 from recordings.classify import ImageFrame, JsonMessage, classify
-from recordings.errors import RecordingError
+from recordings.errors import ChannelLimitError, RecordingError, WriteFailedError
 from recordings.schema_records import (
     RAW_ENCODING,
     SchemaSpec,
@@ -37,6 +37,13 @@ _COMPRESSIONS = {
     "none": CompressionType.NONE,
 }
 _UINT32 = 1 << 32
+MCAP_MAX_CHANNELS = 65_535
+"""MCAP channel ids are 16-bit and 0 is not an id."""
+DEFAULT_MAX_CHANNELS = 10_000
+"""Channels a recording may hold by default: one per key and payload type, far above what a
+cell uses (tens), far enough below MCAP's limit that a flood of keys is refused, not fatal."""
+MAX_UNKNOWN_SCHEMAS = 256
+"""Unknown message kinds that get a schema of their own; later ones share one schema."""
 
 
 @dataclass(frozen=True)
@@ -71,6 +78,12 @@ class Recorder:
     A background thread closes the current chunk every `flush_interval_s` when it holds
     messages, so a killed process loses at most about that much; `chunk_size` bounds a
     chunk in bytes between two flushes.
+
+    At most `max_channels` channels are made: a message that needs one more raises
+    ChannelLimitError and nothing else changes. The first failure to write the file (disk
+    full, I/O error) ends writing for good: `failure` says why, `on_failure(reason)` is called
+    once (from whichever thread met it), every later write raises WriteFailedError, and
+    close() leaves the file as it was so that its complete chunks can be recovered.
     """
 
     def __init__(
@@ -81,7 +94,15 @@ class Recorder:
         flush_interval_s: float = 1.0,
         compression: str = "zstd",
         overwrite: bool = False,
+        max_channels: int = DEFAULT_MAX_CHANNELS,
+        on_failure: Callable[[str], None] | None = None,
     ) -> None:
+        if isinstance(max_channels, bool) or not isinstance(max_channels, int) or not (
+            1 <= max_channels <= MCAP_MAX_CHANNELS
+        ):
+            raise ValueError(
+                f"max_channels must be an int from 1 to {MCAP_MAX_CHANNELS}, got {max_channels!r}"
+            )
         if chunk_size <= 0:
             raise ValueError(f"chunk_size must be positive, got {chunk_size!r}")
         if not (math.isfinite(flush_interval_s) and flush_interval_s > 0):
@@ -96,13 +117,16 @@ class Recorder:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._flusher: threading.Thread | None = None
-        self._flush_error: BaseException | None = None
+        self._max_channels = max_channels
+        self._on_failure = on_failure
+        self._failure: str | None = None
         self._stream: IO[bytes] | None = None
         self._writer: Writer | None = None
         self._dirty = False
         self._schema_ids: dict[str, int] = {}
         self._channel_ids: dict[ChannelKey, int] = {}
         self._counts: dict[ChannelKey, int] = {}
+        self._unknown_schemas = 0
 
     @property
     def path(self) -> Path:
@@ -113,6 +137,22 @@ class Recorder:
     def is_open(self) -> bool:
         """True between open() and close()."""
         return self._writer is not None
+
+    @property
+    def max_channels(self) -> int:
+        """The most channels this recording will hold."""
+        return self._max_channels
+
+    @property
+    def channel_count(self) -> int:
+        """Channels made so far."""
+        with self._lock:
+            return len(self._channel_ids)
+
+    @property
+    def failure(self) -> str | None:
+        """Why writing stopped for good (None while it works)."""
+        return self._failure
 
     @property
     def message_counts(self) -> dict[ChannelKey, int]:
@@ -132,7 +172,12 @@ class Recorder:
         except OSError as exc:
             raise RecordingError(f"cannot create {self._path}: {exc}") from exc
         writer = Writer(self._stream, chunk_size=self._chunk_size, compression=self._compression)
-        writer.start(profile="", library="netfusion.recordings")
+        try:
+            writer.start(profile="", library="netfusion.recordings")
+        except OSError as exc:
+            self._stream.close()
+            self._stream = None
+            raise RecordingError(f"cannot write {self._path}: {exc}") from exc
         self._writer = writer
         self._stop.clear()
         self._flusher = threading.Thread(
@@ -142,21 +187,34 @@ class Recorder:
         return self
 
     def close(self) -> None:
-        """Stop the timer, write the summary and close the file (idempotent)."""
+        """Stop the timer, write the summary and close the file (idempotent).
+
+        After a write failure nothing more is written (the summary would land on the same
+        full disk, torn); the file is closed as it is and WriteFailedError says why.
+        """
         if self._writer is None:
             return
         self._stop.set()
         if self._flusher is not None:
             self._flusher.join()
+        first = False
         with self._lock:
             writer, stream = self._writer, self._stream
             self._writer, self._stream, self._flusher = None, None, None
-            try:
-                writer.finish()
-            finally:
-                if stream is not None:
+            if self._failure is None:
+                try:
+                    writer.finish()
+                except Exception as exc:  # any failure of the writer ends writing
+                    first = self._fail_locked(exc)
+            if stream is not None:
+                try:
                     stream.close()
-        self._raise_flush_error()
+                except OSError as exc:
+                    # Closing flushes what the writer buffered: the disk may be full by now.
+                    first = self._fail_locked(exc) or first
+        self._announce(first)
+        if self._failure is not None:
+            raise WriteFailedError(f"writing {self._path} failed: {self._failure}")
 
     def __enter__(self) -> Self:
         return self.open()
@@ -189,6 +247,7 @@ class Recorder:
         _check_time("log_time_ns", log_time_ns)
         _check_time("publish_time_ns", publish_time_ns)
         publish = log_time_ns if publish_time_ns is None else publish_time_ns
+        self._require_open()
         match classify(key, bytes(payload)):
             case JsonMessage(kind=kind, seq=seq):
                 channel = self._write_json(key, kind, bytes(payload), log_time_ns, publish, seq)
@@ -197,6 +256,13 @@ class Recorder:
                         self.record_transform(BASE_FRAME, child, translation, IDENTITY, log_time_ns)
                 return channel
             case ImageFrame() as frame:
+                image = _image_message(frame)
+                schema = json_schema_for_kind(frame.header_kind)
+                # Both channels or neither: a header without its image would be half a frame.
+                self._check_room(
+                    ChannelKey(key + FRAME_HEADER_SUFFIX, MessageEncoding.JSON, schema.name),
+                    ChannelKey(key, MessageEncoding.Protobuf, protobuf_schema(type(image)).name),
+                )
                 # The header rides beside the image so sender, seq and stamp are not lost.
                 self._write_json(
                     key + FRAME_HEADER_SUFFIX,
@@ -206,9 +272,7 @@ class Recorder:
                     publish,
                     frame.frame_seq,
                 )
-                return self._write_protobuf(
-                    key, _image_message(frame), log_time_ns, publish, frame.frame_seq
-                )
+                return self._write_protobuf(key, image, log_time_ns, publish, frame.frame_seq)
             case _:
                 raw = ChannelKey(key, RAW_ENCODING, "")
                 return self._write(raw, None, bytes(payload), log_time_ns, publish, 0)
@@ -241,15 +305,23 @@ class Recorder:
 
     def flush(self) -> None:
         """Close the current chunk now and hand it to the operating system."""
+        first = False
         with self._lock:
             writer = self._require_open()
-            writer.flush()
-            self._dirty = False
+            try:
+                writer.flush()
+                self._dirty = False
+            except Exception as exc:  # any failure of the writer ends writing
+                first = self._fail_locked(exc)
+        self._announce(first)
+        self._require_open()
 
     def _write_json(
         self, topic: str, kind: str, data: bytes, log_time: int, publish: int, seq: int
     ) -> ChannelKey:
-        schema = json_schema_for_kind(kind)
+        # Unknown kinds get a schema of their own only up to a bound; schema ids are 16-bit.
+        own = self._unknown_schemas < MAX_UNKNOWN_SCHEMAS
+        schema = json_schema_for_kind(kind, own_schema_for_unknown=own)
         key = ChannelKey(topic, MessageEncoding.JSON, schema.name)
         return self._write(key, schema, data, log_time, publish, seq)
 
@@ -269,21 +341,43 @@ class Recorder:
         publish: int,
         seq: int,
     ) -> ChannelKey:
+        first = False
         with self._lock:
             writer = self._require_open()
             channel_id = self._channel_ids.get(key)
-            if channel_id is None:
-                channel_id = self._register(writer, key, schema)
-            writer.add_message(
-                channel_id=channel_id,
-                log_time=log_time,
-                data=data,
-                publish_time=publish,
-                sequence=seq % _UINT32,
-            )
-            self._counts[key] = self._counts.get(key, 0) + 1
-            self._dirty = True
+            if channel_id is None and len(self._channel_ids) >= self._max_channels:
+                raise ChannelLimitError(self._limit_reason(key))
+            try:
+                if channel_id is None:
+                    channel_id = self._register(writer, key, schema)
+                writer.add_message(
+                    channel_id=channel_id,
+                    log_time=log_time,
+                    data=data,
+                    publish_time=publish,
+                    sequence=seq % _UINT32,
+                )
+                self._counts[key] = self._counts.get(key, 0) + 1
+                self._dirty = True
+            except Exception as exc:  # the writer's state is unknown after any error
+                first = self._fail_locked(exc)
+        self._announce(first)
+        self._require_open()
         return key
+
+    def _check_room(self, *keys: ChannelKey) -> None:
+        """ChannelLimitError unless every one of `keys` exists or fits under the bound."""
+        with self._lock:
+            new = [k for k in dict.fromkeys(keys) if k not in self._channel_ids]
+            if new and len(self._channel_ids) + len(new) > self._max_channels:
+                raise ChannelLimitError(self._limit_reason(new[0]))
+
+    def _limit_reason(self, key: ChannelKey) -> str:
+        topic = key.topic if len(key.topic) <= 80 else key.topic[:80] + "..."
+        return (
+            f"{self._path} holds its maximum of {self._max_channels} channels; "
+            f"refused a new channel for {topic!r}"
+        )
 
     def _register(self, writer: Writer, key: ChannelKey, schema: SchemaSpec | None) -> int:
         schema_id = 0
@@ -292,33 +386,45 @@ class Recorder:
             if schema_id == 0:
                 schema_id = writer.register_schema(schema.name, schema.encoding, schema.data)
                 self._schema_ids[schema.name] = schema_id
+                if schema.name.startswith("unknown."):
+                    self._unknown_schemas += 1
         channel_id = writer.register_channel(key.topic, key.message_encoding, schema_id)
         self._channel_ids[key] = channel_id
         return channel_id
 
     def _require_open(self) -> Writer:
-        self._raise_flush_error()
+        if self._failure is not None:
+            raise WriteFailedError(f"writing {self._path} failed: {self._failure}")
         if self._writer is None:
             raise RecordingError(f"recorder for {self._path} is not open")
         return self._writer
 
-    def _raise_flush_error(self) -> None:
-        if self._flush_error is not None:
-            error, self._flush_error = self._flush_error, None
-            raise RecordingError(f"flushing {self._path} failed: {error}") from error
+    def _fail_locked(self, exc: BaseException) -> bool:
+        """Record the first failure (caller holds the lock); True if this one was the first."""
+        if self._failure is not None:
+            return False
+        self._failure = f"{type(exc).__name__}: {exc}" if not isinstance(exc, OSError) else str(exc)
+        return True
+
+    def _announce(self, first: bool) -> None:
+        # Outside the lock: the callback may well ask this recorder for its counts.
+        if first and self._on_failure is not None and self._failure is not None:
+            self._on_failure(self._failure)
 
     def _flush_periodically(self) -> None:
         while not self._stop.wait(self._flush_interval_s):
+            first = False
             with self._lock:
+                if self._failure is not None:
+                    return
                 if not self._dirty or self._writer is None:
                     continue
                 try:
                     self._writer.flush()
                     self._dirty = False
-                except OSError as exc:
-                    # The caller learns of it at its next record() or close().
-                    self._flush_error = exc
-                    return
+                except Exception as exc:  # any failure of the writer ends writing
+                    first = self._fail_locked(exc)
+            self._announce(first)
 
 
 def _image_message(frame: ImageFrame) -> CompressedImage | RawImage:
