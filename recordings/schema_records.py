@@ -38,6 +38,8 @@ def protobuf_schema(message_class: type[ProtobufMessage]) -> SchemaSpec:
     )
 
 
+UNKNOWN_PREFIX = "unknown."
+"""Schema names of kinds the protocol does not know start with this."""
 MAX_KIND_NAME = 64
 """An unknown kind longer than this (or not a plain name) gets the shared schema below."""
 
@@ -63,19 +65,19 @@ def _protocol_schema(kind: str) -> SchemaSpec:
     return SchemaSpec(name, SchemaEncoding.JSONSchema, data)
 
 
-def json_schema_for_kind(kind: str, *, own_schema_for_unknown: bool = True) -> SchemaSpec:
+def json_schema_for_kind(kind: str) -> SchemaSpec:
     """The protocol's JSON schema for `kind`; a permissive object schema for unknown kinds.
 
-    An unknown kind (a newer peer, a foreign publisher) is still recorded and browsable. With
-    `own_schema_for_unknown` and a short plain name, its schema is named after the kind so
-    that it does not pose as a protocol message; otherwise it shares `UNKNOWN_KIND_SCHEMA`.
+    An unknown kind (a newer peer, a foreign publisher) is still recorded and browsable. With a
+    short plain name its schema is named after the kind, so that it does not pose as a protocol
+    message; any other unknown kind shares `UNKNOWN_KIND_SCHEMA`.
     """
     if is_known_kind(kind):
         try:
             return _protocol_schema(kind)
         except ProtocolError:
             pass
-    if own_schema_for_unknown and _nameable(kind):
+    if _nameable(kind):
         permissive = json.dumps({"title": kind, "type": "object"}).encode()
-        return SchemaSpec(f"unknown.{kind}", SchemaEncoding.JSONSchema, permissive)
+        return SchemaSpec(UNKNOWN_PREFIX + kind, SchemaEncoding.JSONSchema, permissive)
     return UNKNOWN_KIND_SCHEMA

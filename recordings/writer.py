@@ -21,6 +21,8 @@ from recordings.classify import ImageFrame, JsonMessage, classify
 from recordings.errors import ChannelLimitError, RecordingError, WriteFailedError
 from recordings.schema_records import (
     RAW_ENCODING,
+    UNKNOWN_KIND_SCHEMA,
+    UNKNOWN_PREFIX,
     SchemaSpec,
     json_schema_for_kind,
     protobuf_schema,
@@ -319,9 +321,15 @@ class Recorder:
     def _write_json(
         self, topic: str, kind: str, data: bytes, log_time: int, publish: int, seq: int
     ) -> ChannelKey:
-        # Unknown kinds get a schema of their own only up to a bound; schema ids are 16-bit.
-        own = self._unknown_schemas < MAX_UNKNOWN_SCHEMAS
-        schema = json_schema_for_kind(kind, own_schema_for_unknown=own)
+        schema = json_schema_for_kind(kind)
+        # Unknown kinds get a schema of their own only up to a bound (schema ids are 16-bit);
+        # one that already has its schema keeps it, so its channel does not change.
+        if (
+            schema.name.startswith(UNKNOWN_PREFIX)
+            and schema.name not in self._schema_ids
+            and self._unknown_schemas >= MAX_UNKNOWN_SCHEMAS
+        ):
+            schema = UNKNOWN_KIND_SCHEMA
         key = ChannelKey(topic, MessageEncoding.JSON, schema.name)
         return self._write(key, schema, data, log_time, publish, seq)
 
@@ -386,7 +394,7 @@ class Recorder:
             if schema_id == 0:
                 schema_id = writer.register_schema(schema.name, schema.encoding, schema.data)
                 self._schema_ids[schema.name] = schema_id
-                if schema.name.startswith("unknown."):
+                if schema.name.startswith(UNKNOWN_PREFIX):
                     self._unknown_schemas += 1
         channel_id = writer.register_channel(key.topic, key.message_encoding, schema_id)
         self._channel_ids[key] = channel_id
