@@ -6,7 +6,6 @@ All decisions are made by pure parts: `FusionServo` (test moves, fusion, termina
 
 from __future__ import annotations
 
-import queue
 import threading
 import time
 from dataclasses import dataclass, field
@@ -14,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
+from agents.bounded import DropOldest, worth_logging
 from agents.cnp_initiator import ContractBook, ContractStatus, Step, TenderTerms
 from agents.frames import TOOL_UNKNOWN
 from agents.runtime import AgentIO
@@ -43,11 +43,13 @@ from protocol import (
     Telemetry,
     ViewObservation,
 )
+from protocol.telemetry import MAX_RESULT_EVENTS, MAX_TELEMETRY_EVENTS
 
 MIN_CONTRACTORS = 2  # the fusion equation needs two views
 INITIAL_WAIT_S = 3.0  # at most, for max_contractors units to be alive before the first call
 MAX_REVEALS = 3  # moves that show the tool to units that have not found it
 RESULT_WAIT_S = 10.0  # how long the result waits for a subscriber (a router coming back)
+MAX_PRESENCE = 4096  # queued joins and leaves (taken every loop); more is a flood of tokens
 MOVE_ATTEMPT_S = 2.0  # a move query unanswered this long is asked again (same id: never moved twice)
 
 
@@ -78,12 +80,15 @@ class ManagerAgent:
             )
         )
         self.task_id = task_id
-        self.presence: queue.Queue[tuple[str, bool]] = queue.Queue()
+        self.presence: DropOldest[tuple[str, bool]] = DropOldest(MAX_PRESENCE)
         self.alive: set[str] = set()
         self.world_id: str | None = None  # the sim that answered the first move
         self.called: set[str] = set()  # units alive at some call for proposals
-        self.events: list[Event] = []
-        self.unsent_events: list[Event] = []
+        # Windows, not lists: a peer that makes events (refusals, bad replies) cannot make the
+        # Telemetry or the TaskResult grow past what the codec sends; the drops are counted.
+        self.events: DropOldest[Event] = DropOldest(MAX_RESULT_EVENTS)
+        self.unsent_events: DropOldest[Event] = DropOldest(MAX_TELEMETRY_EVENTS)
+        self.unsent_dropped = 0  # unsent_events.dropped at the last Telemetry
         self.settled_ns = 0
         self.executed: tuple[float, float, float] | None = None
         self.last_tender = -np.inf
@@ -104,7 +109,9 @@ class ManagerAgent:
 
     def _on_presence(self, sample: zenoh.Sample) -> None:
         unit = str(sample.key_expr).rsplit("/", 1)[-1]
-        self.presence.put((unit, sample.kind == zenoh.SampleKind.PUT))
+        dropped = self.presence.put((unit, sample.kind == zenoh.SampleKind.PUT))
+        if dropped is not None and worth_logging(self.presence.dropped):
+            self.io.log.warning("presence queue full: %d oldest dropped", self.presence.dropped)
 
     def _note(self, *events: Event) -> None:
         self.events.extend(events)
@@ -140,11 +147,7 @@ class ManagerAgent:
     def _presence(self) -> None:
         """Take joins and leaves; a loss is published at once (telemetry carries its events)."""
         lost = False
-        while True:
-            try:
-                unit, up = self.presence.get_nowait()
-            except queue.Empty:
-                break
+        for unit, up in self.presence.drain():
             now = time.time_ns()
             if up:
                 self.alive.add(unit)
@@ -328,9 +331,10 @@ class ManagerAgent:
             command_mm=None if move is None else move.displacement_mm,
             rejected_messages=self.io.rejected + self.book.malformed_replies,
             late_replies=self.book.late_replies,
-            events=tuple(self.unsent_events),
+            events=tuple(self.unsent_events.drain()),
+            events_dropped=self.unsent_events.dropped - self.unsent_dropped,
         )
-        self.unsent_events.clear()
+        self.unsent_dropped = self.unsent_events.dropped
 
     def run(self) -> Outcome:
         self.io.publish(
@@ -417,7 +421,8 @@ class ManagerAgent:
         return self._end(r.inserted, f"{done.reason}; insertion: {r.reason}")
 
     def _end(self, success: bool, reason: str) -> Outcome:
-        out = Outcome(success, reason, self.servo.iteration, tuple(self._active()), list(self.events))
+        events = self.events.snapshot()
+        out = Outcome(success, reason, self.servo.iteration, tuple(self._active()), events)
         self._await_result_subscriber()
         self.io.publish(
             self.io.keys.manager_result(self.io.id),
@@ -428,7 +433,8 @@ class ManagerAgent:
             reason=reason,
             iterations=out.iterations,
             contractors=out.contractors,
-            events=tuple(self.events),
+            events=tuple(events),
+            events_dropped=self.events.dropped,
         )
         for unit in list(self._active()):
             self.apply(self.book.cancel(unit, "task ended", time.time_ns()))

@@ -45,17 +45,31 @@ class AgentIO:
         self.stamper = Stamper(agent_id)
         self.log = logging.getLogger(f"netfusion.{role}.{agent_id}")
         self.rejected = 0
+        self.unsent = 0  # own messages that could not be built or encoded (see `publish`)
         self._lock = threading.Lock()
         self._declared: list[Any] = []
+        self._unsent_kinds: set[str] = set()
 
     # --- outgoing ---------------------------------------------------------------------------
     def make(self, cls: type[M], **fields: Any) -> M:
         with self._lock:
             return self.stamper.make(cls, **fields)
 
-    def publish(self, key: str, cls: type[M], **fields: Any) -> M:
-        msg = self.make(cls, **fields)
-        self.session.put(key, encode(msg))
+    def publish(self, key: str, cls: type[M], **fields: Any) -> M | None:
+        """Build, encode and put a message; None if it cannot be built or encoded. That is
+        logged (the first time per kind), counted in `unsent`, and the agent goes on: what
+        others sent it, copied into its own message, must not end it."""
+        try:
+            msg = self.make(cls, **fields)
+            self.session.put(key, encode(msg))
+        except ProtocolError as e:
+            with self._lock:
+                self.unsent += 1
+                first = cls.__name__ not in self._unsent_kinds
+                self._unsent_kinds.add(cls.__name__)
+            log = self.log.warning if first else self.log.debug
+            log("could not publish %s on %s (%d unsent): %s", cls.__name__, key, self.unsent, e.reason)
+            return None
         return msg
 
     def reply(self, request: Request, cls: type[M], **fields: Any) -> M:

@@ -8,7 +8,6 @@ answers calls for proposals, awards and measurement requests for its contract.
 from __future__ import annotations
 
 import hashlib
-import queue
 import threading
 import time
 
@@ -16,6 +15,7 @@ import cv2
 import numpy as np
 import zenoh
 
+from agents.bounded import DropOldest, worth_logging
 from agents.cnp_responder import Ability, ContractSide
 from agents.frames import TOOL_UNKNOWN, FrameBuffer, Latest, Measurement, Seen, frozen, measure
 from agents.runtime import AgentIO, Request
@@ -41,6 +41,7 @@ from sim.feature_faults import FEATURE_FAULTS, FeatureFault, apply_fault
 
 MIN_NOISE_SAMPLES = 10  # frames before the unit reports its noise (the fusion's R follows it)
 RECENT = 10  # frames that judge whether the unit sees tool and target now
+MAX_JOBS = 32  # queued measurement requests; a manager asks one per contract at a time
 
 
 class SensorAgent:
@@ -55,7 +56,7 @@ class SensorAgent:
         self.fault = FeatureFault()
         self.rng = np.random.default_rng()
         self.lock = threading.Lock()
-        self.jobs: queue.Queue[tuple[Request, MeasureRequest] | None] = queue.Queue()
+        self.jobs: DropOldest[tuple[Request, MeasureRequest]] = DropOldest(MAX_JOBS)
         self.worker = threading.Thread(target=self._work, name="measure", daemon=True)
         self.images: Latest[bytes] = Latest()
         self.tracker = None if tracking is None else ViewTracker(
@@ -83,7 +84,7 @@ class SensorAgent:
         self.io.declare(self.io.session.liveliness().declare_token(k.alive("sensor", uid)))
 
     def stop(self) -> None:
-        self.jobs.put(None)
+        self.jobs.close()
         self.images.close()
         self.worker.join(timeout=2.0)
         if self.imager.is_alive():
@@ -220,7 +221,13 @@ class SensorAgent:
         if failure is not None:
             request.answer(failure)
             return
-        self.jobs.put((request, msg))  # waiting for a frame must not block Zenoh's thread
+        # Waiting for a frame must not block Zenoh's thread. A flood of requests costs the
+        # oldest one, finished at once so its asker need not wait out its timeout.
+        dropped = self.jobs.put((request, msg))
+        if dropped is not None:
+            dropped[0].close()
+            if worth_logging(self.jobs.dropped):
+                self.io.log.warning("measurement queue full: %d oldest dropped", self.jobs.dropped)
 
     def _work(self) -> None:
         while (job := self.jobs.get()) is not None:

@@ -7,13 +7,13 @@ and recording only.
 
 from __future__ import annotations
 
-import queue
 import threading
 import time
 import uuid
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Union
 
+from agents.bounded import DropOldest, worth_logging
 from agents.runtime import AgentIO, Request
 from agents.zenoh_session import NetworkConfig, open_session
 from netfusion.scenario import Scenario
@@ -39,6 +39,8 @@ World = Union[KinematicWorld, "PybulletBackend"]
 
 ANSWERS_KEPT = 16
 """Recent move replies kept for retries of the same command."""
+MAX_JOBS = 64
+"""Queued robot commands; one manager sends one at a time, so more is a flood."""
 
 
 class SimAgent:
@@ -50,7 +52,7 @@ class SimAgent:
         self.lock = threading.Lock()
         # Every world call runs on the thread that serves the world: a GL context (EGL) renders
         # only on the thread it was made on, and a move must not block Zenoh's callbacks.
-        self.jobs: queue.Queue[tuple[Callable[[Request, Any], None], Request, Any]] = queue.Queue()
+        self.jobs: DropOldest[tuple[Callable[[Request, Any], None], Request, Any]] = DropOldest(MAX_JOBS)
         self.frame_seq = dict.fromkeys(world.cameras, 0)
         self.corrections = 0
         self.inserted = False
@@ -66,14 +68,21 @@ class SimAgent:
         self.io.declare(self.io.session.liveliness().declare_token(k.alive("sim", self.io.id)))
 
     def _later(self, handle: Callable[[Request, Any], None]) -> Callable[[Request, Any], None]:
-        return lambda request, msg: self.jobs.put((handle, request, msg))
+        return lambda request, msg: self._queue((handle, request, msg))
+
+    def _queue(self, job: tuple[Callable[[Request, Any], None], Request, Any]) -> None:
+        """A flood costs the oldest command, finished at once (its asker may ask again)."""
+        dropped = self.jobs.put(job)
+        if dropped is not None:
+            dropped[1].close()
+            if worth_logging(self.jobs.dropped):
+                self.io.log.warning("command queue full: %d oldest dropped", self.jobs.dropped)
 
     def serve_for(self, period_s: float) -> bool:
         """Run the queued commands for up to `period_s`; False when none came in that time."""
-        try:
-            handle, request, msg = self.jobs.get(timeout=period_s)
-        except queue.Empty:
+        if (job := self.jobs.get(timeout=period_s)) is None:
             return False
+        handle, request, msg = job
         try:
             handle(request, msg)
         except Exception:

@@ -9,6 +9,7 @@ from typing import Annotated, Any, TypeVar
 
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     StringConstraints,
@@ -20,7 +21,20 @@ SCHEMA_VERSION = 1
 """Version of the wire format; a peer speaking another version is refused, not guessed at."""
 
 ID_PATTERN = r"^[A-Za-z0-9_.\-]{1,64}$"
-"""Identifiers double as key-expression chunks, so they exclude '/', wildcards and spaces."""
+"""Identifiers double as key-expression chunks, so they exclude '/', wildcards and spaces.
+At most 64 characters: a longer one is refused (an id cut short would name something else)."""
+
+# Every free-text field has one of these maxima (characters). Prose from another process is
+# cut with a marker rather than refused, so that a refusal or a failure is still understood;
+# a label is refused, since a cut label would be a different label.
+MAX_REASON_CHARS = 1000
+"""Reasons and event details: prose for people; longer text is cut, ending in TRUNCATED."""
+MAX_KEY_CHARS = 1024
+"""Key expressions logged in a QueryLog; longer ones are cut, ending in TRUNCATED."""
+MAX_LABEL_CHARS = 64
+"""Short names that are not ids (a filter phase, a world id, a fault parameter): refused past it."""
+TRUNCATED = "…[truncated {} chars]"
+"""The marker ending cut text; it says how many characters were cut."""
 
 
 M = TypeVar("M", bound="Message")
@@ -58,7 +72,28 @@ def build(cls: type[M], **fields: Any) -> M:
         raise ProtocolError(f"invalid {cls.__name__}: {reason_from(err)}") from None
 
 
+def clip_text(text: str, limit: int) -> str:
+    """`text` if it has at most `limit` characters, else its start and the TRUNCATED marker,
+    `limit` characters in all (the marker counts the characters cut)."""
+    if len(text) <= limit:
+        return text
+    keep = max(limit - len(TRUNCATED.format(len(text))), 0)  # the cut count has no more digits
+    return (text[:keep] + TRUNCATED.format(len(text) - keep))[:limit]
+
+
+def _clipped(limit: int) -> BeforeValidator:
+    # Before the str check, so that the length constraint beside it holds (and is in the
+    # schema); a non-str value passes through to be refused by the strict str check.
+    return BeforeValidator(lambda v: clip_text(v, limit) if isinstance(v, str) else v)
+
+
 Ident = Annotated[str, StringConstraints(pattern=ID_PATTERN)]
+Reason = Annotated[str, StringConstraints(max_length=MAX_REASON_CHARS), _clipped(MAX_REASON_CHARS)]
+"""Free prose (why, what happened): cut to MAX_REASON_CHARS with a marker."""
+KeyText = Annotated[str, StringConstraints(max_length=MAX_KEY_CHARS), _clipped(MAX_KEY_CHARS)]
+"""A key expression as text, for logs: cut to MAX_KEY_CHARS with a marker."""
+Label = Annotated[str, StringConstraints(max_length=MAX_LABEL_CHARS)]
+"""A short name that is not an id: refused past MAX_LABEL_CHARS."""
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
 Unit = Annotated[float, Field(ge=0.0, le=1.0)]

@@ -82,7 +82,10 @@ def _decode_reason(err: ValidationError) -> str:
 
 
 LOGGED_TEXT_LIMIT = 4096
-"""Characters of a payload that is not JSON kept in a QueryLog."""
+"""Characters of a payload that is not JSON (or too big to log whole) kept in a QueryLog."""
+LOGGED_JSON_BYTES = 64 * 1024
+"""Largest payload a QueryLog keeps as its JSON value, so that a log of a few replies stays
+under MAX_JSON_BYTES; a bigger one is kept as the start of its text and its size."""
 
 
 def _finite(text: str) -> float:
@@ -98,13 +101,14 @@ def _no_constant(name: str) -> float:
 
 def payload_as_json(payload: bytes | bytearray | memoryview) -> JsonValue:
     """A payload for logging inside a QueryLog: its JSON value (finite numbers only, as every
-    message must be), else the start of its text, else a size note. Never raises."""
+    message must be; at most LOGGED_JSON_BYTES), else the start of its text, else a size note.
+    Never raises."""
     data = bytes(payload)
     try:
         text = data.decode()
     except UnicodeDecodeError:
         return f"<{len(data)} bytes of binary>"
-    if len(data) <= MAX_JSON_BYTES:
+    if len(data) <= LOGGED_JSON_BYTES:
         try:
             return json.loads(text, parse_float=_finite, parse_constant=_no_constant)
         except (ValueError, RecursionError):

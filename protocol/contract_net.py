@@ -6,7 +6,7 @@ from typing import Literal, Self
 
 from pydantic import model_validator
 
-from protocol.base import Ident, Message, NonNegFloat, NonNegInt, PosInt, Unit
+from protocol.base import Ident, Message, NonNegFloat, NonNegInt, PosInt, Reason, Unit
 
 
 class CallForProposals(Message):
@@ -41,7 +41,7 @@ class Refuse(Message):
     kind: Literal["refuse"] = "refuse"
     conversation_id: Ident
     unit_id: Ident
-    reason: str
+    reason: Reason
 
 
 class AcceptProposal(Message):
@@ -60,7 +60,7 @@ class RejectProposal(Message):
     kind: Literal["reject_proposal"] = "reject_proposal"
     conversation_id: Ident
     unit_id: Ident
-    reason: str
+    reason: Reason
     keep_as_spare: bool
 
 
@@ -70,7 +70,7 @@ class Cancel(Message):
     kind: Literal["cancel"] = "cancel"
     contract_id: Ident
     unit_id: Ident
-    reason: str
+    reason: Reason
 
 
 class Agree(Message):
@@ -81,7 +81,7 @@ class Agree(Message):
     conversation_id: Ident | None = None
     unit_id: Ident
     accepted: bool
-    reason: str = ""
+    reason: Reason = ""
 
     @model_validator(mode="after")
     def _refers_to_something(self) -> Self:
@@ -96,7 +96,7 @@ class Failure(Message):
     kind: Literal["failure"] = "failure"
     contract_id: Ident
     unit_id: Ident
-    reason: str
+    reason: Reason
 
 
 ProposalReply = Propose | Refuse

@@ -7,7 +7,10 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
-from protocol.base import Ident, Message
+from protocol.base import Ident, Label, Message
+
+MAX_FAULT_PARAMS = 16
+"""Parameters one fault carries at most (a fault has a handful); more are refused."""
 
 
 class FaultKind(StrEnum):
@@ -34,7 +37,7 @@ class _Fault(Message):
     """`fault` names the defect (`kind` is the message tag); params are finite numbers."""
 
     fault: FaultKind
-    params: dict[str, float] = Field(default_factory=dict)
+    params: dict[Label, float] = Field(default_factory=dict, max_length=MAX_FAULT_PARAMS)
 
     @field_validator("params")
     @classmethod

@@ -3,11 +3,27 @@
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import JsonValue
+from pydantic import Field, JsonValue
 
-from protocol.base import Ident, Message, NonNegFloat, NonNegInt, Record, Vec3
+from protocol.base import (
+    Ident,
+    KeyText,
+    Label,
+    Message,
+    NonNegFloat,
+    NonNegInt,
+    Reason,
+    Record,
+    Vec3,
+)
+
+MAX_TELEMETRY_EVENTS = 64
+"""Events one Telemetry carries at most: the newest; `events_dropped` counts the older ones."""
+MAX_RESULT_EVENTS = 128
+"""Events a TaskResult carries at most: the task's newest; `events_dropped` counts the rest.
+With MAX_REASON_CHARS details either message stays far under the codec's size limit."""
 
 
 class EventKind(StrEnum):
@@ -34,7 +50,7 @@ class Event(Record):
 
     kind: EventKind
     unit_id: Ident | None = None
-    detail: str = ""
+    detail: Reason = ""
     iteration: NonNegInt
 
 
@@ -45,7 +61,7 @@ class Telemetry(Message):
     manager_id: Ident
     task_id: Ident
     iteration: NonNegInt
-    phase: str
+    phase: Label
     xi: Vec3
     xi_var: tuple[NonNegFloat, NonNegFloat, NonNegFloat]
     distance_mm: NonNegFloat | None
@@ -54,7 +70,9 @@ class Telemetry(Message):
     command_mm: Vec3 | None
     rejected_messages: NonNegInt
     late_replies: NonNegInt
-    events: tuple[Event, ...] = ()
+    events: Annotated[tuple[Event, ...], Field(max_length=MAX_TELEMETRY_EVENTS)] = ()
+    events_dropped: NonNegInt = 0
+    """Events since the last Telemetry that did not fit in `events` (the oldest)."""
 
 
 class TaskResult(Message):
@@ -64,16 +82,18 @@ class TaskResult(Message):
     manager_id: Ident
     task_id: Ident
     success: bool
-    reason: str
+    reason: Reason
     iterations: NonNegInt
     contractors: tuple[Ident, ...]
-    events: tuple[Event, ...]
+    events: Annotated[tuple[Event, ...], Field(max_length=MAX_RESULT_EVENTS)]
+    events_dropped: NonNegInt = 0
+    """The task's events that did not fit in `events` (the oldest)."""
 
 
 class QueryReply(Record):
     """One reply to a query: the replying key, whether it was an ok reply, and its payload."""
 
-    key: str
+    key: KeyText
     ok: bool
     payload: JsonValue
 
@@ -82,7 +102,7 @@ class QueryLog(Message):
     """A query and its replies, republished by the querier because subscribers never see queries."""
 
     kind: Literal["query_log"] = "query_log"
-    key: str
+    key: KeyText
     request: JsonValue
     replies: tuple[QueryReply, ...]
     elapsed_ms: NonNegFloat

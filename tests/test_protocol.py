@@ -12,6 +12,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import protocol as p
+from protocol.base import MAX_KEY_CHARS, MAX_LABEL_CHARS, MAX_REASON_CHARS, clip_text
+from protocol.codec import LOGGED_JSON_BYTES, LOGGED_TEXT_LIMIT
+from protocol.faults import MAX_FAULT_PARAMS
+from protocol.telemetry import MAX_RESULT_EVENTS, MAX_TELEMETRY_EVENTS
 
 HEADER: dict[str, Any] = {"sender": "unit-1", "seq": 3, "stamp_ns": 1_700_000_000_000_000_000}
 
@@ -233,7 +237,7 @@ def test_expected_type_is_enforced() -> None:
 def test_oversized_payloads_are_refused_both_ways() -> None:
     with pytest.raises(p.ProtocolError, match="limit"):
         p.decode(b" " * (p.MAX_JSON_BYTES + 1))
-    huge = sample(p.Refuse, reason="x" * p.MAX_JSON_BYTES)
+    huge = sample(p.QueryLog, request="x" * p.MAX_JSON_BYTES)  # JSON values have no text limit
     with pytest.raises(p.ProtocolError, match="limit"):
         p.encode(huge)
 
@@ -491,3 +495,128 @@ def test_model_for_key() -> None:
     assert p.model_for_key(k, "nf/log/m/cfp") is p.QueryLog
     assert p.model_for_key(k, "nf/sensor/u1/cfp") is None
     assert p.model_for_key(k, "elsewhere/sim/truth") is None
+
+
+# --- bounds: every free-text field has a stated maximum -------------------------------------
+
+BOUNDED_PATTERN = "{1,64}$"  # the id pattern's bound
+UNBOUNDED_PENDING: set[tuple[str, str]] = {
+    # In modules another branch edits; to take the shared types (Reason for the reasons, Label
+    # for world_id). Empty this set when they do: the test then holds them too.
+    ("MoveResult", "reason"),
+    ("MoveResult", "world_id"),
+    ("InsertResult", "reason"),
+    ("FusionStep", "reason"),
+}
+CLIPPED = {"reason", "detail", "key"}
+"""Fields cut with a marker (prose, keys in logs); every other text field refuses long text."""
+MEGABYTE_TEXT = "x" * 1_000_000
+
+
+def _unbounded_strings(node: Any, where: str) -> list[str]:
+    """Paths of string schemas in `node` with neither a maximum length nor a fixed set of values."""
+    found: list[str] = []
+    if isinstance(node, dict):
+        if node.get("type") == "string" and not (
+            "maxLength" in node or "enum" in node or "const" in node
+            or str(node.get("pattern", "")).endswith(BOUNDED_PATTERN)
+        ):
+            found.append(where)
+        if "additionalProperties" in node and isinstance(node["additionalProperties"], dict):
+            names = node.get("propertyNames", {"type": "string"})  # dict keys are text too
+            found += _unbounded_strings({"type": "string", **names}, f"{where}.<key>")
+        for key, value in node.items():
+            if key != "propertyNames":
+                found += _unbounded_strings(value, f"{where}.{key}")
+    elif isinstance(node, list):
+        for i, value in enumerate(node):
+            found += _unbounded_strings(value, f"{where}[{i}]")
+    return found
+
+
+@pytest.mark.parametrize("cls", p.MESSAGE_TYPES, ids=lambda c: c.__name__)
+def test_every_text_field_has_a_stated_maximum(cls: type[p.Message]) -> None:
+    schema = cls.model_json_schema()
+    pending = {f"{cls.__name__}.properties.{f}" for c, f in UNBOUNDED_PENDING if c == cls.__name__}
+    found = set(_unbounded_strings(schema, cls.__name__))
+    assert found == pending, sorted(found)
+
+
+def _text_fields(cls: type[p.Message]) -> list[str]:
+    """Top-level fields that hold text (an id, a reason, a label), optional or not."""
+    names = []
+    for name, prop in cls.model_json_schema()["properties"].items():
+        options = prop.get("anyOf", [prop])
+        if any(o.get("type") == "string" and "const" not in o and "enum" not in o for o in options):
+            names.append(name)
+    return names
+
+
+TEXT_CASES = [(cls, f) for cls in p.MESSAGE_TYPES for f in _text_fields(cls)
+              if (cls.__name__, f) not in UNBOUNDED_PENDING]
+
+
+@pytest.mark.parametrize("cls,field", TEXT_CASES, ids=lambda x: getattr(x, "__name__", x))
+def test_a_megabyte_in_any_text_field_is_refused_or_cut(cls: type[p.Message], field: str) -> None:
+    payload = raw(cls, **{field: MEGABYTE_TEXT})
+    assert len(payload) < p.MAX_JSON_BYTES  # the field's bound decides, not the payload's
+    if field not in CLIPPED:
+        with pytest.raises(p.ProtocolError, match=field):
+            p.decode(payload)
+        return
+    text = getattr(p.decode(payload, cls), field)
+    limit = MAX_KEY_CHARS if field == "key" else MAX_REASON_CHARS
+    assert len(text) <= limit and text.startswith("xxx")
+    assert text.endswith(f"…[truncated {len(MEGABYTE_TEXT) - text.index('…')} chars]")
+
+
+def test_a_long_reason_is_cut_with_a_marker_and_a_short_one_kept() -> None:
+    long = p.decode_as(raw(p.Refuse, reason="why " * 2500), p.Refuse)  # 10,000 characters
+    assert long.reason.startswith("why why") and "…[truncated " in long.reason
+    assert len(long.reason) <= MAX_REASON_CHARS
+    exact = "y" * MAX_REASON_CHARS
+    assert p.decode_as(raw(p.Failure, reason=exact), p.Failure).reason == exact
+    # cut when built as well: a reason copied from a peer into an event stays bounded
+    event = p.Event(kind="refuse", unit_id="u1", detail="z" * 600_000, iteration=3)
+    assert len(event.detail) <= MAX_REASON_CHARS and event.detail.endswith("chars]")
+    assert clip_text("abc", 3) == "abc" and len(clip_text("abcd" * 10, 12)) == 12
+
+
+def test_long_labels_and_fault_parameters_are_refused() -> None:
+    with pytest.raises(p.ProtocolError, match="phase"):
+        p.decode(raw(p.Telemetry, phase="p" * (MAX_LABEL_CHARS + 1)))
+    with pytest.raises(p.ProtocolError, match="params"):
+        p.decode(raw(p.CameraFault, params={"n" * (MAX_LABEL_CHARS + 1): 1.0}))
+    with pytest.raises(p.ProtocolError, match="params"):
+        p.decode(raw(p.CameraFault, params={f"k{i}": 1.0 for i in range(MAX_FAULT_PARAMS + 1)}))
+
+
+def _worst_event(i: int) -> dict[str, Any]:
+    # Control characters take six bytes each in JSON: the largest a detail can encode to.
+    return {"kind": "refuse", "unit_id": "u" * 64, "detail": "\x00" * MAX_REASON_CHARS,
+            "iteration": i}
+
+
+def test_full_event_windows_encode_under_the_size_limit() -> None:
+    tel = sample(p.Telemetry, events=[_worst_event(i) for i in range(MAX_TELEMETRY_EVENTS)],
+                 events_dropped=5)
+    result = sample(p.TaskResult, reason="\x00" * MAX_REASON_CHARS,
+                    events=[_worst_event(i) for i in range(MAX_RESULT_EVENTS)])
+    for msg in (tel, result):
+        assert len(p.encode(msg)) < p.MAX_JSON_BYTES
+        assert p.decode(p.encode(msg)) == msg
+
+
+def test_more_events_than_the_window_are_refused() -> None:
+    events = [{"kind": "award", "iteration": 0}] * (MAX_TELEMETRY_EVENTS + 1)
+    with pytest.raises(p.ProtocolError, match="events"):
+        p.decode(raw(p.Telemetry, events=events))
+    with pytest.raises(p.ProtocolError, match="events"):
+        p.decode(raw(p.TaskResult, events=[events[0]] * (MAX_RESULT_EVENTS + 1)))
+
+
+def test_query_logs_keep_big_payloads_as_a_start_and_a_size() -> None:
+    big = p.encode(sample(p.QueryLog, request="r" * LOGGED_JSON_BYTES))
+    logged = p.payload_as_json(big)
+    assert isinstance(logged, str) and logged.endswith(f"<{len(big)} bytes>")
+    assert len(logged) < LOGGED_TEXT_LIMIT + 20
