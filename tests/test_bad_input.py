@@ -4,7 +4,10 @@ message is rejected with a logged reason, and the task ends as it would have.
 A whole kinematic default cell (router, recorder, sim, three sensor units, manager) runs while a
 hostile client session sends random bytes, truncated JSON, wrong types, a wrong schema version,
 NaN and infinities (JSON literals and 1e400) and oversized payloads to every subscribed key and
-queryable, and a bogus unit answers the manager's calls for proposals with the same.
+queryable, and a bogus unit answers the manager's calls for proposals with the same. Text
+past its bound comes too: a megabyte in every text field (refused, or cut with a marker where
+the field is prose), refusals with reasons of 10,000 characters to a megabyte, and 70,000
+distinct keys under the recorded root.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
+from mcap.reader import make_reader
 
 from agents.cell_runner import CellOutcome, Watcher, run_cell
 from agents.launcher import Cell, free_tcp_port
@@ -27,6 +31,7 @@ from protocol import (
     AcceptProposal,
     CallForProposals,
     CameraFault,
+    Cancel,
     FeatureFrame,
     ImageFrame,
     InsertCommand,
@@ -35,18 +40,27 @@ from protocol import (
     Message,
     MoveCommand,
     Propose,
+    Refuse,
+    RejectProposal,
     SensorFault,
     Stamper,
     Telemetry,
     Truth,
+    decode_as,
     encode,
     encode_image_frame,
 )
+from protocol.base import MAX_REASON_CHARS
 
 HOSTILE = Stamper("hostile")
 OVERSIZED_BYTES = 50 * 1024 * 1024
 FINAL_DISTANCE_MM = 5.0  # the default cell ends ~1 mm from its goal; a poisoned one does not
 _NUMBER = "\x00number"
+MEGABYTE = 1_000_000  # characters: under the codec's 1 MiB, so the field's own bound decides
+HUGE_REASONS = {"unit-bogus-10k": 10_000, "unit-bogus-1m": MEGABYTE,
+                "unit-bogus-600k-a": 600_000, "unit-bogus-600k-b": 600_000}
+"""Refusals a bogus bidder sends each round: two 600 kB reasons once made a 1.2 MB Telemetry."""
+FLOOD_KEYS = 70_000  # distinct keys: past MCAP's 65,535 channels
 
 
 def scenario() -> Scenario:
@@ -133,6 +147,31 @@ def cell_wide_messages(keys: Keys) -> dict[str, tuple[Message, tuple]]:
     }
 
 
+def text_fields(msg: Message) -> list[str]:
+    """Top-level fields of `msg` that hold text (ids, reasons), the tag `kind` aside."""
+    return [name for name, value in msg.model_dump().items()
+            if isinstance(value, str) and name != "kind" and not hasattr(value, "value")]
+
+
+def megabyte_variants(msg: Message) -> dict[str, bytes]:
+    """`msg` with a megabyte of text in one text field each (and in a fault parameter's name)."""
+    variants = {f"megabyte {f}": changed(msg, **{f: "x" * MEGABYTE}) for f in text_fields(msg)}
+    if "params" in type(msg).model_fields:
+        variants["megabyte parameter name"] = changed(msg, params={"p" * MEGABYTE: 1.0})
+    return variants
+
+
+def prose_requests(unit: str) -> list[bytes]:
+    """Contract requests whose only fault is a long reason: cut with a marker, then answered."""
+    m = HOSTILE.make
+    out = []
+    for n in (10_000, MEGABYTE):
+        out.append(changed(m(RejectProposal, conversation_id="c1", unit_id=unit, reason="r",
+                             keep_as_spare=False), reason="r" * n))
+        out.append(changed(m(Cancel, contract_id="k1", unit_id=unit, reason="c"), reason="c" * n))
+    return out
+
+
 QUERYABLES = ("sensor_cfp", "sensor_contract", "sensor_measure", "robot_move", "robot_insert")
 
 
@@ -141,21 +180,23 @@ class Flood:
 
     def __init__(self, session: zenoh.Session, keys: Keys) -> None:
         self.session, self.keys = session, keys
-        self.sent: dict[str, int] = {}
+        self.sent: dict[str, int] = {}  # payloads that must be refused
         self.answers: dict[str, list[str]] = {}
+        self.accepted: dict[str, list[str]] = {}  # answers to payloads that must be taken
 
     def is_queryable(self, key: str) -> bool:
         found = self.keys.match(key)
         return found is not None and found[0] in QUERYABLES
 
-    def send(self, key: str, payload: bytes) -> None:
-        self.sent[key] = self.sent.get(key, 0) + 1
+    def send(self, key: str, payload: bytes, *, refused: bool = True) -> None:
+        if refused:
+            self.sent[key] = self.sent.get(key, 0) + 1
         if not self.is_queryable(key):
             # BLOCK: Zenoh would otherwise drop a 50 MB put under congestion before any agent saw it
             self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
             return
         replies = self.session.get(key, payload=payload, timeout=10.0)
-        self.answers.setdefault(key, []).extend(
+        (self.answers if refused else self.accepted).setdefault(key, []).extend(
             (r.err if r.err is not None else r.ok).payload.to_string() for r in replies
         )
 
@@ -168,13 +209,26 @@ def frame_variants(cam: str) -> list[bytes]:
     return [b"\x00\x01garbage", sound[: len(sound) // 2], sound, b""]
 
 
-def bogus_bidder(keys: Keys, replies: list[bytes]) -> Callable[[zenoh.Query], None]:
-    """A unit that answers every call for proposals with all of `replies`."""
+def huge_refusals(cfp: bytes) -> list[bytes]:
+    """Refusals of the round `cfp` opens, from the HUGE_REASONS units: in time and in the
+    round's conversation, so the manager copies their reasons into its events."""
+    conversation = decode_as(cfp, CallForProposals).conversation_id
+    return [changed(HOSTILE.make(Refuse, conversation_id=conversation, unit_id=unit, reason="r"),
+                    reason=f"{unit} " + "r" * (n - len(unit) - 1))
+            for unit, n in HUGE_REASONS.items()]
+
+
+def bogus_bidder(keys: Keys, replies: list[bytes], huge: bool = False) -> Callable[[zenoh.Query], None]:
+    """A unit that answers every call for proposals with all of `replies` (and, with `huge`,
+    the huge refusals)."""
     key = keys.sensor_cfp("unit-bogus")
 
     def answer(query: zenoh.Query) -> None:
         for payload in replies:
             query.reply(key, payload)
+        if huge and query.payload is not None:
+            for payload in huge_refusals(query.payload.to_bytes()):
+                query.reply(key, payload)
 
     return answer
 
@@ -219,15 +273,34 @@ def flood_cell(sc: Scenario, flood: Flood) -> dict[str, object]:
     for key, (msg, number) in targets.items():
         for payload in bad_variants(msg, number).values():
             flood.send(key, payload)
-    big = oversized()
     first = sc.cameras[0].id
+    # a megabyte in every text field of every message a process takes (one camera's unit
+    # stands for all): every one is an id, so every one is refused
+    for key, (msg, _) in {**cell_wide_messages(k), **valid_messages(k, first, f"unit-{first}")}.items():
+        for payload in megabyte_variants(msg).values():
+            flood.send(key, payload)
+    for payload in prose_requests(f"unit-{first}"):
+        flood.send(k.sensor_contract(f"unit-{first}"), payload, refused=False)
+    big = oversized()
     for key in (k.cam_features(first), k.cam_fault(first), k.robot_move(),
                 k.sensor_cfp(f"unit-{first}"), k.sim_truth(), k.cam_frame(first)):
         flood.send(key, big)
     return owners
 
 
-def hostile_run(tmp_path: Path, replies: list[bytes], *, flood: bool) -> tuple[
+def flood_keys(session: zenoh.Session, keys: Keys, count: int) -> int:
+    """`count` distinct keys under the recorded root, half in the key layout (feature frames
+    of cameras nobody has, which only the recorder hears), half outside it; how many were put."""
+    frame = encode(HOSTILE.make(FeatureFrame, camera_id="flood", frame_seq=0, capture_ns=1,
+                                width=64, height=48, tool_px=None, target_px=None))
+    for i in range(count):
+        key = keys.cam_features(f"flood{i}") if i % 2 else f"{keys.root}/flood/k{i}"
+        session.put(key, frame, congestion_control=zenoh.CongestionControl.BLOCK)
+    return count
+
+
+def hostile_run(tmp_path: Path, replies: list[bytes], *, flood: bool, huge: bool = False,
+                keys_flood: int = 0) -> tuple[
         CellOutcome, list[Telemetry], dict[str, object], dict[str, str]]:
     """A default cell with a bogus bidder answering `replies`, flooded once every agent is up."""
     sc = scenario()
@@ -238,7 +311,7 @@ def hostile_run(tmp_path: Path, replies: list[bytes], *, flood: bool) -> tuple[
         k = cell.net.keys
         with open_session(cell.net) as s:
             assert wait_connected(s, 10.0)
-            bogus = s.declare_queryable(k.sensor_cfp("unit-bogus"), bogus_bidder(k, replies))
+            bogus = s.declare_queryable(k.sensor_cfp("unit-bogus"), bogus_bidder(k, replies, huge))
             units = {k.alive("sim", "sim"), *(k.alive("sensor", f"unit-{c.id}") for c in sc.cameras)}
             assert wait_for(lambda: units <= watcher.alive, 30.0), watcher.alive
             if flood:
@@ -248,6 +321,12 @@ def hostile_run(tmp_path: Path, replies: list[bytes], *, flood: bool) -> tuple[
                 seen["owners"] = flood_cell(sc, hostile)
                 seen["flood_s"] = time.monotonic() - started
                 seen["sent"], seen["answers"] = hostile.sent, hostile.answers
+                seen["accepted"] = hostile.accepted
+            if keys_flood:
+                seen["done_before"] = watcher.done.is_set()
+                started = time.monotonic()
+                seen["keys"] = flood_keys(s, k, keys_flood)
+                seen["flood_s"] = time.monotonic() - started
             with watcher.lock:
                 truth_before = watcher.truth
             # nothing stalled: every unit still describes itself, the sim still publishes
@@ -288,9 +367,36 @@ def assert_survived(out: CellOutcome, tel: list[Telemetry], seen: dict[str, obje
     assert "Traceback" not in "".join(logs.values())
 
 
+def assert_recording_valid(out: CellOutcome, least_topics: int = 0) -> int:
+    """The recording is indexed (a summary with chunk indexes) and every message in it reads
+    back with the MCAP library's own reader, not ours; how many channels it has."""
+    assert out.recording is not None
+    with open(out.recording, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.chunk_indexes, "no chunk index"
+        read = sum(1 for _ in reader.iter_messages(log_time_order=False))
+    assert read == summary.statistics.message_count > 0
+    assert len(summary.channels) >= least_topics, len(summary.channels)
+    return len(summary.channels)
+
+
+def assert_huge_refusals_cut(tel: list[Telemetry], logs: dict[str, str]) -> None:
+    """Every huge refusal reached the manager's events cut to its bound, with the marker; some
+    Telemetry carried several of them (what once made it too big to send)."""
+    events = [e for t in tel for e in t.events if e.unit_id in HUGE_REASONS]
+    assert {e.unit_id for e in events} == set(HUGE_REASONS), {e.unit_id for e in events}
+    for e in events:
+        assert e.detail.startswith(e.unit_id) and len(e.detail) <= MAX_REASON_CHARS, e.detail[:80]
+        assert re.search(r"…\[truncated \d+ chars\]$", e.detail), e.detail[-40:]
+    assert max(sum(e.unit_id in HUGE_REASONS for e in t.events) for t in tel) >= 2
+    assert "could not publish" not in logs["manager"]
+
+
 def test_bad_input_everywhere_is_rejected_logged_and_the_task_succeeds(tmp_path: Path) -> None:
     replies = bogus_bids(exclude=NON_FINITE)
-    out, tel, seen, logs = hostile_run(tmp_path, replies, flood=True)
+    out, tel, seen, logs = hostile_run(tmp_path, replies, flood=True, huge=True)
     assert seen["done_before"] is False, "the task ended before the flood began"
     assert_survived(out, tel, seen, logs, replies)
     # every queryable answered every bad query with an error naming the reason
@@ -302,6 +408,23 @@ def test_bad_input_everywhere_is_rejected_logged_and_the_task_succeeds(tmp_path:
         reasons = rejections(logs[owner], key)
         assert len(reasons) == seen["sent"][key], (owner, key, reasons)
         assert all(reasons), (owner, key)
+    # a contract request with a long reason is no bad input: cut, taken and answered
+    for key, answers in seen["accepted"].items():
+        assert len(answers) == len(prose_requests("u")), (key, answers)
+        assert all(json.loads(a)["kind"] == "agree" for a in answers), (key, answers)
+    assert_huge_refusals_cut(tel, logs)
+    assert_recording_valid(out)
+
+
+def test_70000_distinct_keys_keep_every_process_alive_and_the_recording_valid(
+        tmp_path: Path) -> None:
+    """Past MCAP's 65,535 channels: the recorder bounds its channels (refusing the rest,
+    clearly), nobody dies, and the file stays indexed and readable."""
+    replies = bogus_bids(("random bytes", "wrong types"))
+    out, tel, seen, logs = hostile_run(tmp_path, replies, flood=False, keys_flood=FLOOD_KEYS)
+    assert seen["keys"] == FLOOD_KEYS
+    assert_survived(out, tel, seen, logs, replies)
+    assert_recording_valid(out, least_topics=100)
 
 
 def test_non_finite_numbers_in_a_bid_do_not_kill_the_manager(tmp_path: Path) -> None:
