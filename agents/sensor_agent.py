@@ -203,6 +203,7 @@ class SensorAgent:
             quality=a.quality,
             state=side.state,
             contract_id=side.contract.contract_id if side.contract else None,
+            rejected_messages=self.io.rejected,
         )
 
     def on_cfp(self, request: Request, cfp: CallForProposals) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Literal
 
-from protocol.base import Ident, Message, NonNegFloat, PosInt, Unit
+from protocol.base import Ident, Message, NonNegFloat, NonNegInt, PosInt, Unit
 
 
 class UnitState(StrEnum):
@@ -30,3 +30,5 @@ class UnitDescription(Message):
     quality: Unit
     state: UnitState
     contract_id: Ident | None = None
+    rejected_messages: NonNegInt = 0
+    """Messages and queries the unit refused as bad input since it started."""

@@ -46,6 +46,7 @@ from protocol import (
     Stamper,
     Telemetry,
     Truth,
+    UnitDescription,
     decode_as,
     encode,
     encode_image_frame,
@@ -233,13 +234,29 @@ def bogus_bidder(keys: Keys, replies: list[bytes], huge: bool = False) -> Callab
     return answer
 
 
-def wait_for(condition: Callable[[], bool], timeout_s: float) -> bool:
+def wait_for(condition: Callable[[], bool], timeout_s: float,
+             again: Callable[[], object] | None = None) -> bool:
+    """Whether `condition` held within `timeout_s`; `again` renews what it looks at."""
     deadline = time.monotonic() + timeout_s
     while not condition():
         if time.monotonic() > deadline:
             return False
         time.sleep(0.02)
+        if again is not None:
+            again()
     return True
+
+
+def describe_units(session: zenoh.Session, keys: Keys, cams: list[str]) -> dict[str, list[UnitDescription]]:
+    """What each camera's unit says of itself (a list: one reply is expected)."""
+    return {cam: [decode_as(r.ok.payload.to_bytes(), UnitDescription)
+                  for r in session.get(keys.sensor_describe(f"unit-{cam}"), timeout=3.0)
+                  if r.ok is not None]
+            for cam in cams}
+
+
+def unit_counts(described: dict[str, list[UnitDescription]]) -> dict[str, list[int]]:
+    return {cam: [u.rejected_messages for u in d] for cam, d in described.items()}
 
 
 def rejections(log: str, key: str) -> list[str]:
@@ -330,11 +347,17 @@ def hostile_run(tmp_path: Path, replies: list[bytes], *, flood: bool, huge: bool
             with watcher.lock:
                 truth_before = watcher.truth
             # nothing stalled: every unit still describes itself, the sim still publishes
-            seen["described"] = {
-                cam.id: len([r for r in s.get(k.sensor_describe(f"unit-{cam.id}"), timeout=3.0)
-                             if r.ok is not None])
-                for cam in sc.cameras
-            }
+            described = describe_units(s, k, [c.id for c in sc.cameras])
+            if flood:
+                # the units' counts of what they refused, once the last of the flood is in
+                refused = {cam.id: [sum(n for key, n in hostile.sent.items()
+                                        if seen["owners"].get(key) == f"sensor-{cam.id}")]
+                           for cam in sc.cameras}
+                wait_for(lambda: unit_counts(described) == refused, 10.0,
+                         lambda: described.update(describe_units(s, k, list(refused))))
+                seen["unit_refused"] = refused
+            seen["described"] = {cam: len(d) for cam, d in described.items()}
+            seen["unit_rejected"] = unit_counts(described)
             assert wait_for(lambda: watcher.truth is not truth_before, 3.0)
             seen["alive"] = {n: cell.process(n).poll() is None for n in cell.names if n != "manager"}
             seen["done_after"] = watcher.done.is_set()
@@ -408,6 +431,8 @@ def test_bad_input_everywhere_is_rejected_logged_and_the_task_succeeds(tmp_path:
         reasons = rejections(logs[owner], key)
         assert len(reasons) == seen["sent"][key], (owner, key, reasons)
         assert all(reasons), (owner, key)
+    # and each unit counted what it refused, as it says when asked to describe itself
+    assert seen["unit_rejected"] == seen["unit_refused"]
     # a contract request with a long reason is no bad input: cut, taken and answered
     for key, answers in seen["accepted"].items():
         assert len(answers) == len(prose_requests("u")), (key, answers)
