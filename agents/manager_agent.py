@@ -6,7 +6,6 @@ All decisions are made by pure parts: `FusionServo` (test moves, fusion, termina
 
 from __future__ import annotations
 
-import queue
 import threading
 import time
 import uuid
@@ -15,7 +14,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
+from agents.bounded import DropOldest, worth_logging
 from agents.clock import steady_ns
+from agents.cnp_common import derive_id
 from agents.cnp_initiator import ContractBook, ContractStatus, Step, TenderTerms
 from agents.frames import TOOL_UNKNOWN
 from agents.runtime import AgentIO
@@ -46,11 +47,13 @@ from protocol import (
     Telemetry,
     ViewObservation,
 )
+from protocol.telemetry import MAX_RESULT_EVENTS, MAX_TELEMETRY_EVENTS
 
 MIN_CONTRACTORS = 2  # the fusion equation needs two views
 INITIAL_WAIT_S = 3.0  # at most, for max_contractors units to be alive before the first call
 MAX_REVEALS = 3  # moves that show the tool to units that have not found it
 RESULT_WAIT_S = 10.0  # how long the result waits for a subscriber (a router coming back)
+MAX_PRESENCE = 4096  # queued joins and leaves (taken every loop); more is a flood of tokens
 MOVE_ATTEMPT_S = 2.0  # a move query unanswered this long is asked again (same id: never moved twice)
 
 
@@ -81,7 +84,7 @@ class ManagerAgent:
             )
         )
         self.task_id = task_id
-        self.presence: queue.Queue[tuple[str, bool]] = queue.Queue()
+        self.presence: DropOldest[tuple[str, bool]] = DropOldest(MAX_PRESENCE)
         self.alive: set[str] = set()
         self.world_id: str | None = None  # the sim that answered the first move
         self.last_command = ""  # the last command the robot executed: it keys the ground truth
@@ -89,8 +92,11 @@ class ManagerAgent:
         # has executed already (it would answer the old move's result without moving).
         self.run_id = uuid.uuid4().hex[:8]
         self.called: set[str] = set()  # units alive at some call for proposals
-        self.events: list[Event] = []
-        self.unsent_events: list[Event] = []
+        # Windows, not lists: a peer that makes events (refusals, bad replies) cannot make the
+        # Telemetry or the TaskResult grow past what the codec sends; the drops are counted.
+        self.events: DropOldest[Event] = DropOldest(MAX_RESULT_EVENTS)
+        self.unsent_events: DropOldest[Event] = DropOldest(MAX_TELEMETRY_EVENTS)
+        self.unsent_dropped = 0  # unsent_events.dropped at the last Telemetry
         self.settled_ns = 0
         self.executed: tuple[float, float, float] | None = None
         self.last_tender = -np.inf
@@ -112,7 +118,9 @@ class ManagerAgent:
 
     def _on_presence(self, sample: zenoh.Sample) -> None:
         unit = str(sample.key_expr).rsplit("/", 1)[-1]
-        self.presence.put((unit, sample.kind == zenoh.SampleKind.PUT))
+        dropped = self.presence.put((unit, sample.kind == zenoh.SampleKind.PUT))
+        if dropped is not None and worth_logging(self.presence.dropped):
+            self.io.log.warning("presence queue full: %d oldest dropped", self.presence.dropped)
 
     def _note(self, *events: Event) -> None:
         self.events.extend(events)
@@ -148,11 +156,7 @@ class ManagerAgent:
     def _presence(self) -> None:
         """Take joins and leaves; a loss is published at once (telemetry carries its events)."""
         lost = False
-        while True:
-            try:
-                unit, up = self.presence.get_nowait()
-            except queue.Empty:
-                break
+        for unit, up in self.presence.drain():
             now = steady_ns()
             if up:
                 self.alive.add(unit)
@@ -291,7 +295,9 @@ class ManagerAgent:
         self.last_move = time.monotonic()
         cmd = self.io.make(
             MoveCommand,
-            command_id=f"{self.io.id}.{self.run_id}.m{self.servo.iteration}.{self.io.stamper.next_seq}",
+            command_id=derive_id(
+                self.io.id, self.run_id, f"m{self.servo.iteration}", str(self.io.stamper.next_seq)
+            ),
             manager_id=self.io.id,
             displacement_mm=move.displacement_mm,
             test_move=move.kind == "test",
@@ -359,9 +365,10 @@ class ManagerAgent:
             command_mm=None if move is None else move.displacement_mm,
             rejected_messages=self.io.rejected + self.book.malformed_replies,
             late_replies=self.book.late_replies,
-            events=tuple(self.unsent_events),
+            events=tuple(self.unsent_events.drain()),
+            events_dropped=self.unsent_events.dropped - self.unsent_dropped,
         )
-        self.unsent_events.clear()
+        self.unsent_dropped = self.unsent_events.dropped
 
     def run(self) -> Outcome:
         self.io.publish(
@@ -429,7 +436,7 @@ class ManagerAgent:
             return self._end(True, done.reason)
         cmd = self.io.make(
             InsertCommand,
-            command_id=f"{self.io.id}.{self.run_id}.insert",
+            command_id=derive_id(self.io.id, self.run_id, "insert"),
             manager_id=self.io.id,
             depth_mm=self.scenario.insert_depth_mm,
             max_force_n=self.scenario.insert_force_n,
@@ -448,7 +455,8 @@ class ManagerAgent:
         return self._end(r.inserted, f"{done.reason}; insertion: {r.reason}")
 
     def _end(self, success: bool, reason: str) -> Outcome:
-        out = Outcome(success, reason, self.servo.iteration, tuple(self._active()), list(self.events))
+        events = self.events.snapshot()
+        out = Outcome(success, reason, self.servo.iteration, tuple(self._active()), events)
         self._await_result_subscriber()
         self.io.publish(
             self.io.keys.manager_result(self.io.id),
@@ -459,7 +467,8 @@ class ManagerAgent:
             reason=reason,
             iterations=out.iterations,
             contractors=out.contractors,
-            events=tuple(self.events),
+            events=tuple(events),
+            events_dropped=self.events.dropped,
         )
         for unit in list(self._active()):
             self.apply(self.book.cancel(unit, "task ended", steady_ns()))

@@ -7,7 +7,7 @@ from typing import Literal
 
 from pydantic import JsonValue
 
-from protocol.base import Ident, Message, NonNegFloat, NonNegInt, Record, Vec2, Vec3
+from protocol.base import Ident, Label, Message, NonNegFloat, NonNegInt, Reason, Record, Vec2, Vec3
 
 
 class ViewObservation(Record):
@@ -39,11 +39,11 @@ class FusionStep(Message):
     executed_mm: Vec3 | None
     decision: Literal["test", "correction", "done"]
     command_mm: Vec3 | None
-    reason: str = ""
+    reason: Reason = ""
     xi: Vec3 | None = None
     pinhole_offset: tuple[Ident, ...] = ()
     """Cameras whose goal offset this step projected with a pinhole fit (the rest: parallel)."""
-    command_id: str = ""
+    command_id: Label = ""
     """The robot command executed last before this step's observations ('' before any move)."""
-    world_id: str = ""
+    world_id: Label = ""
     """The sim (robot) that executed it: with `command_id`, the key of this step's ground truth."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Literal
 
-from protocol.base import Ident, Message, NonNegFloat, NonNegInt, PosFloat, Vec3
+from protocol.base import Ident, Label, Message, NonNegFloat, NonNegInt, PosFloat, Reason, Vec3
 
 
 class MoveRefusal(StrEnum):
@@ -34,11 +34,11 @@ class MoveResult(Message):
     kind: Literal["move_result"] = "move_result"
     command_id: Ident
     accepted: bool
-    reason: str
+    reason: Reason
     executed_mm: Vec3
     tcp_mm: Vec3
     settled_ns: NonNegInt
-    world_id: str = ""
+    world_id: Label = ""
     """Drawn when the sim starts: a new one means a robot whose position the servo does not know."""
     refusal: MoveRefusal | None = None
     """None when accepted; else what kind of refusal it is."""
@@ -62,7 +62,7 @@ class InsertResult(Message):
     kind: Literal["insert_result"] = "insert_result"
     command_id: Ident
     inserted: bool
-    reason: str
+    reason: Reason
     depth_mm: float
     tcp_mm: Vec3
 
@@ -80,5 +80,5 @@ class Truth(Message):
     target_mm: Vec3
     goal_mm: Vec3
     peg_inserted: bool
-    command_id: str = ""
-    world_id: str = ""
+    command_id: Label = ""
+    world_id: Label = ""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import time
 
 import pytest
@@ -12,7 +13,7 @@ from agents.clock import steady_ns
 def test_steady_time_reads_like_wall_time_and_never_goes_back() -> None:
     assert abs(steady_ns() - time.time_ns()) < 5e9  # a date, as stamps are read
     reads = [steady_ns() for _ in range(10_000)]
-    assert all(b >= a for a, b in zip(reads, reads[1:], strict=False))
+    assert all(b >= a for a, b in itertools.pairwise(reads))
 
 
 def test_a_wall_clock_stepped_back_does_not_move_steady_time(monkeypatch: pytest.MonkeyPatch) -> None:
