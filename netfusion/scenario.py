@@ -10,14 +10,36 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic_core import PydanticCustomError
 
 from netfusion.errors import ConfigError
+from netfusion.fusion import test_move_matrix
 from netfusion.servo import ServoConfig
 from protocol.faults import FaultKind
 
 Vec3 = tuple[float, float, float]
+
+FOV_MIN_DEG, FOV_MAX_DEG = 1.0, 170.0
+"""The vertical fields of view a rendered camera takes (the renderer's rule, checked here too)."""
+
+
+def view_refusal(eye_mm: object, look_at_mm: object, up: object) -> str:
+    """Why a camera at `eye_mm` looking at `look_at_mm` with `up` has no defined view ('' if it
+    has one). The one rule for the scenario check and the renderer alike."""
+    eye, at, u = (np.asarray(v, dtype=float) for v in (eye_mm, look_at_mm, up))
+    if any(v.shape != (3,) or not np.all(np.isfinite(v)) for v in (eye, at, u)):
+        return "position, look-at and up need 3 finite numbers"
+    forward = at - eye
+    if np.linalg.norm(forward) < 1e-6:
+        return "look-at point equals the position"
+    if np.linalg.norm(u) < 1e-9:
+        return "up vector is zero"
+    if np.linalg.norm(np.cross(forward, u)) < 1e-6 * np.linalg.norm(forward):
+        return "up vector is parallel to the view direction"
+    return ""
 
 
 class _Model(BaseModel):
@@ -35,7 +57,9 @@ class CameraSpec(_Model):
     height: int = Field(480, ge=16, le=8192)
     focal_mm: float = Field(20.0, gt=0)
     px_per_mm: float = Field(70.0, gt=0)
-    fov_deg: float | None = Field(None, gt=1, lt=179, description="vertical field of view (rendered)")
+    fov_deg: float | None = Field(
+        None, ge=FOV_MIN_DEG, le=FOV_MAX_DEG, description="vertical field of view (rendered)"
+    )
     k1: float = 0.0
     k2: float = 0.0
     blur_px: float = Field(0.0, ge=0)
@@ -176,12 +200,85 @@ class Scenario(_Model):
         unknown = {f.camera for f in self.faults} - set(ids)
         if unknown:
             raise ValueError(f"faults name unknown cameras: {sorted(unknown)}")
+        refused = refusals(self)
+        if refused:
+            text = "\n  ".join(f"{where}: {why}" for where, why in refused)
+            raise PydanticCustomError("scenario_refused", "{text}", {"text": text})
         return self
+
+
+def refusals(s: Scenario) -> list[tuple[str, str]]:
+    """What a process of the cell would refuse at start-up, or what makes the task impossible
+    from its first move: (field, why) pairs, none for a scenario that can run."""
+    out: list[tuple[str, str]] = []
+    for i, c in enumerate(s.cameras):
+        why = view_refusal(c.eye_mm, c.look_at_mm, c.up)
+        if why:
+            field = "up" if why.startswith("up") else "look_at_mm"
+            out.append((f"cameras.{i}.{field}", f"camera {c.id}: {why} "
+                        f"(eye_mm {list(c.eye_mm)}, look_at_mm {list(c.look_at_mm)}, up {list(c.up)})"))
+    seeing = [c.id for c in s.cameras if c.sees_target]
+    need = max(2, s.servo.min_cameras)
+    if len(seeing) < need:
+        out.append(("cameras", f"the fusion needs at least {need} cameras that see the target, "
+                    f"got {len(seeing)} ({', '.join(seeing) or 'none'} of {len(s.cameras)})"))
+    if s.contracts.max_contractors < s.servo.min_cameras:
+        out.append(("contracts.max_contractors",
+                    f"{s.contracts.max_contractors} is below servo.min_cameras "
+                    f"({s.servo.min_cameras}): the manager would never hold enough views"))
+    try:
+        test_move_matrix(np.asarray(s.servo.test_moves_mm, dtype=float).T)
+    except ConfigError as e:
+        out.append(("servo.test_moves_mm", str(e)))
+    out += _robot_refusals(s)
+    return out
+
+
+def _robot_refusals(s: Scenario) -> list[tuple[str, str]]:
+    """The start and the goal (jittered where the scenario randomises them) must lie inside the
+    workspace, and for the PyBullet Puma within its reach."""
+    r, render = s.robot, s.render
+    lo, hi = np.asarray(r.workspace_min_mm), np.asarray(r.workspace_max_mm)
+    rendered = s.backend == "pybullet"
+    jitter = rendered and render.randomise
+    start = np.asarray(r.start_mm, dtype=float)
+    start_j = np.full(3, render.start_jitter_mm if jitter else 0.0)
+    target = np.asarray(s.target.position_mm, dtype=float)
+    # The sim's goal: the kinematic world's target plus the servo's offset; the rendered world's
+    # hole plus the hover height (its cube moves in x and y only).
+    goal = target + (np.array([0.0, 0.0, render.hover_mm]) if rendered
+                     else np.asarray(s.servo.goal_offset_mm, dtype=float))
+    goal_j = np.array([render.target_jitter_mm] * 2 + [0.0]) if jitter else np.zeros(3)
+    out: list[tuple[str, str]] = []
+    boxes = [("robot.start_mm", "the start", start, start_j),
+             ("target.position_mm", "the goal", goal, goal_j)]
+    for field, what, centre, j in boxes:
+        a, b = centre - j, centre + j
+        if np.any(a < lo) or np.any(b > hi):
+            span = f"{_mm(centre)} mm" if not j.any() else f"{_mm(a)}..{_mm(b)} mm (jittered)"
+            out.append((field, f"{what} {span} lies outside the workspace {_mm(lo)}..{_mm(hi)} mm"))
+        elif rendered:
+            from sim.puma import reach_refusal  # numpy only: the arm of the PyBullet world
+
+            why = reach_refusal(tuple(a), tuple(b))
+            if why:
+                out.append((field, f"{what} {_mm(centre)} mm: {why}"))
+    if rendered and s.insert_peg and goal[2] - goal_j[2] - s.insert_depth_mm < lo[2]:
+        out.append(("insert_depth_mm", f"inserting {s.insert_depth_mm:g} mm from the goal's height "
+                    f"{goal[2]:g} mm leaves the workspace (its floor is {lo[2]:g} mm)"))
+    return out
+
+
+def _mm(v: np.ndarray) -> list[float]:
+    return [round(float(x), 1) for x in v]
 
 
 def _format(error: ValidationError, source: str) -> str:
     lines = [f"{source}: invalid scenario"]
     for e in error.errors():
+        if e["type"] == "scenario_refused":  # its lines name their fields
+            lines.append(f"  {e['msg']}")
+            continue
         where = ".".join(str(p) for p in e["loc"]) or "(top level)"
         lines.append(f"  {where}: {e['msg']}")
     return "\n".join(lines)

@@ -190,3 +190,56 @@ def puma_urdf(spec: PumaSpec | None = None) -> str:
                   f'<child link="{TCP_LINK}"/><origin xyz="0 0 {spec.tool_length:.9g}"/></joint>')
     return ('<?xml version="1.0"?><robot name="puma560">' + materials
             + "".join(links) + "".join(joints) + "</robot>")
+
+
+def wrist_reach_m(spec: PumaSpec) -> tuple[float, float]:
+    """Nearest and farthest shoulder-to-wrist distance (m) that the elbow's joint range allows.
+
+    For the Puma's structure (wrist centre on joint 4's axis, shoulder offset d3 along joint 2's
+    axis) the wrist centre w satisfies |w - (0, 0, d1)|^2 - d3^2 = D^2 with
+    D^2 = a2^2 + a3^2 + d4^2 + 2 a2 (a3 cos q3 - d4 sin q3): only the elbow decides D.
+    """
+    a2, a3, d4 = spec.a[1], spec.a[2], spec.d[3]
+    lo, hi = float(spec.lower_rad[2]), float(spec.upper_rad[2])
+    # a3 cos q - d4 sin q = A cos(q + phi): its extremes lie where q + phi is a multiple of pi.
+    phi = float(np.arctan2(d4, a3))
+    candidates = [lo, hi] + [k * np.pi - phi for k in range(-4, 5) if lo <= k * np.pi - phi <= hi]
+    q = np.asarray(candidates)
+    d = np.sqrt(a2**2 + a3**2 + d4**2 + 2 * a2 * (a3 * np.cos(q) - d4 * np.sin(q)))
+    return float(d.min()), float(d.max())
+
+
+def reach_refusal(lo_mm: tuple[float, float, float], hi_mm: tuple[float, float, float] | None = None,
+                  spec: PumaSpec | None = None) -> str:
+    """Why the peg-down tool cannot reach some point of the box [lo_mm, hi_mm] ('' if no point is
+    known to be out of reach; a point when hi_mm is None).
+
+    A necessary condition only: the wrist centre (tool_length above the peg tip) must lie outside
+    the shoulder's column of radius d3 and within the elbow's reach of the shoulder. Orientation
+    limits and the sim's path from its home posture are not looked at.
+    """
+    spec = spec or PumaSpec()
+    lo = np.asarray(lo_mm, dtype=float) * 1e-3
+    hi = lo if hi_mm is None else np.asarray(hi_mm, dtype=float) * 1e-3
+    lift = np.array([0.0, 0.0, spec.tool_length])
+    w_lo, w_hi = lo + lift, hi + lift
+    shoulder = np.array([0.0, 0.0, spec.d[0]])
+    offset = spec.d[2]
+    near_d, far_d = wrist_reach_m(spec)
+    nearest = np.clip(shoulder, w_lo, w_hi) - shoulder
+    corners = np.array([[x, y, z] for x in (w_lo[0], w_hi[0]) for y in (w_lo[1], w_hi[1])
+                        for z in (w_lo[2], w_hi[2])]) - shoulder
+    farthest = float(np.max(np.linalg.norm(corners, axis=1)))
+    horizontal = float(np.linalg.norm(np.clip(np.zeros(2), w_lo[:2], w_hi[:2])))
+    if horizontal < offset:
+        return (f"too close to the arm's base axis: the wrist would be {horizontal / 1e-3:.0f} mm "
+                f"from it, the shoulder's offset is {offset / 1e-3:.0f} mm")
+    reach = np.sqrt(np.array([near_d, far_d]) ** 2 + offset**2) / 1e-3
+    near = float(np.linalg.norm(nearest)) / 1e-3
+    if near < reach[0]:
+        return (f"too close to the shoulder: the wrist would be {near:.0f} mm from it, "
+                f"the arm reaches {reach[0]:.0f}..{reach[1]:.0f} mm")
+    if farthest / 1e-3 > reach[1]:
+        return (f"out of the arm's reach: the wrist would be {farthest / 1e-3:.0f} mm "
+                f"from the shoulder, the arm reaches {reach[0]:.0f}..{reach[1]:.0f} mm")
+    return ""

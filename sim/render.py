@@ -16,6 +16,7 @@ from typing import Literal
 import numpy as np
 import pybullet as p
 
+from netfusion.scenario import FOV_MAX_DEG, FOV_MIN_DEG, view_refusal
 from sim.image_faults import PixelBox, gaussian_blur, radial_distort
 
 MM = 1e-3
@@ -46,19 +47,14 @@ class CameraConfig:
     far_mm: float = 5000.0
 
     def __post_init__(self) -> None:
-        eye, at, up = (np.asarray(v, dtype=float) for v in (self.position_mm, self.look_at_mm,
-                                                            self.up))
-        if any(v.shape != (3,) or not np.all(np.isfinite(v)) for v in (eye, at, up)):
-            raise ValueError(f"camera {self.name}: position, look-at and up need 3 finite numbers")
-        forward = at - eye
-        if np.linalg.norm(forward) < 1e-6:
-            raise ValueError(f"camera {self.name}: look-at point equals the position")
-        if np.linalg.norm(np.cross(forward, up)) < 1e-6 * np.linalg.norm(forward):
-            raise ValueError(f"camera {self.name}: up vector is parallel to the view direction")
+        why = view_refusal(self.position_mm, self.look_at_mm, self.up)
+        if why:
+            raise ValueError(f"camera {self.name}: {why}")
         if not (8 <= self.width <= 8192 and 8 <= self.height <= 8192):
             raise ValueError(f"camera {self.name}: resolution {self.width}x{self.height} invalid")
-        if not 1 <= self.fov_deg <= 170:
-            raise ValueError(f"camera {self.name}: field of view must be 1..170 degrees")
+        if not FOV_MIN_DEG <= self.fov_deg <= FOV_MAX_DEG:
+            raise ValueError(f"camera {self.name}: field of view must be "
+                             f"{FOV_MIN_DEG:g}..{FOV_MAX_DEG:g} degrees")
         if not (np.isfinite(self.k1) and np.isfinite(self.k2)):
             raise ValueError(f"camera {self.name}: distortion must be finite")
         for name in ("blur_sigma_px", "noise_sigma"):
