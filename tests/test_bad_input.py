@@ -17,6 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 
 from agents.cell_runner import CellOutcome, Watcher, run_cell
@@ -42,6 +43,8 @@ from protocol import (
     encode,
     encode_image_frame,
 )
+
+pytestmark = pytest.mark.cell  # every test here starts processes of a cell
 
 HOSTILE = Stamper("hostile")
 OVERSIZED_BYTES = 50 * 1024 * 1024

@@ -28,6 +28,8 @@ from netfusion.montecarlo import MonteCarloConfig, evaluate, simulate
 from netfusion.scenario import Scenario, load_scenario, parse_scenario
 from recordings import find_gaps, read_json
 
+pytestmark = pytest.mark.cell  # every test here starts processes of a cell
+
 SCENARIOS = Path(__file__).parent / "scenarios"
 UP_SEEDS = (1, 2, 3)
 

@@ -25,6 +25,8 @@ from recordings import TRANSFORM_TOPIC
 from sim.pybullet_backend import PybulletBackend, encode_image
 from sim.render import project_mm
 
+pytestmark = pytest.mark.cell  # every test here starts processes of a cell
+
 SPHERE_ABOVE_TIP_M = 0.0625  # the tool sphere's centre above the peg tip (sim/puma.py)
 RED = ColourSpec(hue_lo=170, hue_hi=8, sat_lo=120, val_lo=60)  # the tool sphere
 

@@ -115,6 +115,7 @@ def test_bad_arguments_exit_2_before_any_cell_starts(tmp_path: Path, argv: list[
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.cell
 def test_three_runs_of_the_default_give_rows_figures_and_exit_0(tmp_path: Path) -> None:
     out, plots = tmp_path / "exp.json", tmp_path / "plots"
     argv = ["experiment", "--runs", "3", "--seed", "5", "--jitter-mm", "20", "--quiet"]
@@ -151,6 +152,7 @@ def test_three_runs_of_the_default_give_rows_figures_and_exit_0(tmp_path: Path) 
         assert (plots / name).read_bytes()[:8] == PNG_MAGIC
 
 
+@pytest.mark.cell
 def test_a_run_that_fails_makes_the_experiment_exit_1(tmp_path: Path, default: Scenario) -> None:
     contracts = default.contracts.model_copy(update={"task_deadline_s": 0.05})
     scenario = tmp_path / "hurried.yaml"

@@ -38,6 +38,8 @@ from protocol import CameraFault, SensorFault, Stamper
 from protocol.codec import encode
 from protocol.keys import Keys
 
+pytestmark = pytest.mark.cell  # every test here starts processes of a cell
+
 SCENARIO = "matrix_four.yaml"
 AT_START_CAMERA = "cam-xz"
 """The camera hit at the start: its unit has not bid yet, so a fault there shapes the tender."""

@@ -23,6 +23,8 @@ from agents.cell_runner import Watcher
 from agents.launcher import Cell
 from agents.zenoh_session import open_session, wait_connected
 
+pytestmark = pytest.mark.cell  # every test here starts processes of a cell
+
 FOUR = "four_cameras.yaml"
 FEWER_THAN_TWO = "fewer than two usable cameras"
 CAMERA_FAULTS: dict[str, list[str]] = {

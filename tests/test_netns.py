@@ -19,6 +19,8 @@ import pytest
 from agents.launcher import Processes, netfusion_command
 from agents.security import ProfileOptions, cell_commands, write_profile
 
+pytestmark = pytest.mark.cell  # every test here starts processes of a cell
+
 SUBNET = "10.77.0"
 CAMERAS = ["cam-xz", "cam-yz", "cam-xy"]
 TASK_TIMEOUT_S = 90.0

@@ -115,6 +115,7 @@ def _wait_recorder(session: zenoh.Session, keys: Keys) -> None:
     )
 
 
+@pytest.mark.cell
 def test_two_client_processes_talk_through_the_router(agents: Processes) -> None:
     agents.start_command("echo", _python(ECHO))
     caller = agents.start_command("caller", _python(CALLER))
@@ -123,6 +124,7 @@ def test_two_client_processes_talk_through_the_router(agents: Processes) -> None
     assert agents.stop("echo") == 0, "SIGTERM must unwind the echo and close its session"
 
 
+@pytest.mark.cell
 def test_liveliness_token_of_a_killed_process_vanishes_quickly(
     agents: Processes, session: zenoh.Session, net: NetworkConfig
 ) -> None:
@@ -170,6 +172,7 @@ def _truth_gaps(path: Path, keys: Keys) -> tuple[int, list]:
     return len(messages), [g for g in report.values() if g.missing or g.duplicates]
 
 
+@pytest.mark.cell
 def test_recorder_writes_every_message_and_ends_cleanly_on_sigterm(
     agents: Processes, session: zenoh.Session, net: NetworkConfig, tmp_path: Path
 ) -> None:
@@ -189,6 +192,7 @@ def test_recorder_writes_every_message_and_ends_cleanly_on_sigterm(
     )
 
 
+@pytest.mark.cell
 def test_sigkilled_recorder_leaves_a_recoverable_file(
     agents: Processes, session: zenoh.Session, net: NetworkConfig, tmp_path: Path
 ) -> None:
@@ -204,6 +208,7 @@ def test_sigkilled_recorder_leaves_a_recoverable_file(
     assert received == 300 and gaps == []
 
 
+@pytest.mark.cell
 def test_replay_republishes_every_message_under_a_new_root(
     agents: Processes, session: zenoh.Session, net: NetworkConfig, tmp_path: Path
 ) -> None:

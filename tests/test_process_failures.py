@@ -19,6 +19,8 @@ from agents.cell_runner import Watcher
 from agents.launcher import Cell
 from agents.zenoh_session import open_session, wait_connected
 
+pytestmark = pytest.mark.cell  # every test here starts processes of a cell
+
 MID = 3
 NOTICE_LIMIT_S = 2.0  # the lease (lease_ms) and the manager's measurement deadline
 

@@ -207,6 +207,7 @@ def _port(profile: Profile) -> int:
     return int(net.connect[0].rsplit(":", 1)[1])
 
 
+@pytest.mark.cell
 def test_secure_cell_refuses_intruders_and_runs_the_task(
     profile: Profile, cell: tuple[Processes, list[str]], key_root: str, tmp_path: Path
 ) -> None:
