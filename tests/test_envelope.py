@@ -97,6 +97,14 @@ def tight_scenario(backend: str) -> Scenario:
         "workspace_max_mm": (np.asarray(HIGH) + offset).tolist(),
         "max_rate_hz": RATE_HZ,
     }
+    # The goal inside the box too: the scenario check refuses a task that cannot end there.
+    if backend == "pybullet":
+        z = base["target"]["position_mm"][2]
+        base["target"] = {"position_mm": [start[0], start[1], z]}
+        base["render"] = {**base["render"], "hover_mm": start[2] - z}
+        base["insert_peg"] = False
+    else:
+        base["target"] = {"position_mm": start.tolist()}
     return parse_scenario(base, f"tight {backend}")
 
 
@@ -166,6 +174,7 @@ def assert_refused(result: MoveResult, why: str, tcp_before: np.ndarray) -> None
     np.testing.assert_allclose(result.tcp_mm, tcp_before, atol=1e-6)
 
 
+@pytest.mark.cell
 def test_every_command_outside_the_envelope_is_refused(robot: tuple[Robot, Cell, str]) -> None:
     """Too long a step, a goal outside the box on each axis and side, too fast a rate: all
     refused with their reason, the robot stays put; one sound move is executed."""
@@ -200,6 +209,7 @@ def test_every_command_outside_the_envelope_is_refused(robot: tuple[Robot, Cell,
     assert log.count("refused: ") >= 8, log[-2000:]
 
 
+@pytest.mark.cell
 def test_a_repeated_command_id_is_answered_without_moving_again(robot: tuple[Robot, Cell, str]) -> None:
     """A manager asks again when a reply is lost (a router restart); moves are relative, so the
     sim must answer a command id it has executed with what it did, not execute it twice."""
