@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -19,6 +20,17 @@ from agents.launcher import (
 )
 from agents.launcher import spawn as spawn_process
 from agents.zenoh_session import NetworkConfig, open_session, wait_connected
+
+
+def wait_until(predicate: Callable[[], object], timeout_s: float, what: str,
+               poll_s: float = 0.02) -> None:
+    """Wait for the condition itself: return once `predicate()` is true, or fail naming `what`
+    after `timeout_s` (a deadline, never a guess at how long something takes)."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+        time.sleep(poll_s)
 
 
 @pytest.fixture

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import pybullet as p
 import pytest
+from conftest import wait_until
 from mcap.reader import make_reader
 
 from agents.cell_runner import run_cell
@@ -92,8 +93,8 @@ def test_method_agents_neither_hear_truth_nor_import_the_renderer(tmp_path: Path
             assert len(seen) >= 4, seen
             truth = session.declare_publisher(cell.net.keys.sim_truth())
             control = session.declare_publisher(cell.net.keys.cam_frame("cam0"))
-            time.sleep(0.5)
-            assert control.matching_status.matching  # the check can see a subscriber
+            # First what must get through (the check can see a subscriber), then what must not.
+            wait_until(lambda: control.matching_status.matching, 10.0, "a subscriber of cam0's frames")
             assert not truth.matching_status.matching
             for entity in (truth, control, token):
                 entity.undeclare()

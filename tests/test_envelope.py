@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from conftest import wait_until
 
 from agents.cell_runner import write_scenario
 from agents.launcher import Cell
@@ -203,7 +204,10 @@ def test_every_command_outside_the_envelope_is_refused(robot: tuple[Robot, Cell,
     assert fast[0].accepted, fast[0].reason
     assert_refused(fast[1], f"faster than {RATE_HZ:g} per second", np.asarray(fast[0].tcp_mm))
     assert cell.process("sim").poll() is None
-    time.sleep(0.6)  # a truth published after the last command shows where the robot really is
+    # A truth published after the last reply (the sim's messages share one seq) shows where the
+    # robot really is.
+    wait_until(lambda: rogue.truth is not None and rogue.truth.seq > fast[1].seq, 10.0,
+               "a truth published after the last command")
     np.testing.assert_allclose(rogue.tcp(), fast[0].tcp_mm, atol=0.5)
     log = (cell.log_path("sim") or Path()).read_text(encoding="utf-8")
     assert log.count("refused: ") >= 8, log[-2000:]

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from conftest import wait_until
 
 from agents.launcher import Processes
 from agents.zenoh_session import NetworkConfig, add_network_arguments, network_from_args
@@ -172,13 +173,22 @@ def _truth_gaps(path: Path, keys: Keys) -> tuple[int, list]:
     return len(messages), [g for g in report.values() if g.missing or g.duplicates]
 
 
+def _written_truths(path: Path, scratch: Path, keys: Keys) -> int:
+    """Truths in the closed chunks of a recording still being written (recovered into scratch)."""
+    scratch.unlink(missing_ok=True)
+    recover(path, scratch)
+    return _truth_gaps(scratch, keys)[0]
+
+
 @pytest.mark.cell
 def test_recorder_writes_every_message_and_ends_cleanly_on_sigterm(
     agents: Processes, session: zenoh.Session, net: NetworkConfig, tmp_path: Path
 ) -> None:
     out = tmp_path / "run.mcap"
     _record_publisher(agents, session, net, out, count=400, frames=5)
-    time.sleep(0.3)  # the recorder's subscriber is one hop further than ours
+    # The recorder's subscriber is one hop further than ours: wait until it wrote them all.
+    wait_until(lambda: _written_truths(out, tmp_path / "so-far.mcap", net.keys) == 400, 20.0,
+               "the recorder to write 400 truths")
     assert agents.stop("recorder") == 0, _log(agents, "recorder")
     received, gaps = _truth_gaps(out, net.keys)
     assert received == 400 and gaps == []
@@ -198,7 +208,8 @@ def test_sigkilled_recorder_leaves_a_recoverable_file(
 ) -> None:
     out, fixed = tmp_path / "killed.mcap", tmp_path / "recovered.mcap"
     _record_publisher(agents, session, net, out, count=300, frames=0)
-    time.sleep(1.0)  # several flush intervals: every message is in a closed chunk
+    wait_until(lambda: _written_truths(out, tmp_path / "so-far.mcap", net.keys) == 300, 20.0,
+               "every message in a closed chunk")
     agents.kill("recorder")
     with pytest.raises(RecordingError, match="truncated"):
         list(read_records(out))
@@ -214,7 +225,8 @@ def test_replay_republishes_every_message_under_a_new_root(
 ) -> None:
     out = tmp_path / "for-replay.mcap"
     _record_publisher(agents, session, net, out, count=200, frames=3)
-    time.sleep(0.3)
+    wait_until(lambda: _written_truths(out, tmp_path / "so-far.mcap", net.keys) == 200, 20.0,
+               "the recorder to write 200 truths")
     assert agents.stop("recorder") == 0
     frames: list[bytes] = []
     truths: list[Truth] = []

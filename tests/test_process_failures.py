@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from conftest import wait_until
 from test_cell import cell, records, scenario_file, wait_iteration, with_changes
 from test_fault_matrix import SCENARIO, publish_fault, signal_unit
 from test_faults_runtime import FEWER_THAN_TWO, assert_ended_well, first_contractor
@@ -98,12 +99,25 @@ def test_manager_restarted_mid_task(tmp_path: Path) -> None:
         with watcher.lock:
             old["ids"] = list(watcher.contractors[-1]["ids"])
         cell_.kill("manager")
-        time.sleep(0.5)  # a move already sent may still be executed
-        for _ in range(2):
+        # A move already sent may still be executed: wait until two truths in a row agree.
+        heard: list = []
+
+        def standing() -> bool:
             with watcher.lock:
-                assert watcher.truth is not None
-                truths.append(tuple(watcher.truth.tcp_mm))
-            time.sleep(1.0)
+                t = watcher.truth
+            if t is not None and (not heard or t.seq != heard[-1].seq):
+                heard.append(t)
+            return len(heard) >= 2 and heard[-1].tcp_mm == heard[-2].tcp_mm
+
+        wait_until(standing, 10.0, "the robot to stand still after the manager's death")
+        truths.append(tuple(heard[-1].tcp_mm))
+        time.sleep(1.0)  # the time the robot must not move in: part of what is tested
+        # Then a truth from after that time: one that should get through, or the check is empty.
+        with watcher.lock:
+            mark = watcher.truth.seq
+        wait_until(lambda: watcher.truth.seq > mark, 10.0, "a truth from after that second")
+        with watcher.lock:
+            truths.append(tuple(watcher.truth.tcp_mm))
         cell_.start("manager", ["manager", "--scenario", str(tmp_path / "run" / "scenario.yaml")])
 
     out = cell(scenario_file(SCENARIO), tmp_path / "run", during=during)

@@ -235,15 +235,18 @@ def test_secure_cell_refuses_intruders_and_runs_the_task(
         with open_client(profile.role("sensor")) as sensor:
             assert move(sensor, keys, 5.0) == []
             put_fault(sensor, keys)
-        time.sleep(0.5)
+        with watcher.lock:
+            mark = watcher.truth.seq if watcher.truth is not None else -1
+        # First a truth published after the attempt, which must get through; then the check.
+        assert watcher.wait_for(lambda w: w.truth is not None and w.truth.seq > mark, 10.0)
         assert np.allclose(watcher.tcp(), start), "a sensor moved the robot"
         # the manager's credentials do move it (the same query, so the refusal is the ACL's)
         with open_client(profile.role("manager")) as manager:
             assert len(move(manager, keys, 1.0)) == 1
             assert watcher.wait_for(lambda w: abs(w.truth.tcp_mm[0] - start[0] - 1.0) < 0.1, 5.0)
             put_fault(manager, keys)  # but it cannot inject
-        time.sleep(0.5)
-        assert watcher.faults == [], "a fault from a non-inject role got through"
+        # No fault from a non-inject role got through: judged below, once the inject role's
+        # fault, sent after them, has got through (so the check cannot pass by being slow).
 
         # through the verb: manager credentials find no listener, inject credentials do
         refused = spawn(["inject", "cam-xz", "dead", "--wait", "1",
