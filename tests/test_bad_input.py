@@ -20,6 +20,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 from mcap.reader import make_reader
 
@@ -52,6 +53,8 @@ from protocol import (
     encode_image_frame,
 )
 from protocol.base import MAX_REASON_CHARS
+
+pytestmark = pytest.mark.cell  # every test here starts processes of a cell
 
 HOSTILE = Stamper("hostile")
 OVERSIZED_BYTES = 50 * 1024 * 1024

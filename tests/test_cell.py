@@ -29,6 +29,8 @@ from netfusion.scenario import Scenario, load_scenario, parse_scenario
 from recordings import find_gaps, read_json
 from sim.kinematic import camera_model
 
+pytestmark = pytest.mark.cell  # every test here starts processes of a cell
+
 SCENARIOS = Path(__file__).parent / "scenarios"
 UP_SEEDS = (1, 2, 3)
 

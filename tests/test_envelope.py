@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from conftest import wait_until
 
 from agents.cell_runner import write_scenario
 from agents.launcher import Cell
@@ -97,6 +98,14 @@ def tight_scenario(backend: str) -> Scenario:
         "workspace_max_mm": (np.asarray(HIGH) + offset).tolist(),
         "max_rate_hz": RATE_HZ,
     }
+    # The goal inside the box too: the scenario check refuses a task that cannot end there.
+    if backend == "pybullet":
+        z = base["target"]["position_mm"][2]
+        base["target"] = {"position_mm": [start[0], start[1], z]}
+        base["render"] = {**base["render"], "hover_mm": start[2] - z}
+        base["insert_peg"] = False
+    else:
+        base["target"] = {"position_mm": start.tolist()}
     return parse_scenario(base, f"tight {backend}")
 
 
@@ -166,6 +175,7 @@ def assert_refused(result: MoveResult, why: str, tcp_before: np.ndarray) -> None
     np.testing.assert_allclose(result.tcp_mm, tcp_before, atol=1e-6)
 
 
+@pytest.mark.cell
 def test_every_command_outside_the_envelope_is_refused(robot: tuple[Robot, Cell, str]) -> None:
     """Too long a step, a goal outside the box on each axis and side, too fast a rate: all
     refused with their reason, the robot stays put; one sound move is executed."""
@@ -198,12 +208,16 @@ def test_every_command_outside_the_envelope_is_refused(robot: tuple[Robot, Cell,
     # The code tells the sender it may send the same command again, and when.
     assert fast[1].refusal is MoveRefusal.RATE and 0.0 < fast[1].retry_after_s <= 1.0 / RATE_HZ
     assert cell.process("sim").poll() is None
-    time.sleep(0.6)  # a truth published after the last command shows where the robot really is
+    # A truth published after the last reply (the sim's messages share one seq) shows where the
+    # robot really is.
+    wait_until(lambda: rogue.truth is not None and rogue.truth.seq > fast[1].seq, 10.0,
+               "a truth published after the last command")
     np.testing.assert_allclose(rogue.tcp(), fast[0].tcp_mm, atol=0.5)
     log = (cell.log_path("sim") or Path()).read_text(encoding="utf-8")
     assert log.count("refused: ") >= 8, log[-2000:]
 
 
+@pytest.mark.cell
 def test_a_repeated_command_id_is_answered_without_moving_again(robot: tuple[Robot, Cell, str]) -> None:
     """A manager asks again when a reply is lost (a router restart); moves are relative, so the
     sim must answer a command id it has executed with what it did, not execute it twice."""
