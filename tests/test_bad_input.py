@@ -27,7 +27,7 @@ from mcap.reader import make_reader
 from agents.cell_runner import CellOutcome, Watcher, run_cell
 from agents.launcher import Cell, free_tcp_port
 from agents.zenoh_session import open_session, wait_connected
-from netfusion.scenario import Scenario, load_scenario
+from netfusion.scenario import Scenario, load_scenario, parse_scenario
 from protocol import (
     AcceptProposal,
     CallForProposals,
@@ -68,7 +68,11 @@ FLOOD_KEYS = 70_000  # distinct keys: past MCAP's 65,535 channels
 
 
 def scenario() -> Scenario:
-    return load_scenario(None)
+    """The default cell with its moves paced at 400 ms, so that a task outlasts the floods
+    (about 6 s more than unpaced; the floods begin within a second of the first round)."""
+    base = load_scenario(None)
+    contracts = {**base.contracts.model_dump(), "min_move_interval_ms": 400.0}
+    return parse_scenario({**base.model_dump(mode="json"), "contracts": contracts}, "paced default")
 
 
 def with_literal(msg: Message, path: tuple[str | int, ...], literal: str) -> bytes:
@@ -332,8 +336,15 @@ def hostile_run(tmp_path: Path, replies: list[bytes], *, flood: bool, huge: bool
         with open_session(cell.net) as s:
             assert wait_connected(s, 10.0)
             bogus = s.declare_queryable(k.sensor_cfp("unit-bogus"), bogus_bidder(k, replies, huge))
+            # Announced as a unit, so the manager calls it even when its first round came
+            # before this queryable: the bogus bids are then certain to be heard.
+            token = s.liveliness().declare_token(k.alive("sensor", "unit-bogus"))
             units = {k.alive("sim", "sim"), *(k.alive("sensor", f"unit-{c.id}") for c in sc.cameras)}
             assert wait_for(lambda: units <= watcher.alive, 30.0), watcher.alive
+            # The bogus bids are heard (and refused) before any flood, which could delay them
+            # past the round's deadline, where a late reply is never seen at all.
+            assert wait_for(lambda: max((t.rejected_messages for t in tel), default=0) >= len(replies),
+                            30.0), "the manager never refused the bogus bids"
             if flood:
                 hostile = Flood(s, k)
                 seen["done_before"] = watcher.done.is_set()
@@ -367,6 +378,7 @@ def hostile_run(tmp_path: Path, replies: list[bytes], *, flood: bool, huge: bool
             manager = cell.process("manager")
             wait_for(lambda: watcher.done.is_set() or manager.poll() is not None,
                      sc.contracts.task_deadline_s)
+            token.undeclare()
             bogus.undeclare()
 
     tel: list[Telemetry] = []
@@ -382,11 +394,13 @@ def hostile_run(tmp_path: Path, replies: list[bytes], *, flood: bool, huge: bool
 
 
 def assert_survived(out: CellOutcome, tel: list[Telemetry], seen: dict[str, object],
-                    logs: dict[str, str], replies: list[bytes]) -> None:
+                    logs: dict[str, str], replies: list[bytes], recorder_code: int = 0) -> None:
     assert out.success, out.reason
     assert out.final_distance_mm is not None and out.final_distance_mm < FINAL_DISTANCE_MM
     assert all(seen["alive"].values()), seen["alive"]
-    assert all(code == 0 for code in out.exit_codes.values()), out.exit_codes
+    # A recorder that had to refuse messages says so with exit 1 (its summary names why).
+    assert all(code == 0 for name, code in out.exit_codes.items() if name != "recorder"), out.exit_codes
+    assert out.exit_codes.get("recorder") == recorder_code, out.exit_codes
     assert seen["described"] == {n: 1 for n in seen["described"]}, seen["described"]
     assert len(rejections(logs["manager"], "/sensor/unit-bogus/cfp")) >= len(replies)
     assert max(t.rejected_messages for t in tel) >= len(replies), [t.rejected_messages for t in tel]
@@ -451,7 +465,8 @@ def test_70000_distinct_keys_keep_every_process_alive_and_the_recording_valid(
     replies = bogus_bids(("random bytes", "wrong types"))
     out, tel, seen, logs = hostile_run(tmp_path, replies, flood=False, keys_flood=FLOOD_KEYS)
     assert seen["keys"] == FLOOD_KEYS
-    assert_survived(out, tel, seen, logs, replies)
+    assert_survived(out, tel, seen, logs, replies, recorder_code=1)
+    assert "past the limit of" in logs["recorder"], logs["recorder"][-500:]
     assert_recording_valid(out, least_topics=100)
 
 
