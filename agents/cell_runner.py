@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import contextlib
 import json
-import socket
+import os
 import subprocess
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -20,14 +20,16 @@ import numpy as np
 import yaml
 import zenoh
 
-from agents.launcher import Cell, Processes, free_tcp_port
-from agents.zenoh_session import open_session, wait_connected
+from agents.launcher import Cell, Processes, free_tcp_port, port_in_use
+from agents.zenoh_session import CellEntry, open_session, wait_connected, write_cell
 from netfusion.scenario import Scenario
 from protocol import FusionStep, TaskResult, Telemetry, Truth
 from protocol.base import ProtocolError
 from protocol.codec import decode
 
 DEFAULT_PORT = 7447
+CELL_FILE = "cell.json"
+"""In the run folder: the router's endpoint, the key root and the pid of the cell's owner."""
 
 
 @dataclass
@@ -100,16 +102,15 @@ def write_scenario(scenario: Scenario, run_dir: Path) -> Path:
     return path
 
 
-def pick_port(port: int | None) -> int:
-    """The requested port, else the embedded default when it is free, else any free port."""
+def pick_port(port: int | None, claimed: Collection[int] = ()) -> int:
+    """The requested port, else the embedded default unless a socket holds it or a live cell
+    has `claimed` it (its router may not listen yet), else any free port. Connections of an
+    ended cell in TIME_WAIT do not hold a port (see `port_in_use`)."""
     if port is not None:
         return port
-    with socket.socket() as s:
-        try:
-            s.bind(("127.0.0.1", DEFAULT_PORT))
-            return DEFAULT_PORT
-        except OSError:
-            return free_tcp_port()
+    if DEFAULT_PORT not in claimed and not port_in_use("127.0.0.1", DEFAULT_PORT):
+        return DEFAULT_PORT
+    return free_tcp_port()
 
 
 def run_cell(
@@ -133,6 +134,10 @@ def run_cell(
     limit = timeout_s or scenario.contracts.task_deadline_s + 30.0
     exit_codes: dict[str, int | None] = {}
     with Cell({}, root=root, port=pick_port(port), log_dir=run_dir / "logs") as cell:
+        # where the cell listens, for whoever reads the run folder (the router is up now)
+        write_cell(run_dir / CELL_FILE, CellEntry(
+            endpoint=cell.endpoint, root=root, pid=os.getpid(), started=time.time(), run_dir=str(run_dir)
+        ))
         k = cell.net.keys
         with open_session(cell.net) as session:
             wait_connected(session, 10.0)

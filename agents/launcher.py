@@ -35,6 +35,21 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
         return int(sock.getsockname()[1])
 
 
+def port_in_use(host: str, port: int) -> bool:
+    """Whether a socket holds host:port: a listener, or one bound to it.
+
+    The probe sets SO_REUSEADDR, as Zenoh's listener does, so connections of an ended cell
+    still in TIME_WAIT on that port (about 60 s) do not count: the router binds it fine.
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host, port))
+        except OSError:
+            return True
+        return False
+
+
 def tcp_address(endpoint: str) -> tuple[str, int]:
     """(host, port) of a 'tcp/host:port' endpoint."""
     proto, _, address = endpoint.partition("/")

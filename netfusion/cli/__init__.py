@@ -68,6 +68,17 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"netfusion {args.verb}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except Exception as e:
+        # imported here: a verb without a network must not pay for Zenoh
+        from agents.zenoh_session import NoRouterError, OpeningInterruptedError
+
+        if isinstance(e, NoRouterError):
+            print(f"netfusion {args.verb}: {e}", file=sys.stderr)
+            return EXIT_RUNTIME
+        if isinstance(e, OpeningInterruptedError):
+            print(f"netfusion {args.verb}: interrupted, {e}", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        raise
 
 
 if __name__ == "__main__":

@@ -12,9 +12,10 @@ cell listens for that fault within --wait seconds.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
-from netfusion.cli import EXIT_OK, EXIT_RUNTIME
+from netfusion.cli import EXIT_INTERRUPTED, EXIT_OK, EXIT_RUNTIME
 from netfusion.errors import ConfigError
 from protocol import CameraFault, FaultKind, ProtocolError, SensorFault, Stamper
 from protocol.codec import encode
@@ -31,7 +32,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("fault", help=f"one of: {KINDS}")
     parser.add_argument("params", nargs="*", metavar="NAME=VALUE", help="numeric fault parameters")
     parser.add_argument("--level", choices=("camera", "sensor"), default="camera")
-    parser.add_argument("--wait", type=float, default=5.0, help="seconds to wait for a listener")
+    parser.add_argument(
+        "--wait",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="seconds to wait for the router, then as long for a listener (default 5)",
+    )
     parser.add_argument("--id", default="inject", help="sender id (default inject)")
     add_network_arguments(parser)
 
@@ -50,7 +57,7 @@ def parse_params(items: list[str]) -> dict[str, float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from agents.zenoh_session import network_from_args, open_session, wait_connected
+    from agents.zenoh_session import install_signal_handlers, network_from_args, open_session
 
     net = network_from_args(args)
     keys = net.keys
@@ -68,20 +75,21 @@ def run(args: argparse.Namespace) -> int:
             )
     except ProtocolError as e:
         raise ConfigError(f"bad fault: {e.reason} (faults: {KINDS})") from None
-    # A router that refuses our credentials would otherwise keep a waiting client for ever.
-    with open_session(net, connect_timeout_ms=int(args.wait * 1000)) as session:
-        if not wait_connected(session, args.wait):
-            print(f"netfusion inject: no router at {', '.join(net.connect)}")
-            return EXIT_RUNTIME
+    stop = install_signal_handlers()
+    # The opening gives up after --wait (NoRouterError: exit 3), also when the router refuses
+    # our credentials, and at once on SIGTERM/SIGINT.
+    with open_session(net) as session:
         publisher = session.declare_publisher(key)
         deadline = time.monotonic() + args.wait
         while not publisher.matching_status.matching and time.monotonic() < deadline:
-            time.sleep(0.02)
+            if stop.wait(0.02):
+                print("netfusion inject: interrupted", file=sys.stderr)
+                return EXIT_INTERRUPTED
         if not publisher.matching_status.matching:
-            print(f"netfusion inject: nothing in the cell listens on {key}")
+            print(f"netfusion inject: nothing in the cell at {net.where()} listens on {key}")
             return EXIT_RUNTIME
         publisher.put(encode(msg))
-        time.sleep(0.1)  # let the sample leave before the session closes
+        stop.wait(0.1)  # let the sample leave before the session closes
         publisher.undeclare()
-    print(f"injected {args.fault} {dict(msg.params)} on {key}")
+    print(f"injected {args.fault} {dict(msg.params)} on {key} via {', '.join(net.connect)}")
     return EXIT_OK

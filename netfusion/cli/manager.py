@@ -8,11 +8,12 @@ from netfusion.scenario import load_scenario
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from agents.zenoh_session import add_network_arguments
+    from agents.zenoh_session import add_network_arguments, add_wait_argument
 
     parser.add_argument("--scenario", metavar="FILE|NAME", help="scenario file or shipped name")
     parser.add_argument("--id", default="manager", help="manager id (default manager)")
     parser.add_argument("--task", default="task-1", help="task id (default task-1)")
+    add_wait_argument(parser)
     add_network_arguments(parser)
 
 

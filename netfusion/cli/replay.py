@@ -16,9 +16,8 @@ from agents.zenoh_session import (
     install_signal_handlers,
     network_from_args,
     open_session,
-    wait_connected,
 )
-from netfusion.cli import EXIT_INTERRUPTED, EXIT_OK, EXIT_RUNTIME, EXIT_USAGE
+from netfusion.cli import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 from recordings import RecordingError
 from recordings.replay import message_count, replay
 
@@ -94,12 +93,13 @@ def run(args: argparse.Namespace) -> int:
     target_root = net.root if args.root or args.source_root else None
     stop = install_signal_handlers()
     total = message_count(args.file)
+    # The opening gives up after --wait (NoRouterError: exit 3) and at once on SIGTERM/SIGINT.
     with open_session(net) as session:
-        if not wait_connected(session, args.wait):
-            print(f"netfusion replay: no router at {', '.join(net.connect)}", file=sys.stderr)
-            return EXIT_RUNTIME
         root = target_root or args.source_root
         if not _wait_for_subscriber(session, f"{root}/**" if root else "**", args.wait, stop):
+            if stop.is_set():
+                print("netfusion replay: interrupted before publishing", file=sys.stderr)
+                return EXIT_INTERRUPTED
             print("netfusion replay: nobody subscribes; publishing anyway", file=sys.stderr)
 
         def publish(key: str, payload: bytes) -> None:

@@ -1,15 +1,25 @@
-"""`netfusion router`: the cell's Zenoh router, run until SIGTERM or SIGINT."""
+"""`netfusion router`: the cell's Zenoh router, run until SIGTERM or SIGINT.
+
+While it runs, it is registered on this machine (see `agents.zenoh_session.cells_dir`), so
+verbs started here without --connect find it.
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
+import time
 from pathlib import Path
 
 from agents.zenoh_session import (
+    CellEntry,
     add_network_arguments,
+    cells_dir,
+    connectable,
     install_signal_handlers,
     network_from_args,
     open_session,
+    registered,
 )
 from netfusion.cli import EXIT_OK
 
@@ -25,11 +35,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    net = network_from_args(args)
+    net = network_from_args(args, discover=False)
     if args.credentials_file is not None:
         net = net.model_copy(update={"credentials_file": args.credentials_file})
     stop = install_signal_handlers()
-    with open_session(net, mode="router") as session:
+    entry = CellEntry(
+        endpoint=connectable(net.listen[0]), root=net.root, pid=os.getpid(), started=time.time()
+    )
+    with open_session(net, mode="router") as session, registered(entry, cells_dir()):
         print(
             f"netfusion router: listening on {', '.join(net.listen)} "
             f"(zid {session.zid()}, root {net.root!r})",

@@ -9,11 +9,12 @@ from netfusion.scenario import load_scenario
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from agents.zenoh_session import add_network_arguments
+    from agents.zenoh_session import add_network_arguments, add_wait_argument
 
     parser.add_argument("camera", help="id of the scenario camera this unit owns")
     parser.add_argument("--scenario", metavar="FILE|NAME", help="scenario file or shipped name")
     parser.add_argument("--id", help="unit id (default: unit-CAMERA)")
+    add_wait_argument(parser)
     add_network_arguments(parser)
 
 

@@ -8,13 +8,14 @@ from netfusion.scenario import load_scenario
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from agents.zenoh_session import add_network_arguments
+    from agents.zenoh_session import add_network_arguments, add_wait_argument
 
     parser.add_argument(
         "--scenario", metavar="FILE|NAME", help="scenario file or shipped name (default: default)"
     )
     parser.add_argument("--id", default="sim", help="agent id (default sim)")
     parser.add_argument("--frame-rate", type=float, default=20.0, help="frames per second per camera")
+    add_wait_argument(parser)
     add_network_arguments(parser)
 
 

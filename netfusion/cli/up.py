@@ -1,19 +1,29 @@
 """`netfusion up`: start a whole cell as separate processes, watch the task, summarise it.
 
-The cell: a Zenoh router on loopback (the embedded default, port 7447 when free), the MCAP
-recorder, the sim, one sensor unit per camera and the manager. Everything goes into a run
-folder: the effective scenario, every process's log, the recording and (with --json) the outcome.
+The cell: a Zenoh router on loopback (the embedded default, port 7447 unless a process holds
+it or another live cell claimed it), the MCAP recorder, the sim, one sensor unit per camera and
+the manager. The first line printed names the router's endpoint. Everything goes into a run
+folder: `cell.json` (endpoint, root, pid), the effective scenario, every process's log, the
+recording and (with --json) the outcome. While it runs the cell is registered on this machine
+(see `agents.zenoh_session.cells_dir`), so `netfusion inject` and the other verbs find it
+without --connect.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from netfusion.cli import EXIT_FAILED, EXIT_OK
-from netfusion.scenario import load_scenario, shipped_names
+from netfusion.scenario import Scenario, load_scenario, shipped_names
+
+if TYPE_CHECKING:
+    from agents.zenoh_session import CellEntry
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,7 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--json", type=Path, metavar="PATH", help="write the outcome as JSON")
     parser.add_argument("--run-dir", type=Path, metavar="DIR", help="run folder (default runs/NAME-TIME)")
-    parser.add_argument("--port", type=int, help="router port (default 7447, or a free one if taken)")
+    parser.add_argument(
+        "--port", type=int, help="router port (default 7447, or a free one if a process holds it)"
+    )
     parser.add_argument("--root", default="nf", help="key-expression root of the cell (default nf)")
     parser.add_argument("--no-record", action="store_true", help="do not record to MCAP")
     parser.add_argument("--timeout", type=float, metavar="S", help="give up after S seconds")
@@ -33,11 +45,54 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    with contextlib.ExitStack() as registration:  # the cell stays registered until it ends
+        return _run(args, scenario, registration)
+
+
+def _claim(
+    port: int | None, root: str, run_dir: Path, registration: contextlib.ExitStack
+) -> CellEntry:
+    """Pick the router's port and register the cell under the registry's lock, so that two
+    cells started at once never pick the same port (the first router may not listen yet)."""
+    from agents.cell_runner import pick_port
+    from agents.zenoh_session import (
+        CellEntry,
+        cells_dir,
+        claimed_ports,
+        pid_alive,
+        read_cells,
+        registered,
+        registry_lock,
+    )
+
+    def entry(claimed: set[int]) -> CellEntry:
+        chosen = pick_port(port, claimed)
+        return CellEntry(
+            endpoint=f"tcp/127.0.0.1:{chosen}",
+            root=root,
+            pid=os.getpid(),
+            started=time.time(),
+            run_dir=str(run_dir),
+        )
+
+    directory = cells_dir()
+    if directory is None:
+        return entry(set())
+    try:
+        with registry_lock(directory):
+            found = entry(claimed_ports(read_cells(directory), pid_alive))
+            registration.enter_context(registered(found, directory))
+            return found
+    except OSError:  # no registry here: the cell still runs, undiscoverable
+        return entry(set())
+
+
+def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.ExitStack) -> int:
     from tqdm import tqdm
 
     from agents.cell_runner import run_cell
 
-    scenario = load_scenario(args.scenario)
     run_dir = args.run_dir or Path("runs") / f"{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     bar = tqdm(
         total=scenario.servo.criterion.max_iterations,
@@ -52,12 +107,14 @@ def run(args: argparse.Namespace) -> int:
         est = "-" if t.distance_mm is None else f"{t.distance_mm:.1f}±{t.distance_sigma_mm or 0:.1f} mm"
         bar.set_postfix_str(f"{t.phase} est {est} contractors {','.join(t.contractors)}")
 
+    cell = _claim(args.port, args.root, run_dir, registration)
+    print(f"netfusion up: router {cell.endpoint}, root {args.root!r}", flush=True)
     print(f"netfusion up: scenario {scenario.name!r}, {len(scenario.cameras)} cameras, run folder {run_dir}")
     try:
         out = run_cell(
             scenario,
             run_dir,
-            port=args.port,
+            port=cell.port,
             root=args.root,
             record=not args.no_record,
             timeout_s=args.timeout,
