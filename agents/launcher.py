@@ -271,7 +271,8 @@ class Cell(Processes):
     def __enter__(self) -> Self:
         super().__enter__()
         try:
-            router = self.start(self.ROUTER, ["router"])
+            # `netfusion up` registers its cell itself (before the router listens)
+            router = self.start(self.ROUTER, ["router", "--no-register"])
             try:
                 wait_listening("127.0.0.1", self.port, self._router_timeout_s, router)
             except CellError as exc:

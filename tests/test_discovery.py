@@ -292,6 +292,7 @@ def test_inject_without_flags_reaches_the_newest_of_two_cells(
     flags reaches the second cell (its sim applies the fault), not the first."""
     env = _env(registry)
     runs = [tmp_path / "first", tmp_path / "second"]
+    first_lines: list[str] = []
     scenarios = [_paced(tmp_path, 300.0), _paced(tmp_path, 600.0)]
     for run_dir, scenario in zip(runs, scenarios, strict=True):
         command = netfusion_command(
@@ -300,7 +301,8 @@ def test_inject_without_flags_reaches_the_newest_of_two_cells(
         )
         ups.append(subprocess.Popen(command, env=env, stdout=subprocess.PIPE, text=True,
                                     start_new_session=True))
-    first_lines = [process.stdout.readline() for process in ups]
+        # "then at once": the second starts as soon as the first has said where it listens
+        first_lines.append(ups[-1].stdout.readline())
     for run_dir, process in zip(runs, ups, strict=True):
         _wait_file(run_dir / "cell.json", process, 30.0)  # written once its router listens
     cells = [json.loads((run_dir / "cell.json").read_text()) for run_dir in runs]

@@ -32,6 +32,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="accept only clients whose user:password is a line of FILE",
     )
+    parser.add_argument(
+        "--no-register",
+        action="store_true",
+        help="do not register on this machine for discovery (the launcher's cells: whoever "
+        "started them registers them)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -42,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
     entry = CellEntry(
         endpoint=connectable(net.listen[0]), root=net.root, pid=os.getpid(), started=time.time()
     )
-    with open_session(net, mode="router") as session, registered(entry, cells_dir()):
+    directory = None if args.no_register else cells_dir()
+    with open_session(net, mode="router") as session, registered(entry, directory):
         print(
             f"netfusion router: listening on {', '.join(net.listen)} "
             f"(zid {session.zid()}, root {net.root!r})",
