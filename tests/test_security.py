@@ -265,7 +265,12 @@ def test_secure_cell_refuses_intruders_and_runs_the_task(
         assert result.success, result.reason
         assert "unit-impostor" not in result.contractors
         assert "unit-impostor" not in watcher.ever_alive, "the impostor joined the cell"
-        assert processes.process("impostor").poll() is None, "the impostor crashed instead of waiting"
+        # Refused at the router, the impostor never connects: it waits out its --wait, then
+        # ends with the runtime-failure code and says where it tried; it never crashes.
+        code = processes.process("impostor").poll()
+        tail = processes.log_tail("impostor", 3)
+        assert code is None or (code == 3 and "no router at" in tail), (code, tail)
+        assert "Traceback" not in tail
         print(f"secure cell ({profile.folder.name}): task in {elapsed:.1f} s, "
               f"{result.iterations} iterations")
     finally:
