@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -20,6 +22,11 @@ from agents.launcher import (
 )
 from agents.launcher import spawn as spawn_process
 from agents.zenoh_session import NetworkConfig, open_session, wait_connected
+
+
+# Routers and cells started by tests register in a folder of this test session's own: they
+# must not show up in (or be found through) the user's registry of local cells.
+os.environ["NETFUSION_CELLS"] = tempfile.mkdtemp(prefix="netfusion-test-cells-")
 
 
 def wait_until(predicate: Callable[[], object], timeout_s: float, what: str,
