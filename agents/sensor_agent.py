@@ -27,6 +27,10 @@ from protocol import (
     AcceptProposal,
     CallForProposals,
     Cancel,
+    FaultAck,
+    FaultCode,
+    FaultError,
+    FaultLevel,
     FeatureFrame,
     Inform,
     MeasureRequest,
@@ -36,8 +40,9 @@ from protocol import (
 )
 from protocol.base import ProtocolError
 from protocol.contract_net import Failure
+from protocol.faults import effective
 from protocol.image_codec import decode_image_frame
-from sim.feature_faults import FEATURE_FAULTS, FeatureFault, apply_fault
+from sim.feature_faults import FeatureFault, apply_fault
 
 MIN_NOISE_SAMPLES = 10  # frames before the unit reports its noise (the fusion's R follows it)
 RECENT = 10  # frames that judge whether the unit sees tool and target now
@@ -75,7 +80,9 @@ class SensorAgent:
         self.io.declare(
             self.io.session.liveliness().declare_subscriber(k.alive_role("manager"), self.on_manager)
         )
+        # A fault put on the key is applied and logged; one asked (`inject`) is answered.
         self.io.subscribe(k.sensor_fault(uid), SensorFault, self.on_fault)
+        self.io.serve(k.sensor_fault(uid), SensorFault, lambda request, f: self.on_fault(f, request))
         self.io.serve(k.sensor_cfp(uid), CallForProposals, self.on_cfp)
         self.io.serve(k.sensor_contract(uid), (AcceptProposal, RejectProposal, Cancel), self.on_contract)
         self.io.serve(k.sensor_measure(uid), MeasureRequest, self.on_measure)
@@ -171,19 +178,26 @@ class SensorAgent:
             return sigma
         return max(sigma, self.tracking.min_noise_px)
 
-    def on_fault(self, fault: SensorFault) -> None:
-        kind = str(fault.fault)
-        if kind not in FEATURE_FAULTS:
-            self.io.log.warning("ignored sensor fault %s", kind)
-            return
+    def on_fault(self, fault: SensorFault, request: Request | None = None) -> None:
+        """Apply a fault to this unit's measurements, checked against the registry; a fault
+        asked as a query is answered with a FaultAck (applied, or refused with its code)."""
+        applied: dict[str, float] = {}
         try:
-            made = FeatureFault(kind=kind, params=dict(fault.params))
-        except ValueError as e:
-            self.io.log.warning("ignored sensor fault: %s", e)
-            return
-        with self.lock:
-            self.fault = made
-        self.io.log.info("measurement fault %s %s", kind, dict(fault.params))
+            if fault.unit_id != self.io.id:
+                raise FaultError(FaultCode.WRONG_TARGET, f"unit {fault.unit_id} is not this unit")
+            made = FeatureFault(fault.fault, dict(fault.params), FaultLevel.UNIT,
+                                (self.spec.width, self.spec.height))
+            with self.lock:
+                self.fault = made
+            code, reason, applied = FaultCode.APPLIED, "", effective(made.settings)
+            self.io.log.info("measurement fault %s %s", fault.fault, applied)
+        except FaultError as e:
+            code, reason = e.code, e.reason
+            self.io.log.warning("refused sensor fault %s: %s", fault.fault, reason)
+        if request is not None:
+            self.io.reply(request, FaultAck, target=self.io.id, fault=fault.fault, level=FaultLevel.UNIT,
+                          code=code, params=applied, reason=reason)
+            request.close()
 
     # --- Contract Net -----------------------------------------------------------------------
     def on_describe(self, request: Request, _: None) -> None:

@@ -20,6 +20,10 @@ from agents.zenoh_session import NetworkConfig, open_session
 from netfusion.scenario import Scenario
 from protocol import (
     CameraFault,
+    FaultAck,
+    FaultCode,
+    FaultError,
+    FaultLevel,
     FeatureFrame,
     InsertCommand,
     InsertResult,
@@ -27,9 +31,9 @@ from protocol import (
     MoveResult,
     Truth,
 )
+from protocol.faults import effective, fault_params
 from protocol.image_codec import encode_image_frame
 from protocol.measurement import ImageFrame
-from sim.feature_faults import FEATURE_FAULTS
 from sim.kinematic import KinematicWorld
 
 if TYPE_CHECKING:
@@ -70,7 +74,10 @@ class SimAgent:
         k = self.io.keys
         self.io.serve(k.robot_move(), MoveCommand, self._later(self.on_move))
         self.io.serve(k.robot_insert(), InsertCommand, self._later(self.on_insert))
+        # A fault put on the key is applied and logged; one asked (`inject`) is answered.
         self.io.subscribe(k.pattern("cam_fault"), CameraFault, self.on_fault)
+        for cam in self.world.cameras:  # one queryable per camera: nobody answers for another
+            self.io.serve(k.cam_fault(cam), CameraFault, lambda request, f: self.on_fault(f, request))
         self.io.declare(self.io.session.liveliness().declare_token(k.alive("sim", self.io.id)))
 
     def _later(self, handle: Callable[[Request, Any], None]) -> Callable[[Request, Any], None]:
@@ -168,20 +175,28 @@ class SimAgent:
         self.publish_truth()
         self.publish_frames()
 
-    def on_fault(self, fault: CameraFault) -> None:
-        kind = str(fault.fault)
-        if fault.camera_id not in self.world.cameras or (
-            not self.rendered and kind not in FEATURE_FAULTS
-        ):
-            self.io.log.warning("ignored fault %s for camera %s", kind, fault.camera_id)
-            return
+    def on_fault(self, fault: CameraFault, request: Request | None = None) -> None:
+        """Apply a camera fault, checked against the registry at this world's level; a fault
+        asked as a query is answered with a FaultAck (applied, or refused with its code)."""
+        level = FaultLevel.IMAGE if self.rendered else FaultLevel.FEATURES
+        kind, params, cam = fault.fault, dict(fault.params), fault.camera_id
+        applied: dict[str, float] = {}
         try:
+            wrong_key = request is not None and request.key != self.io.keys.cam_fault(cam)
+            if cam not in self.world.cameras or wrong_key:
+                raise FaultError(FaultCode.WRONG_TARGET, f"camera {cam} is not this key's camera")
+            settings = fault_params(kind, params, level)
             with self.lock:
-                self.world.set_fault(fault.camera_id, kind, dict(fault.params))
-        except (ValueError, TypeError) as e:
-            self.io.log.warning("ignored fault %s for camera %s: %s", kind, fault.camera_id, e)
-            return
-        self.io.log.info("camera %s: fault %s %s", fault.camera_id, kind, dict(fault.params))
+                self.world.set_fault(cam, kind, params)
+            code, reason, applied = FaultCode.APPLIED, "", effective(settings)
+            self.io.log.info("camera %s: fault %s %s", cam, kind, applied)
+        except FaultError as e:
+            code, reason = e.code, e.reason
+            self.io.log.warning("refused fault %s for camera %s: %s", kind, cam, reason)
+        if request is not None:
+            self.io.reply(request, FaultAck, target=cam, fault=kind, level=level, code=code,
+                          params=applied, reason=reason)
+            request.close()
 
     def publish_frames(self) -> None:
         if self.rendered:

@@ -18,7 +18,7 @@ from pydantic_core import PydanticCustomError
 from netfusion.errors import ConfigError
 from netfusion.fusion import test_move_matrix
 from netfusion.servo import ServoConfig
-from protocol.faults import FaultKind
+from protocol.faults import FAULTS, FaultError, FaultKind, FaultLevel, fault_params
 
 Vec3 = tuple[float, float, float]
 
@@ -99,6 +99,15 @@ class ScriptedFault(_Model):
     fault: FaultKind
     at_iteration: int = Field(0, ge=0, description="applied after this many corrections")
     params: dict[str, float] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _registered(self) -> ScriptedFault:
+        """Parameters as the fault registry names and bounds them (the same check as `inject`)."""
+        try:
+            fault_params(self.fault, self.params)
+        except FaultError as e:
+            raise ValueError(e.reason) from None
+        return self
 
     @classmethod
     def parse(cls, text: str) -> ScriptedFault:
@@ -200,6 +209,10 @@ class Scenario(_Model):
         unknown = {f.camera for f in self.faults} - set(ids)
         if unknown:
             raise ValueError(f"faults name unknown cameras: {sorted(unknown)}")
+        level = FaultLevel.IMAGE if self.backend == "pybullet" else FaultLevel.FEATURES
+        wrong = sorted({f.fault.value for f in self.faults if level not in FAULTS[f.fault].levels})
+        if wrong:
+            raise ValueError(f"faults {wrong} do not apply at a {self.backend} camera ({level} level)")
         refused = refusals(self)
         if refused:
             text = "\n  ".join(f"{where}: {why}" for where, why in refused)

@@ -24,7 +24,19 @@ from protocol.contract_net import (
     Refuse,
     RejectProposal,
 )
-from protocol.faults import CameraFault, FaultKind, SensorFault
+from protocol.faults import (
+    FAULTS,
+    CameraFault,
+    FaultAck,
+    FaultCode,
+    FaultError,
+    FaultKind,
+    FaultLevel,
+    FaultParams,
+    SensorFault,
+    describe_params,
+    fault_params,
+)
 from protocol.fusion_log import FusionStep, TaskStart, ViewObservation
 from protocol.image_codec import MAX_IMAGE_BYTES, decode_image_frame, encode_image_frame
 from protocol.keys import LAYOUT, Keys, check_id
@@ -44,6 +56,7 @@ from protocol.telemetry import Event, EventKind, QueryLog, QueryReply, TaskResul
 
 __all__ = [
     "BY_KIND",
+    "FAULTS",
     "LAYOUT",
     "MAX_IMAGE_BYTES",
     "MAX_JSON_BYTES",
@@ -59,7 +72,12 @@ __all__ = [
     "Event",
     "EventKind",
     "Failure",
+    "FaultAck",
+    "FaultCode",
+    "FaultError",
     "FaultKind",
+    "FaultLevel",
+    "FaultParams",
     "FeatureFrame",
     "FusionStep",
     "Ident",
@@ -99,8 +117,10 @@ __all__ = [
     "decode",
     "decode_as",
     "decode_image_frame",
+    "describe_params",
     "encode",
     "encode_image_frame",
+    "fault_params",
     "kind_of",
     "model_for_key",
     "payload_as_json",

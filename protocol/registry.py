@@ -13,7 +13,7 @@ from protocol.contract_net import (
     Refuse,
     RejectProposal,
 )
-from protocol.faults import CameraFault, SensorFault
+from protocol.faults import CameraFault, FaultAck, SensorFault
 from protocol.fusion_log import FusionStep, TaskStart
 from protocol.measurement import FeatureFrame, ImageFrame, Inform, MeasureRequest
 from protocol.presence import UnitDescription
@@ -41,6 +41,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     Truth,
     CameraFault,
     SensorFault,
+    FaultAck,
     Telemetry,
     TaskResult,
     QueryLog,

@@ -4,62 +4,49 @@ its measurements: the paper's three (same, constant, noisy) and the failures of 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-from protocol.faults import FaultKind
+from protocol.faults import FaultKind, FaultLevel, FaultParams, default_focal_px, fault_params
 
 Pair = tuple[np.ndarray | None, np.ndarray | None]
-
-FEATURE_FAULTS = frozenset(k.value for k in FaultKind)
-
-PARAMS: dict[str, frozenset[str]] = {
-    "same": frozenset({"u", "v"}),
-    "constant": frozenset({"tool_u", "tool_v", "target_u", "target_v"}),
-    "noisy": frozenset({"sigma_px"}),
-    "blurred": frozenset({"sigma_px"}),
-    "offset": frozenset({"du", "dv"}),
-    "drift": frozenset({"du", "dv"}),
-    "intermittent": frozenset({"drop_probability"}),
-    "distorted": frozenset({"k1", "cu", "cv"}),
-}
-"""The parameters each fault takes (px, per frame for drift); the others take none."""
 
 
 @dataclass
 class FeatureFault:
-    """A fault's kind and parameters plus what it remembers between frames."""
+    """A fault's kind and parameters (typed by the registry) plus what it remembers between
+    frames; `level` is where it is applied (a world's features or a unit's measurements) and
+    `size_px` the camera's image (the centre and focal length of a distortion)."""
 
     kind: str = "clear"
-    params: dict[str, float] = field(default_factory=dict)
+    params: Mapping[str, float] = field(default_factory=dict)
+    level: FaultLevel = FaultLevel.FEATURES
+    size_px: tuple[int, int] = (640, 480)
     frames: int = 0
     frozen: Pair | None = None
+    settings: Any = field(init=False)
 
     def __post_init__(self) -> None:
-        if self.kind not in FEATURE_FAULTS:
-            raise ValueError(f"unknown fault {self.kind!r}")
-        unknown = set(self.params) - PARAMS.get(self.kind, frozenset())
-        if unknown:
-            takes = ", ".join(sorted(PARAMS.get(self.kind, ()))) or "no parameters"
-            raise ValueError(f"fault {self.kind} takes {takes}, not {', '.join(sorted(unknown))}")
-
-    def p(self, name: str, default: float) -> float:
-        return float(self.params.get(name, default))
+        # FaultError (a ValueError) names what is wrong and what the kind takes.
+        self.settings: FaultParams = fault_params(self.kind, self.params, self.level)
+        self.kind = FaultKind(self.kind)
 
 
 def apply_fault(
     fault: FeatureFault, tool: np.ndarray | None, target: np.ndarray | None, rng: np.random.Generator
 ) -> Pair | None:
     """The features a faulty camera reports instead; None means no frame at all."""
-    k = fault.kind
+    k, p = fault.kind, fault.settings
     fault.frames += 1
     if k == "clear":
         return tool, target
     if k in ("dead", "dropped"):
         return None
     if k == "intermittent":
-        return None if rng.random() < fault.p("drop_probability", 0.5) else (tool, target)
+        return None if rng.random() < p.drop_probability else (tool, target)
     if k == "frozen":
         if fault.frozen is None:
             fault.frozen = (tool, target)
@@ -71,26 +58,28 @@ def apply_fault(
     if k == "occlude_target":
         return tool, None
     if k == "same":
-        point = np.array([fault.p("u", 320.0), fault.p("v", 240.0)])
+        point = np.array([p.u_px, p.v_px])
         return point, point.copy()
     if k == "constant":
         return (
-            np.array([fault.p("tool_u", 300.0), fault.p("tool_v", 240.0)]),
-            np.array([fault.p("target_u", 340.0), fault.p("target_v", 250.0)]),
+            np.array([p.tool_u_px, p.tool_v_px]),
+            np.array([p.target_u_px, p.target_v_px]),
         )
     shift: np.ndarray
     if k in ("noisy", "blurred"):
-        sd = fault.p("sigma_px", 22.4 if k == "noisy" else 3.0)
+        sd = p.sigma_px
         return _each(tool, target, lambda x: x + sd * rng.standard_normal(2))
     if k == "offset":
-        shift = np.array([fault.p("du", 20.0), fault.p("dv", 0.0)])
+        shift = np.array([p.du_px, p.dv_px])
         return _each(tool, target, lambda x: x + shift)
     if k == "drift":
-        shift = fault.frames * np.array([fault.p("du", 0.5), fault.p("dv", 0.0)])
+        shift = fault.frames * np.array([p.du_px_per_frame, p.dv_px_per_frame])
         return _each(tool, target, lambda x: x + shift)
     if k == "distorted":
-        k1, c = fault.p("k1", 2e-7), np.array([fault.p("cu", 320.0), fault.p("cv", 240.0)])
-        return _each(tool, target, lambda x: c + (x - c) * (1 + k1 * float(np.sum((x - c) ** 2))))
+        # The image's model (x_d = x_u (1 + k1 r^2), r over the focal length), on the points.
+        w, h = fault.size_px
+        c, f2 = np.array([(w - 1) / 2, (h - 1) / 2]), default_focal_px(w, h) ** 2
+        return _each(tool, target, lambda x: c + (x - c) * (1 + p.k1 * float(np.sum((x - c) ** 2)) / f2))
     raise ValueError(f"unknown feature fault {k!r}")
 
 

@@ -2,16 +2,23 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Literal, get_args
+from typing import Any
 
 import cv2
 import numpy as np
 
-FaultKind = Literal["clear", "frozen", "black", "dropped", "noisy", "blurred", "distorted",
-                    "occlude_tool", "occlude_target"]
-FAULT_KINDS: tuple[str, ...] = get_args(FaultKind)
+from protocol.faults import (
+    FaultCode,
+    FaultError,
+    FaultKind,
+    FaultLevel,
+    default_focal_px,
+    fault_params,
+)
+
 PixelBox = tuple[int, int, int, int]
 """(x0, y0, x1, y1): columns x0..x1-1 and rows y0..y1-1."""
 OCCLUDER_GREY = 128
@@ -53,11 +60,6 @@ def gaussian_blur(image: np.ndarray, sigma_px: float) -> np.ndarray:
     if sigma_px == 0:
         return image.copy()
     return cv2.GaussianBlur(image, (0, 0), sigma_px)
-
-
-def default_focal_px(width: int, height: int) -> float:
-    """Focal length used when distorting an image of unknown optics: half its diagonal."""
-    return float(np.hypot(width, height) / 2)
 
 
 @lru_cache(maxsize=32)
@@ -122,25 +124,34 @@ def occluded(image: np.ndarray, box: PixelBox) -> np.ndarray:
     return out
 
 
+def jittered(image: np.ndarray, du_px: float, dv_px: float) -> np.ndarray:
+    """The picture moved by (du, dv) pixels (sub-pixel, bilinear); uncovered pixels are black."""
+    _check_image(image)
+    if not (np.isfinite(du_px) and np.isfinite(dv_px)):
+        raise ValueError("a jitter must be finite")
+    h, w = image.shape[:2]
+    shift = np.array([[1.0, 0.0, du_px], [0.0, 1.0, dv_px]])
+    return cv2.warpAffine(image, shift, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
 @dataclass(frozen=True)
 class ImageFault:
-    """One fault and its parameter; parameters not used by the kind are ignored."""
+    """One fault at the image level, its parameters typed by the fault registry (defaults
+    filled in); a kind or parameter the registry refuses raises FaultError (a ValueError)."""
 
-    kind: FaultKind = "clear"
-    sigma: float = 20.0
-    kernel: int = 15
-    k1: float = -0.3
+    kind: str = "clear"
+    params: Mapping[str, float] = field(default_factory=dict)
+    settings: Any = field(init=False, compare=False)
 
     def __post_init__(self) -> None:
-        if self.kind not in FAULT_KINDS:
-            raise ValueError(f"unknown image fault {self.kind!r}; known: {', '.join(FAULT_KINDS)}")
-        if self.kind == "noisy" and (not np.isfinite(self.sigma) or self.sigma < 0):
-            raise ValueError(f"noisy: sigma must be >= 0, got {self.sigma!r}")
-        if self.kind == "blurred" and (int(self.kernel) != self.kernel or self.kernel < 1
-                                       or self.kernel % 2 == 0):
-            raise ValueError(f"blurred: kernel must be an odd positive integer, got {self.kernel!r}")
-        if self.kind == "distorted" and not np.isfinite(self.k1):
-            raise ValueError(f"distorted: k1 must be finite, got {self.k1!r}")
+        try:
+            settings = fault_params(self.kind, self.params, FaultLevel.IMAGE)
+        except FaultError as e:
+            if e.code is FaultCode.UNKNOWN_KIND:
+                raise FaultError(e.code, f"unknown image fault: {e.reason}") from None
+            raise
+        object.__setattr__(self, "kind", FaultKind(self.kind))
+        object.__setattr__(self, "settings", settings)
 
 
 class FaultInjector:
@@ -167,12 +178,15 @@ class FaultInjector:
             return None
         if kind == "black":
             return black(image)
+        p = self.fault.settings
         if kind == "noisy":
-            return noisy(image, self.fault.sigma, self._rng)
+            # Position noise of sigma_px: the whole picture jitters by as much each frame.
+            du, dv = p.sigma_px * self._rng.standard_normal(2)
+            return jittered(image, float(du), float(dv))
         if kind == "blurred":
-            return blurred(image, self.fault.kernel)
+            return gaussian_blur(image, p.sigma_px)
         if kind == "distorted":
-            return distorted(image, self.fault.k1)
+            return distorted(image, p.k1)
         if kind in ("occlude_tool", "occlude_target"):
             if box is None:
                 raise ValueError(f"{kind}: the caller must pass the object's pixel box")

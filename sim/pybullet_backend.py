@@ -14,7 +14,7 @@ import numpy as np
 from netfusion.scenario import CameraSpec, Scenario
 from protocol.robot import MoveRefusal
 from sim.envelope import SafetyEnvelope
-from sim.image_faults import FAULT_KINDS, FaultInjector, ImageFault
+from sim.image_faults import FaultInjector, ImageFault
 from sim.kinematic import Executed, rate_refused
 from sim.render import CameraConfig, Renderer, projected_box
 from sim.world import PybulletWorld, WorldConfig
@@ -67,20 +67,6 @@ def camera_config(spec: CameraSpec) -> CameraConfig:
         blur_sigma_px=spec.blur_px,
         noise_sigma=spec.pixel_noise,
     )
-
-
-def image_fault(kind: str, params: dict[str, float]) -> ImageFault:
-    """An image fault from a fault message; ValueError names what is wrong."""
-    if kind not in FAULT_KINDS:
-        raise ValueError(f"no image fault {kind!r}; known: {', '.join(FAULT_KINDS)}")
-    known = {"sigma", "kernel", "k1"}
-    unknown = set(params) - known
-    if unknown:
-        raise ValueError(f"unknown parameters {sorted(unknown)} (known: {sorted(known)})")
-    values: dict[str, float | int] = dict(params)
-    if "kernel" in values:
-        values["kernel"] = round(values["kernel"])
-    return ImageFault(kind, **values)  # type: ignore[arg-type]
 
 
 class PybulletBackend:
@@ -139,10 +125,13 @@ class PybulletBackend:
                   f"{o.lateral_offset_mm:.2f} mm off the hole axis, peak {o.max_force_n:.1f} N)")
         return o.success, reason, max(o.depth_mm, 0.0) if o.success else 0.0
 
-    def set_fault(self, camera_id: str, kind: str, params: dict[str, float]) -> None:
+    def set_fault(self, camera_id: str, kind: str, params: dict[str, float]) -> ImageFault:
+        """Apply a fault to a camera's pictures; FaultError when the registry refuses it."""
         if camera_id not in self.injectors:
             raise KeyError(f"no camera {camera_id!r}")
-        self.injectors[camera_id].set(image_fault(kind, params))
+        fault = ImageFault(kind, params)
+        self.injectors[camera_id].set(fault)
+        return fault
 
     def render(self, camera_id: str) -> np.ndarray | None:
         """The camera's BGR picture with its fault applied (None: the frame is dropped)."""

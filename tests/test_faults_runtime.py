@@ -34,8 +34,8 @@ CAMERA_FAULTS: dict[str, list[str]] = {
     "dead": [],
     "frozen": [],
     "intermittent": ["drop_probability=0.5"],
-    "offset": ["du=40", "dv=-30"],
-    "drift": ["du=2"],
+    "offset": ["du_px=40", "dv_px=-30"],
+    "drift": ["du_px_per_frame=2"],
     "occlude_tool": [],
     "occlude_target": [],
     "black": [],
@@ -49,7 +49,7 @@ SENSOR_FAULTS: dict[str, list[str]] = {
     "dead": [],
     "frozen": [],
     "noisy": ["sigma_px=25"],
-    "offset": ["du=40", "dv=-30"],
+    "offset": ["du_px=40", "dv_px=-30"],
 }
 
 
@@ -72,6 +72,16 @@ def reaction(path: Path, unit: str, fault: dict) -> list[str]:
             if "inform" not in kinds:
                 seen.append(f"measure: {kinds or 'no reply'}")
     return seen
+
+
+def injected(path: Path, key_suffix: str) -> list[dict]:
+    """The faults `netfusion inject` asked on a key ending so, from its recorded queries (the
+    request, stamped by inject), each answered "applied" by exactly one target."""
+    asked = [log for log in records(path, "/log/inject/fault") if log["key"].endswith(key_suffix)]
+    for log in asked:
+        codes = [r["payload"].get("code") for r in log["replies"] if isinstance(r["payload"], dict)]
+        assert codes == ["applied"], log
+    return [log["request"] for log in asked]
 
 
 def assert_fault_mid_task(path: Path, fault: dict) -> None:
@@ -160,7 +170,7 @@ def test_camera_fault_injected_mid_task(tmp_path: Path, fault: str) -> None:
     assert_ended_well(out, scenario_file(FOUR).contracts.task_deadline_s)
     rec = Path(out.recording)
     camera = unit.removeprefix("unit-")
-    faults = records(rec, f"/cam/{camera}/fault")
+    faults = injected(rec, f"/cam/{camera}/fault")
     assert [f["fault"] for f in faults] == [fault]
     assert_fault_mid_task(rec, faults[0])
     reacted = reaction(rec, unit, faults[0])
@@ -176,7 +186,7 @@ def test_sensor_fault_injected_mid_task(tmp_path: Path, fault: str) -> None:
     )
     assert_ended_well(out, scenario_file(FOUR).contracts.task_deadline_s)
     rec = Path(out.recording)
-    faults = records(rec, f"/sensor/{unit}/fault")
+    faults = injected(rec, f"/sensor/{unit}/fault")
     assert [f["fault"] for f in faults] == [fault]
     assert_fault_mid_task(rec, faults[0])
     reacted = reaction(rec, unit, faults[0])

@@ -74,6 +74,8 @@ SAMPLES: dict[type[p.Message], dict[str, Any]] = {
     ),
     p.CameraFault: dict(camera_id="cam2", fault="noisy", params={"sigma_px": 5.0}),
     p.SensorFault: dict(unit_id="unit-2", fault="frozen"),
+    p.FaultAck: dict(target="cam2", fault="noisy", level="features", code="applied",
+                     params={"sigma_px": 20.0}),
     p.Telemetry: dict(
         manager_id="mgr", task_id="task-1", iteration=7, phase="servo", xi=(0.5, -0.2, 1.0),
         xi_var=(0.01, 0.02, 0.03), distance_mm=12.5, distance_sigma_mm=1.2,

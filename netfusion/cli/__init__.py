@@ -15,6 +15,8 @@ import sys
 from netfusion.errors import ConfigError
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_RUNTIME, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_UNTAKEN = 4
+"""Nothing in the cell answered within the deadline (e.g. a fault no process takes)."""
 
 # verb -> (module under netfusion.cli, one-line summary)
 VERBS: dict[str, tuple[str, str]] = {

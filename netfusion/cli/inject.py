@@ -5,19 +5,35 @@
     netfusion inject cam-xz clear
 
 Camera-level faults are applied by the sim to images (rendered backend) or features (kinematic
-backend); sensor-level faults by the unit to its measurements. Exit code 3 when nothing in the
-cell listens for that fault within --wait seconds.
+backend); sensor-level faults by the unit to its measurements. Parameters are checked against the
+fault registry before anything is sent (exit 2 lists the valid ones). The target answers: exit 0
+when it applied the fault (printed with every parameter in force), 1 when it refused it (with its
+reason code), 4 when no process took it within --wait seconds, 3 when there is no router.
 """
 
 from __future__ import annotations
 
 import argparse
-import time
+from typing import TYPE_CHECKING
 
-from netfusion.cli import EXIT_OK, EXIT_RUNTIME
+from netfusion.cli import EXIT_FAILED, EXIT_OK, EXIT_RUNTIME, EXIT_UNTAKEN
 from netfusion.errors import ConfigError
-from protocol import CameraFault, FaultKind, ProtocolError, SensorFault, Stamper
-from protocol.codec import encode
+from protocol import (
+    CameraFault,
+    FaultAck,
+    FaultError,
+    FaultKind,
+    FaultLevel,
+    ProtocolError,
+    SensorFault,
+    Stamper,
+    fault_params,
+)
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from protocol import Keys
 
 KINDS = ", ".join(k.value for k in FaultKind)
 
@@ -49,23 +65,57 @@ def parse_params(items: list[str]) -> dict[str, float]:
     return params
 
 
+def checked_params(fault: str, items: list[str], level: str) -> dict[str, float]:
+    """The parameters as given, checked against the fault registry before anything is sent (a
+    camera's level, image or features, is the cell's: the target checks that); ConfigError
+    names the valid parameters with their units, ranges and defaults."""
+    params = parse_params(items)
+    try:
+        fault_params(fault, params, FaultLevel.UNIT if level == "sensor" else None)
+    except FaultError as e:
+        raise ConfigError(e.reason) from None
+    return params
+
+
+def confirmed(session: zenoh.Session, keys: Keys, sender: str, key: str,
+              msg: CameraFault | SensorFault, wait_s: float) -> int:
+    """Ask the target to apply the fault and print its answer (the exchange is published as a
+    QueryLog, so a recording holds it); the exit code says applied, refused or untaken."""
+    from agents.runtime import AgentIO
+
+    io = AgentIO(session, keys, "inject", sender)
+    try:
+        answers = io.ask(key, msg, FaultAck, timeout_s=wait_s, topic="fault")
+    finally:
+        io.close()
+    if not answers:
+        print(f"netfusion inject: no process took {msg.fault} on {key} within {wait_s:g} s")
+        return EXIT_UNTAKEN
+    code = EXIT_OK
+    for _, ack in answers:
+        if ack.applied:
+            print(f"applied {ack.fault} {ack.params} at {ack.target} ({ack.level} level)")
+        else:
+            print(f"refused {ack.fault} at {ack.target} ({ack.level} level): {ack.code}: {ack.reason}")
+            code = EXIT_FAILED
+    return code
+
+
 def run(args: argparse.Namespace) -> int:
     from agents.zenoh_session import network_from_args, open_session, wait_connected
 
     net = network_from_args(args)
     keys = net.keys
     stamper = Stamper(args.id)
+    params = checked_params(args.fault, args.params, args.level)
+    msg: CameraFault | SensorFault
     try:
         if args.level == "camera":
             key = keys.cam_fault(args.target)
-            msg = stamper.make(
-                CameraFault, camera_id=args.target, fault=args.fault, params=parse_params(args.params)
-            )
+            msg = stamper.make(CameraFault, camera_id=args.target, fault=args.fault, params=params)
         else:
             key = keys.sensor_fault(args.target)
-            msg = stamper.make(
-                SensorFault, unit_id=args.target, fault=args.fault, params=parse_params(args.params)
-            )
+            msg = stamper.make(SensorFault, unit_id=args.target, fault=args.fault, params=params)
     except ProtocolError as e:
         raise ConfigError(f"bad fault: {e.reason} (faults: {KINDS})") from None
     # A router that refuses our credentials would otherwise keep a waiting client for ever.
@@ -73,15 +123,4 @@ def run(args: argparse.Namespace) -> int:
         if not wait_connected(session, args.wait):
             print(f"netfusion inject: no router at {', '.join(net.connect)}")
             return EXIT_RUNTIME
-        publisher = session.declare_publisher(key)
-        deadline = time.monotonic() + args.wait
-        while not publisher.matching_status.matching and time.monotonic() < deadline:
-            time.sleep(0.02)
-        if not publisher.matching_status.matching:
-            print(f"netfusion inject: nothing in the cell listens on {key}")
-            return EXIT_RUNTIME
-        publisher.put(encode(msg))
-        time.sleep(0.1)  # let the sample leave before the session closes
-        publisher.undeclare()
-    print(f"injected {args.fault} {dict(msg.params)} on {key}")
-    return EXIT_OK
+        return confirmed(session, keys, args.id, key, msg, args.wait)
