@@ -36,7 +36,8 @@ def black(image: np.ndarray) -> np.ndarray:
 
 
 def noisy(image: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
-    """Additive gaussian pixel noise of standard deviation sigma (grey levels), clipped."""
+    """Additive gaussian pixel noise of standard deviation sigma (grey levels), clipped; an image
+    operation (the `noisy` fault is position noise: see `jittered`)."""
     _check_image(image)
     if not np.isfinite(sigma) or sigma < 0:
         raise ValueError(f"noise sigma must be >= 0, got {sigma!r}")
@@ -45,7 +46,8 @@ def noisy(image: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarr
 
 
 def blurred(image: np.ndarray, kernel: int) -> np.ndarray:
-    """Gaussian blur with an odd kernel size (pixels); sigma follows OpenCV's rule for the size."""
+    """Gaussian blur with an odd kernel size (pixels); sigma follows OpenCV's rule for the size (an
+    image operation: the `blurred` fault takes its sigma in pixels, see `gaussian_blur`)."""
     _check_image(image)
     if int(kernel) != kernel or kernel < 1 or kernel % 2 == 0:
         raise ValueError(f"blur kernel must be an odd positive integer, got {kernel!r}")

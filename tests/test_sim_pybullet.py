@@ -307,7 +307,7 @@ def test_fault_injector_states(image: np.ndarray) -> None:
 def test_bad_faults_are_refused(image: np.ndarray) -> None:
     with pytest.raises(ValueError, match="unknown image fault"):
         ImageFault("melted")  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="odd"):
-        ImageFault("blurred", kernel=4)
+    with pytest.raises(ValueError, match="sigma_px"):
+        ImageFault("blurred", {"sigma_px": -1.0})
     with pytest.raises(ValueError, match="uint8"):
         black(image.astype(float))
