@@ -62,13 +62,13 @@ def _grants(keys: Keys) -> dict[str, list[tuple[dict[str, list[str]], list[str]]
             (_WATCH, [f"{r}/alive/sensor/*"]),
         ],
         "sensor": [
-            (_SERVE, sensor_services),
+            (_SERVE, [*sensor_services, f"{r}/sensor/*/fault"]),
             (_SUBSCRIBE, [f"{r}/cam/*/frame", f"{r}/cam/*/features", f"{r}/sensor/*/fault"]),
             (_TOKEN, [f"{r}/alive/sensor/*"]),
             (_WATCH, [f"{r}/alive/manager/*"]),
         ],
         "sim": [
-            (_SERVE, robot),
+            (_SERVE, [*robot, f"{r}/cam/*/fault"]),
             (_SUBSCRIBE, [f"{r}/cam/*/fault"]),
             (_PUBLISH, [f"{r}/cam/*/frame", f"{r}/cam/*/features", f"{r}/sim/truth"]),
             (_TOKEN, [f"{r}/alive/sim/*"]),
@@ -79,7 +79,12 @@ def _grants(keys: Keys) -> dict[str, list[tuple[dict[str, list[str]], list[str]]
             (_TOKEN, [f"{r}/alive/recorder/*"]),
             (_WATCH, [f"{r}/alive/**"]),
         ],
-        "inject": [(_PUBLISH_MATCHED, [f"{r}/cam/*/fault", f"{r}/sensor/*/fault"])],
+        # A fault is a confirmed exchange (the target answers applied or refused); the asker
+        # publishes the exchange as a QueryLog so that the recording holds it.
+        "inject": [
+            (_ASK, [f"{r}/cam/*/fault", f"{r}/sensor/*/fault"]),
+            (_PUBLISH, [f"{r}/log/*/fault"]),
+        ],
     }
 
 

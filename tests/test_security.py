@@ -27,8 +27,9 @@ from agents.security import (
     write_profile,
 )
 from agents.zenoh_session import network_from_args, zenoh_config
+from netfusion.cli import EXIT_OK, EXIT_UNTAKEN
 from netfusion.errors import ConfigError
-from protocol import CameraFault, MoveCommand, MoveResult, SensorFault, Stamper, TaskResult, Truth
+from protocol import CameraFault, MoveCommand, MoveResult, QueryLog, SensorFault, Stamper, TaskResult, Truth
 from protocol.base import ProtocolError
 from protocol.codec import decode, encode
 from protocol.keys import Keys
@@ -112,6 +113,7 @@ class Watcher:
         self.truth: Truth | None = None
         self.results: list[TaskResult] = []
         self.faults: list[str] = []
+        self.fault_answers: list[tuple[str, bool]] = []  # (asker's log key, applied) per answer
         self.alive: set[str] = set()
         self.ever_alive: set[str] = set()
         self._subs = [
@@ -119,6 +121,7 @@ class Watcher:
             session.declare_subscriber(keys.pattern("manager_result"), self._on_sample),
             session.declare_subscriber(keys.pattern("cam_fault"), self._on_fault),
             session.declare_subscriber(keys.pattern("sensor_fault"), self._on_fault),
+            session.declare_subscriber(f"{keys.root}/log/*/fault", self._on_fault_log),
             session.liveliness().declare_subscriber(keys.alive_all(), self._on_alive, history=True),
         ]
 
@@ -136,6 +139,17 @@ class Watcher:
     def _on_fault(self, sample: zenoh.Sample) -> None:
         with self.lock:
             self.faults.append(str(sample.key_expr))
+
+    def _on_fault_log(self, sample: zenoh.Sample) -> None:
+        """A confirmed fault exchange as its asker published it: who asked, and each answer."""
+        try:
+            log = decode(sample.payload.to_bytes(), QueryLog)
+        except ProtocolError:
+            return
+        answers = [(str(sample.key_expr), isinstance(r.payload, dict) and r.payload.get("code") == "applied")
+                   for r in log.replies if r.ok]
+        with self.lock:
+            self.fault_answers.extend(answers)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -253,8 +267,12 @@ def test_secure_cell_refuses_intruders_and_runs_the_task(
                          "--zenoh-config", str(profile.role("manager"))])
         allowed = spawn(["inject", "cam-xz", "clear", "--wait", "5",
                          "--zenoh-config", str(profile.role("inject"))])
-        assert refused.wait(30) == 3 and allowed.wait(30) == 0
-        assert watcher.wait_for(lambda w: w.faults == [keys.cam_fault("cam-xz")], 5.0)
+        # The manager may not ask a camera for a fault: nobody takes it (exit 4).
+        assert refused.wait(30) == EXIT_UNTAKEN and allowed.wait(30) == EXIT_OK
+        inject_log = keys.log("inject", "fault")
+        assert watcher.wait_for(lambda w: (inject_log, True) in w.fault_answers, 5.0), watcher.fault_answers
+        assert watcher.faults == [], f"faults put by other roles got through: {watcher.faults}"
+        assert all(key == inject_log for key, _ in watcher.fault_answers), watcher.fault_answers
 
         t0 = time.monotonic()
         manager_process = processes.start("manager", manager_argv)
