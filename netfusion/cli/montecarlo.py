@@ -19,7 +19,7 @@ import numpy as np
 from pydantic import BaseModel, ValidationError
 from tqdm import tqdm
 
-from netfusion import plots, report
+from netfusion import report
 from netfusion.errors import ConfigError
 from netfusion.estimators import (
     Estimator,
@@ -160,6 +160,8 @@ def _figures(
     cameras: list[int],
     defects: list[Defect],
 ) -> list[Path]:
+    from netfusion import plots  # matplotlib: paid only when figures are drawn
+
     written = []
     rows = {
         f"{est} ({crit})": dict(
