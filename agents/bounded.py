@@ -82,3 +82,42 @@ def worth_logging(count: int) -> bool:
     """Whether the `count`th drop (from 1) is logged: the 1st, 2nd, 4th, 8th... so that a flood
     leaves a few lines that show its size, not one per entry."""
     return count > 0 and count & (count - 1) == 0
+
+
+K = TypeVar("K")
+V = TypeVar("V")
+
+
+class LatestByKey(Generic[K, V]):
+    """The latest value per key, until drained: for state (who is alive), not work.
+
+    A flood of updates about the same keys costs nothing, and a flood of new keys drops the
+    oldest pending key (counted in `dropped`) past `capacity`, so a real unit's join is lost
+    only to more distinct newcomers than `capacity` between two drains.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+            raise ValueError(f"capacity must be a positive int, got {capacity!r}")
+        self.capacity = capacity
+        self.dropped = 0
+        self._latest: dict[K, V] = {}
+        self._lock = threading.Lock()
+
+    def put(self, key: K, value: V) -> bool:
+        """Note `value` for `key`; True when an older pending key was dropped to make room."""
+        with self._lock:
+            self._latest.pop(key, None)  # re-inserted last: the order is of the latest updates
+            self._latest[key] = value
+            if len(self._latest) <= self.capacity:
+                return False
+            del self._latest[next(iter(self._latest))]
+            self.dropped += 1
+            return True
+
+    def drain(self) -> list[tuple[K, V]]:
+        """Every pending (key, latest value), in the order of their latest updates."""
+        with self._lock:
+            items = list(self._latest.items())
+            self._latest.clear()
+            return items

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from agents.bounded import DropOldest, worth_logging
+from agents.bounded import DropOldest, LatestByKey, worth_logging
 from agents.clock import steady_ns
 from agents.cnp_common import derive_id
 from agents.cnp_initiator import ContractBook, ContractStatus, Step, TenderTerms
@@ -84,7 +84,8 @@ class ManagerAgent:
             )
         )
         self.task_id = task_id
-        self.presence: DropOldest[tuple[str, bool]] = DropOldest(MAX_PRESENCE)
+        # Presence is state: the latest word per unit (join or leave), not a queue of events.
+        self.presence: LatestByKey[str, bool] = LatestByKey(MAX_PRESENCE)
         self.alive: set[str] = set()
         self.world_id: str | None = None  # the sim that answered the first move
         self.last_command = ""  # the last command the robot executed: it keys the ground truth
@@ -118,9 +119,9 @@ class ManagerAgent:
 
     def _on_presence(self, sample: zenoh.Sample) -> None:
         unit = str(sample.key_expr).rsplit("/", 1)[-1]
-        dropped = self.presence.put((unit, sample.kind == zenoh.SampleKind.PUT))
-        if dropped is not None and worth_logging(self.presence.dropped):
-            self.io.log.warning("presence queue full: %d oldest dropped", self.presence.dropped)
+        dropped = self.presence.put(unit, sample.kind == zenoh.SampleKind.PUT)
+        if dropped and worth_logging(self.presence.dropped):
+            self.io.log.warning("presence updates for too many units: %d oldest dropped", self.presence.dropped)
 
     def _note(self, *events: Event) -> None:
         self.events.extend(events)
@@ -315,6 +316,8 @@ class ManagerAgent:
                 topic="move",
             )
             if not got:
+                if self.stop.is_set():
+                    return "stopped"
                 if time.monotonic() >= deadline:
                     return f"the robot did not answer within {self.terms.move_timeout_ms} ms"
                 continue

@@ -135,3 +135,18 @@ def test_publishing_an_unencodable_message_is_logged_counted_and_survived(
     finally:
         io.close()
         subscriber.undeclare()
+
+
+def test_latest_by_key_keeps_the_latest_word_per_key_and_bounds_new_keys() -> None:
+    from agents.bounded import LatestByKey
+
+    latest: LatestByKey[str, bool] = LatestByKey(3)
+    for _ in range(1000):  # a flood about one key costs one entry
+        latest.put("unit-a", True)
+        latest.put("unit-a", False)
+    latest.put("unit-b", True)
+    assert latest.drain() == [("unit-a", False), ("unit-b", True)] and latest.dropped == 0
+    for name in ("u1", "u2", "u3", "u4"):
+        latest.put(name, True)
+    assert latest.drain() == [("u2", True), ("u3", True), ("u4", True)] and latest.dropped == 1
+    assert latest.drain() == []

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+import zenoh
 
 from agents.cell_runner import DEFAULT_PORT, pick_port
 from agents.launcher import (
@@ -43,6 +44,7 @@ from agents.zenoh_session import (
     write_cell,
 )
 from netfusion.scenario import load_scenario, parse_scenario
+from protocol import FaultAck, Stamper, encode
 
 
 def entry(pid: int, started: float, root: str = "nf", port: int = 7447) -> CellEntry:
@@ -248,12 +250,21 @@ def test_a_registered_router_is_found_without_flags(registry: Path) -> None:
         assert (cell.endpoint, cell.root, cell.pid) == (f"tcp/127.0.0.1:{port}", root, router.pid)
         net = NetworkConfig(connect=[cell.endpoint], root=root, router_wait_s=10.0)
         with open_session(net) as session:
-            sub = session.declare_subscriber(net.keys.cam_fault("cam-xz"), lambda s: heard.set())
+            # A stand-in camera owner: it takes the fault and answers that it applied it.
+            stamper = Stamper("sim")
+
+            def take(query: zenoh.Query) -> None:
+                heard.set()
+                ack = stamper.make(FaultAck, target="cam-xz", fault="noisy", level="features",
+                                   code="applied", params={"sigma_px": 20.0}, reason="")
+                query.reply(net.keys.cam_fault("cam-xz"), encode(ack))
+
+            owner = session.declare_queryable(net.keys.cam_fault("cam-xz"), take)
             done = _run(["inject", "cam-xz", "noisy", "sigma_px=20"], env)
-            assert done.returncode == 0, done.stderr
+            assert done.returncode == 0, done.stdout + done.stderr
             assert f"via tcp/127.0.0.1:{port}" in done.stdout
-            assert heard.wait(5.0)
-            sub.undeclare()
+            assert heard.is_set()
+            owner.undeclare()
     finally:
         terminate(router, 5.0)
     assert read_cells(registry) == []  # gone with its router

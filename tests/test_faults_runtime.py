@@ -77,7 +77,10 @@ def reaction(path: Path, unit: str, fault: dict) -> list[str]:
 def injected(path: Path, key_suffix: str) -> list[dict]:
     """The faults `netfusion inject` asked on a key ending so, from its recorded queries (the
     request, stamped by inject), each answered "applied" by exactly one target."""
-    asked = [log for log in records(path, "/log/inject/fault") if log["key"].endswith(key_suffix)]
+    # An ask nobody answered yet (the target still starting) is asked again: only answered
+    # exchanges count.
+    asked = [log for log in records(path, "/log/inject/fault")
+             if log["key"].endswith(key_suffix) and log["replies"]]
     for log in asked:
         codes = [r["payload"].get("code") for r in log["replies"] if isinstance(r["payload"], dict)]
         assert codes == ["applied"], log
@@ -140,13 +143,14 @@ def test_sigkilled_contractor_is_replaced_and_a_late_unit_is_contracted(tmp_path
 
 
 def fault_run(tmp_path: Path, target_of, argv_of) -> tuple[object, str, int]:
-    """A 4-camera cell; from iteration 1 on `netfusion inject` hits the first contractor (the
-    inject process needs a second or more to start, so the fault lands some iterations later)."""
+    """A 4-camera cell; once the task is under way `netfusion inject` hits the first contractor
+    (the inject process takes about half a second to start, so the fault lands some iterations
+    later, with about 4 s of the task left)."""
     scenario = scenario_file(FOUR)
     hit: dict[str, object] = {}
 
     def during(cell_: Cell, watcher: Watcher) -> None:
-        assert wait_iteration(watcher, 1)
+        assert wait_iteration(watcher, 0)  # the first telemetry: the task is under way
         unit = first_contractor(watcher)
         hit["unit"], hit["ns"] = unit, time.time_ns()
         hit["rc"] = run_netfusion(cell_, "inject", ["inject", *argv_of(target_of(unit))])

@@ -263,7 +263,7 @@ def test_secure_cell_refuses_intruders_and_runs_the_task(
         # fault, sent after them, has got through (so the check cannot pass by being slow).
 
         # through the verb: manager credentials find no listener, inject credentials do
-        refused = spawn(["inject", "cam-xz", "dead", "--wait", "1",
+        refused = spawn(["inject", "cam-xz", "dead", "--wait", "3",
                          "--zenoh-config", str(profile.role("manager"))])
         allowed = spawn(["inject", "cam-xz", "clear", "--wait", "5",
                          "--zenoh-config", str(profile.role("inject"))])

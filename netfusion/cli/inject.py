@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import sys
 import threading
+import time
 from typing import TYPE_CHECKING
 
 from netfusion.cli import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNTAKEN
@@ -38,6 +39,7 @@ if TYPE_CHECKING:
     from protocol import Keys
 
 KINDS = ", ".join(k.value for k in FaultKind)
+ASK_AGAIN_S = 0.1  # pause between asks that no process answered
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -92,8 +94,15 @@ def confirmed(session: zenoh.Session, keys: Keys, sender: str, key: str,
     from agents.runtime import AgentIO
 
     io = AgentIO(session, keys, "inject", sender)
+    deadline = time.monotonic() + wait_s
     try:
-        answers = io.ask(key, msg, FaultAck, timeout_s=wait_s, topic="fault")
+        # A query that no queryable matches ends at once with no answer: the target may still
+        # be starting (a cell just up), so ask again until one answers or the deadline passes.
+        while not (answers := io.ask(key, msg, FaultAck, timeout_s=max(deadline - time.monotonic(), 0.05),
+                                     topic="fault")):
+            if time.monotonic() >= deadline:
+                break
+            time.sleep(ASK_AGAIN_S)
     finally:
         io.close()
     if not answers:

@@ -15,6 +15,6 @@ contracts:
   max_contractors: 3
   task_deadline_s: 60
   staffing_timeout_s: 15
-  min_move_interval_ms: 300  # slow enough that a fault injected mid-task lands mid-task (inject starts in ~0.5 s, the task has ~4 s left at iteration 1)
+  min_move_interval_ms: 150  # slow enough that a fault injected mid-task lands mid-task
 servo:
   criterion: {estimate_mm: 1.5}
