@@ -79,3 +79,14 @@ class Outbox:
         self.events.append(
             Event(kind=kind, unit_id=unit_id, detail=detail, iteration=self.iteration)
         )
+
+
+MAX_BACKOFF = 8
+"""A fruitless round waits at most this many retender intervals before the next."""
+
+
+def retender_wait_ms(interval_ms: float, fruitless_rounds: int) -> float:
+    """How long after a round the next may open: the interval, doubled after each round in a
+    row that awarded nothing (up to MAX_BACKOFF times), so a cell nobody can serve is not
+    called in a tight loop; a join or an award starts again from the interval."""
+    return interval_ms * min(2 ** max(fruitless_rounds, 0), MAX_BACKOFF)

@@ -16,7 +16,7 @@ import zenoh
 
 from agents.bounded import DropOldest, worth_logging
 from agents.clock import steady_ns
-from agents.cnp_common import derive_id
+from agents.cnp_common import derive_id, retender_wait_ms
 from agents.cnp_initiator import ContractBook, ContractStatus, Step, TenderTerms
 from agents.frames import TOOL_UNKNOWN
 from agents.runtime import AgentIO
@@ -100,6 +100,7 @@ class ManagerAgent:
         self.settled_ns = 0
         self.executed: tuple[float, float, float] | None = None
         self.last_tender = -np.inf
+        self.fruitless_rounds = 0  # rounds in a row that awarded nothing: they back off
         self.last_move = -np.inf
         self.misfits_reported: set[str] = set()
         self.steps = 0
@@ -160,6 +161,7 @@ class ManagerAgent:
             now = steady_ns()
             if up:
                 self.alive.add(unit)
+                self.fruitless_rounds = 0  # a newcomer may serve: call again soon
                 self.apply(self.book.on_unit_joined(unit, now))
             else:
                 lost = True
@@ -172,7 +174,8 @@ class ManagerAgent:
         """Fill open places: remembered spares first, then a new round (not too often). Units
         that joined since the last round are called too, so they are known as spares."""
         self.apply(self.book.expire(steady_ns()))
-        due = (time.monotonic() - self.last_tender) * 1000 >= self.terms.retender_interval_ms
+        wait_ms = retender_wait_ms(self.terms.retender_interval_ms, self.fruitless_rounds)
+        due = (time.monotonic() - self.last_tender) * 1000 >= wait_ms
         if not self.book.needs_tender():
             if due and self.alive - self.called and self.book.round is None:
                 self._tender()
@@ -197,7 +200,10 @@ class ManagerAgent:
         )
         for _, reply, arrived_ns in replies:
             self.apply(self.book.on_reply(reply, arrived_ns))
-        self.apply(self.book.close_round(steady_ns()))
+        closed = self.book.close_round(steady_ns())
+        self.apply(closed)
+        served = closed.result is None or closed.result.served
+        self.fruitless_rounds = 0 if served else self.fruitless_rounds + 1
 
     def _active(self) -> dict[str, tuple[str, str]]:
         """unit -> (contract id, camera id) of the active contracts."""
