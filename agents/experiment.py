@@ -20,8 +20,9 @@ from agents.cell_runner import CellOutcome, Watcher, run_cell
 from agents.launcher import Cell, free_tcp_port
 from agents.truth_ledger import TruthLedger
 from netfusion.errors import ConfigError
-from netfusion.scenario import Scenario, Vec3
-from protocol import FusionStep, ProtocolError, TaskResult, TaskStart, Truth
+from netfusion.rigs import pose_of, with_drawn_views
+from netfusion.scenario import CameraSpec, Scenario, Vec3
+from protocol import EventKind, FusionStep, ProtocolError, TaskResult, TaskStart, Truth
 from protocol.codec import decode
 from recordings import RecordingError, read_records
 
@@ -32,12 +33,14 @@ _TASK_TOPICS = ("/task", "/fusion", "/result", "/truth")  # the manager's keys r
 
 @dataclass(frozen=True)
 class RunPlan:
-    """One run's randomised set-up: its own seed (the sim's noise), start and target."""
+    """One run's randomised set-up: its own seed (the sim's noise), start and target, and the
+    drawn cameras where the scenario asks for random views (else none: the scenario's own)."""
 
     index: int
     seed: int
     start_mm: Vec3
     target_mm: Vec3
+    cameras: tuple[CameraSpec, ...] = ()
 
 
 def _box(centre: np.ndarray, jitter: np.ndarray, lo: np.ndarray, hi: np.ndarray, what: str):
@@ -52,7 +55,9 @@ def plan_runs(scenario: Scenario, runs: int, seed: int, jitter_mm: float) -> lis
     """`runs` set-ups: the start uniform in a box of +-`jitter_mm` around the scenario's, the
     target likewise in x and y only (it stands on the table: the rendered world keeps its height),
     the start and the goal (target plus goal offset) kept inside the workspace. Run i depends only
-    on (seed, i), so a longer experiment with the same seed begins with the same runs."""
+    on (seed, i), so a longer experiment with the same seed begins with the same runs. Where the
+    scenario has `random_views`, run i's cameras are drawn for its start and target from
+    (seed, i) too (`netfusion.rigs`); ConfigError when no rig fits."""
     if runs < 1:
         raise ConfigError(f"runs must be at least 1, got {runs}")
     if not np.isfinite(jitter_mm) or jitter_mm < 0:
@@ -76,14 +81,16 @@ def plan_runs(scenario: Scenario, runs: int, seed: int, jitter_mm: float) -> lis
     for i, child in enumerate(np.random.SeedSequence(seed).spawn(runs)):
         rng = np.random.default_rng(child)
         start, target = (rng.uniform(*box) for box in (start_box, target_box))
-        plans.append(
-            RunPlan(i, int(child.generate_state(1)[0]), _vec(start), _vec(target))
-        )
+        plan = RunPlan(i, int(child.generate_state(1)[0]), _vec(start), _vec(target))
+        if scenario.random_views is not None:
+            drawn = with_drawn_views(_placed(scenario, plan), seed, i)
+            plan = RunPlan(plan.index, plan.seed, plan.start_mm, plan.target_mm, drawn.cameras)
+        plans.append(plan)
     return plans
 
 
-def derive_scenario(scenario: Scenario, plan: RunPlan) -> Scenario:
-    """The scenario of one run: its own name, seed, start and target."""
+def _placed(scenario: Scenario, plan: RunPlan) -> Scenario:
+    """The scenario with the run's name, seed, start and target (its cameras as they are)."""
     return scenario.model_copy(
         update={
             "name": f"{scenario.name}-run{plan.index:03d}",
@@ -92,6 +99,17 @@ def derive_scenario(scenario: Scenario, plan: RunPlan) -> Scenario:
             "target": scenario.target.model_copy(update={"position_mm": plan.target_mm}),
         }
     )
+
+
+def derive_scenario(scenario: Scenario, plan: RunPlan) -> Scenario:
+    """The scenario of one run: its own name, seed, start and target, and its drawn cameras in
+    place of `random_views` (what the run folder's scenario.yaml holds: the run repeats from it)."""
+    placed = _placed(scenario, plan)
+    if scenario.random_views is None:
+        return placed
+    if not plan.cameras:
+        raise ConfigError("the scenario asks for random views but the run plan has no cameras")
+    return placed.model_copy(update={"cameras": plan.cameras, "random_views": None})
 
 
 @dataclass
@@ -174,6 +192,10 @@ class RunRecord:
     run_dir: str
     recording: str | None
     recording_error: str | None = None
+    cancelled: list[dict[str, object]] = field(default_factory=list)
+    """The contracts the manager cancelled during the task: unit, iteration and why."""
+    views: list[dict[str, object]] = field(default_factory=list)
+    """The drawn cameras of a random rig: pose about the aim point and the drawn optics."""
 
 
 def _found(distance_mm: float | None, found_mm: float) -> bool:
@@ -222,7 +244,24 @@ def run_record(
         run_dir=out.run_dir,
         recording=out.recording,
         recording_error=recording_error,
+        cancelled=cancellations(out.events),
+        views=[_view(c) for c in plan.cameras],
     )
+
+
+def cancellations(events: Sequence[dict[str, object]]) -> list[dict[str, object]]:
+    """The cancel events of a task result (the manager's "task ended" cancels come after it)."""
+    return [
+        {"unit": e.get("unit_id"), "iteration": e.get("iteration"), "why": e.get("detail")}
+        for e in events
+        if e.get("kind") == EventKind.CANCEL.value
+    ]
+
+
+def _view(c: CameraSpec) -> dict[str, object]:
+    return {"id": c.id, **pose_of(c), "width": c.width, "height": c.height,
+            "fov_deg": c.fov_deg, "k1": c.k1, "blur_px": c.blur_px,
+            "pixel_noise": c.pixel_noise, "noise_px": c.noise_px}
 
 
 @dataclass
@@ -243,6 +282,8 @@ class Summary:
     mean_wall_time_s: float
     total_wall_time_s: float
     contractors: dict[str, int]
+    runs_with_cancel: int = 0
+    """Runs in which the manager cancelled at least one contract during the task."""
 
 
 def _mean(values: Sequence[float | None]) -> float | None:
@@ -270,6 +311,7 @@ def summarise(records: Sequence[RunRecord], found_mm: float, total_wall_time_s: 
         mean_wall_time_s=float(np.mean([r.wall_time_s for r in records])) if records else 0.0,
         total_wall_time_s=total_wall_time_s,
         contractors=dict(sorted(Counter(u for r in records for u in r.contractors).items())),
+        runs_with_cancel=sum(bool(r.cancelled) for r in records),
     )
 
 
@@ -283,12 +325,15 @@ class Experiment:
     records: list[RunRecord]
     tasks: list[RecordedTask]
     summary: Summary
+    random_views: dict[str, object] | None = None
+    """The ranges the rigs were drawn from (None: the scenario's own cameras in every run)."""
 
     def to_json(self) -> dict[str, object]:
         return {
             "scenario": self.scenario,
             "seed": self.seed,
             "jitter_mm": self.jitter_mm,
+            "random_views": self.random_views,
             "summary": asdict(self.summary),
             "runs": [asdict(r) for r in self.records],
         }
@@ -343,7 +388,8 @@ def run_experiment(
         if on_run is not None:
             on_run(record)
     summary = summarise(records, found_mm, time.monotonic() - t0)
-    return Experiment(scenario.name, seed, jitter_mm, records, tasks, summary)
+    rv = None if scenario.random_views is None else scenario.random_views.model_dump(mode="json")
+    return Experiment(scenario.name, seed, jitter_mm, records, tasks, summary, rv)
 
 
 def _vec(v: object) -> Vec3:

@@ -17,6 +17,7 @@ from pydantic_core import PydanticCustomError
 
 from netfusion.errors import ConfigError
 from netfusion.fusion import test_move_matrix
+from netfusion.rigs import RandomViews
 from netfusion.servo import ServoConfig
 from protocol.faults import FaultKind
 
@@ -173,7 +174,10 @@ class Scenario(_Model):
     name: str = "default"
     backend: Literal["kinematic", "pybullet"] = "kinematic"
     seed: int = 0
-    cameras: tuple[CameraSpec, ...]
+    cameras: tuple[CameraSpec, ...] = ()
+    random_views: RandomViews | None = Field(
+        None, description="draw these views per run instead of giving cameras (netfusion.rigs)"
+    )
     robot: RobotSpec = RobotSpec()
     target: TargetSpec = TargetSpec()
     servo: ServoConfig = ServoConfig()
@@ -194,7 +198,9 @@ class Scenario(_Model):
 
     @model_validator(mode="after")
     def _consistent(self) -> Scenario:
-        ids = [c.id for c in self.cameras]
+        if self.cameras and self.random_views is not None:
+            raise ValueError("give cameras or random_views, not both")
+        ids = [c.id for c in self.cameras] or (self.random_views.ids() if self.random_views else [])
         if len(ids) != len(set(ids)):
             raise ValueError(f"camera ids must be unique, got {ids}")
         unknown = {f.camera for f in self.faults} - set(ids)
@@ -218,6 +224,8 @@ def refusals(s: Scenario) -> list[tuple[str, str]]:
             out.append((f"cameras.{i}.{field}", f"camera {c.id}: {why} "
                         f"(eye_mm {list(c.eye_mm)}, look_at_mm {list(c.look_at_mm)}, up {list(c.up)})"))
     seeing = [c.id for c in s.cameras if c.sees_target]
+    if s.random_views is not None:  # every drawn view sees the target (netfusion.rigs checks it)
+        seeing = s.random_views.ids()
     need = max(2, s.servo.min_cameras)
     if len(seeing) < need:
         out.append(("cameras", f"the fusion needs at least {need} cameras that see the target, "

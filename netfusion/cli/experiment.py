@@ -1,7 +1,8 @@
 """`netfusion experiment`: the paper's experiment (section 4) repeated N times.
 
 Each run is a whole cell of separate processes (as `netfusion up`), on a fresh port and key
-root, with the robot start and the target drawn from the seed. The table reports holes found
+root, with the robot start and the target drawn from the seed, and with `--views random:N` (or
+the scenario's `random_views`) a camera rig drawn for every run. The table reports holes found
 (final distance to the goal below a threshold), pegs inserted (when the scenario inserts),
 distances, iterations, time per iteration and the contractors that served.
 """
@@ -17,7 +18,13 @@ from pathlib import Path
 
 from netfusion.cli import EXIT_FAILED, EXIT_OK
 from netfusion.errors import ConfigError
-from netfusion.scenario import ScriptedFault, load_scenario, parse_scenario, shipped_names
+from netfusion.scenario import (
+    Scenario,
+    ScriptedFault,
+    load_scenario,
+    parse_scenario,
+    shipped_names,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -30,6 +37,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--runs", type=int, default=8, metavar="N", help="tasks to run (default 8)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="draws starts and targets")
+    parser.add_argument(
+        "--views",
+        metavar="random:N",
+        help="draw N camera views per run instead of the scenario's cameras: each from a shell "
+        "around the scene (distance, elevation from low to steep, azimuth), with its field of "
+        "view, resolution, barrel distortion k1, blur and sensor noise drawn too, and kept only "
+        "when it sees the target and the tool's working box with a margin. The ranges are the "
+        "scenario's random_views ones, else the defaults in netfusion/rigs.py. Each run's "
+        "scenario.yaml holds its drawn cameras, so 'netfusion up --scenario RUN/scenario.yaml' "
+        "repeats it. The manager still contracts contracts.max_contractors of them (3: "
+        "random:4 keeps a spare)",
+    )
     parser.add_argument(
         "--jitter-mm",
         type=float,
@@ -73,6 +92,30 @@ def _check(args: argparse.Namespace) -> None:
             raise ConfigError(f"--{name} {path} is {kind}")
 
 
+def parse_views(text: str) -> int:
+    """The N of `--views random:N`; ConfigError saying the form otherwise."""
+    from netfusion.rigs import MAX_VIEWS
+
+    kind, _, n = text.partition(":")
+    try:
+        count = int(n)
+    except ValueError:
+        count = -1
+    if kind != "random" or not 2 <= count <= MAX_VIEWS:
+        raise ConfigError(f"--views {text!r}: want random:N with N from 2 to {MAX_VIEWS}, "
+                          "for example random:4")
+    return count
+
+
+def with_random_views(scenario: Scenario, count: int) -> Scenario:
+    """The scenario drawing `count` views per run: its own random_views ranges if it has them,
+    else the defaults; its fixed cameras are dropped."""
+    data = scenario.model_dump(mode="json")
+    data["random_views"] = {**(data.get("random_views") or {}), "count": count}
+    data["cameras"] = []
+    return parse_scenario(data, f"--views random:{count}")
+
+
 def _mm(v: float | None) -> str:
     return "-" if v is None else f"{v:.2f}"
 
@@ -102,7 +145,12 @@ def _table(exp) -> str:
         f"wall time {s.total_wall_time_s:.1f} s in all, {s.mean_wall_time_s:.1f} s per run; "
         "contractors (runs served): "
         + (", ".join(f"{u} {n}" for u, n in s.contractors.items()) or "none"),
+        f"runs with a contract cancelled during the task: {s.runs_with_cancel} of {s.runs}",
     ]
+    for r in exp.records:
+        for c in r.cancelled:
+            lines.append(f"  run {r.index}: {c['unit']} cancelled at iteration {c['iteration']}: "
+                         f"{c['why']}")
     return "\n".join(lines)
 
 
@@ -133,13 +181,17 @@ def run(args: argparse.Namespace) -> int:
 
     _check(args)
     scenario = load_scenario(args.scenario)
+    if args.views is not None:
+        scenario = with_random_views(scenario, parse_views(args.views))
     if args.fault:
         faults = scenario.faults + tuple(ScriptedFault.parse(f) for f in args.fault)
         scenario = parse_scenario({**scenario.model_dump(), "faults": faults}, "--fault")
     out_dir = args.out or Path("runs") / f"experiment-{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     print(
         f"netfusion experiment: scenario {scenario.name!r}, {args.runs} runs, seed {args.seed}, "
-        f"jitter +-{args.jitter_mm:g} mm, run folders in {out_dir}"
+        f"jitter +-{args.jitter_mm:g} mm, "
+        + (f"{scenario.random_views.count} random views per run, " if scenario.random_views else "")
+        + f"run folders in {out_dir}"
     )
     bar = tqdm(total=args.runs, desc="runs", unit="run", disable=args.quiet or None, file=sys.stderr)
 
