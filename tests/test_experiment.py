@@ -4,17 +4,21 @@ from __future__ import annotations
 
 import json
 import math
+import uuid
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
+from agents.cell_runner import run_cell
 from agents.experiment import derive_scenario, plan_runs, read_task
+from agents.launcher import free_tcp_port
 from netfusion.cli import EXIT_FAILED, EXIT_OK, EXIT_USAGE, main
 from netfusion.errors import ConfigError
-from netfusion.scenario import Scenario, ScriptedFault, shipped_scenario
+from netfusion.scenario import Scenario, ScriptedFault, load_scenario, shipped_scenario
 from recordings import RecordingError
+from sim.kinematic import camera_model
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -108,6 +112,10 @@ def test_a_fault_on_the_command_line_is_a_scripted_fault() -> None:
         ["--fault", "cam0:melted@2"],
         ["--fault", "cam0:frozen@soon"],
         ["--fault", "cam9:frozen@2"],
+        ["--views", "random:1"],
+        ["--views", "random"],
+        ["--views", "fixed:3"],
+        ["--views", "random:3", "--fault", "cam3:frozen@2"],
     ],
 )
 def test_bad_arguments_exit_2_before_any_cell_starts(tmp_path: Path, argv: list[str]) -> None:
@@ -164,3 +172,64 @@ def test_a_run_that_fails_makes_the_experiment_exit_1(tmp_path: Path, default: S
     assert main([*argv, "--out", str(tmp_path / "runs")]) == EXIT_FAILED
     row = json.loads(out.read_text())["runs"][0]
     assert not row["success"] and "deadline" in row["reason"]
+
+
+def test_a_rig_no_view_can_fit_exits_2_naming_the_ranges(tmp_path: Path, default: Scenario) -> None:
+    data = default.model_dump(mode="json")
+    data.update(cameras=[], random_views={"count": 3, "fov_deg": [1.0, 1.2], "max_tries": 20})
+    scenario = tmp_path / "blind.yaml"
+    scenario.write_text(yaml.safe_dump(data))
+    argv = ["experiment", "--scenario", str(scenario), "--runs", "2", "--quiet"]
+    assert main([*argv, "--out", str(tmp_path / "runs")]) == EXIT_USAGE
+    assert not (tmp_path / "runs").exists()
+
+
+def test_random_views_replace_the_cameras_in_each_runs_scenario(default: Scenario) -> None:
+    from netfusion.cli.experiment import with_random_views
+
+    s = with_random_views(default, 3)
+    plans = plan_runs(s, 3, seed=4, jitter_mm=25.0)
+    assert [(p.start_mm, p.target_mm) for p in plans] == [
+        (p.start_mm, p.target_mm) for p in plan_runs(default, 3, seed=4, jitter_mm=25.0)
+    ]  # drawing a rig leaves the run's start and target as they were
+    runs = [derive_scenario(s, p) for p in plans]
+    assert all(r.random_views is None and r.cameras == p.cameras for r, p in zip(runs, plans, strict=True))
+    assert len({r.cameras for r in runs}) == 3
+
+
+def _done_pixels_fit(recording: str, scenario: Scenario) -> None:
+    """Where the servo said done, every camera's tool point is the drawn camera's projection of
+    the true tool position, within its tracking noise: the cell ran with the drawn rig (of
+    which the manager contracts at least two; a unit late to bid may not serve)."""
+    task = read_task(recording)
+    served = [c for c in scenario.cameras if c.id in task.tracks]
+    assert len(served) >= 2 and len(served) == len(task.tracks)
+    end = task.truth_at_done
+    assert end is not None
+    for cam in served:
+        seen = np.array(task.tracks[cam.id].tool_px[-1])
+        assert np.linalg.norm(seen - camera_model(cam).project(np.array(end.tcp_mm))) < 6 * cam.noise_px
+
+
+@pytest.mark.cell
+def test_random_rig_runs_hold_their_cameras_and_repeat_from_their_folder(tmp_path: Path) -> None:
+    out = tmp_path / "exp.json"
+    argv = ["experiment", "--views", "random:3", "--runs", "2", "--seed", "9", "--quiet"]
+    assert main([*argv, "--out", str(tmp_path / "runs"), "--json", str(out)]) == EXIT_OK
+    data = json.loads(out.read_text())
+    assert data["random_views"]["count"] == 3
+    from netfusion.cli.experiment import with_random_views
+
+    plans = plan_runs(with_random_views(shipped_scenario("default"), 3), 2, seed=9, jitter_mm=25.0)
+    for row, plan in zip(data["runs"], plans, strict=True):
+        folder = Path(row["run_dir"])
+        written = load_scenario(folder / "scenario.yaml")
+        assert written.random_views is None and written.cameras == plan.cameras
+        assert [v["id"] for v in row["views"]] == ["cam0", "cam1", "cam2"]
+        _done_pixels_fit(row["recording"], written)
+    # the first run again, from its folder's scenario alone: the same cameras serve
+    first = load_scenario(Path(data["runs"][0]["run_dir"]) / "scenario.yaml")
+    again = run_cell(first, tmp_path / "again", port=free_tcp_port(), root=f"nfr{uuid.uuid4().hex[:8]}")
+    assert again.success and again.recording is not None
+    assert load_scenario(tmp_path / "again" / "scenario.yaml").cameras == plans[0].cameras
+    _done_pixels_fit(again.recording, first)
