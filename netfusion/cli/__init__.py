@@ -15,6 +15,8 @@ import sys
 from netfusion.errors import ConfigError
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_RUNTIME, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_UNTAKEN = 4
+"""Nothing in the cell answered within the deadline (e.g. a fault no process takes)."""
 
 # verb -> (module under netfusion.cli, one-line summary)
 VERBS: dict[str, tuple[str, str]] = {
@@ -68,6 +70,17 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"netfusion {args.verb}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except Exception as e:
+        # imported here: a verb without a network must not pay for Zenoh
+        from agents.zenoh_session import NoRouterError, OpeningInterruptedError
+
+        if isinstance(e, NoRouterError):
+            print(f"netfusion {args.verb}: {e}", file=sys.stderr)
+            return EXIT_RUNTIME
+        if isinstance(e, OpeningInterruptedError):
+            print(f"netfusion {args.verb}: interrupted, {e}", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        raise
 
 
 if __name__ == "__main__":
