@@ -23,6 +23,7 @@ import zenoh
 from agents.launcher import Cell, Processes, free_tcp_port, port_in_use
 from agents.truth_ledger import TruthLedger
 from agents.zenoh_session import CellEntry, open_session, wait_connected, write_cell
+from netfusion.rigs import concrete
 from netfusion.scenario import Scenario
 from protocol import FusionStep, TaskResult, Telemetry, Truth
 from protocol.base import ProtocolError
@@ -142,6 +143,9 @@ def run_cell(
 ) -> CellOutcome:
     """Start router, recorder, sim, one sensor unit per camera and the manager; wait for the
     task's result; end every process (the recorder last, so the recording is complete)."""
+    # One cell, one rig: random views are drawn from the scenario's seed and written into the
+    # run's scenario as concrete cameras, so the run repeats from its folder.
+    scenario = concrete(scenario)
     run_dir.mkdir(parents=True, exist_ok=True)
     scenario_file = str(write_scenario(scenario, run_dir))
     recording = run_dir / "recording.mcap" if record else None

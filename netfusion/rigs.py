@@ -249,6 +249,11 @@ def with_drawn_views(s: Scenario, seed: int, index: int) -> Scenario:
     return parse_scenario(data, f"random views of run {index} (seed {seed})")
 
 
+def concrete(s: Scenario) -> Scenario:
+    """A scenario with cameras: its own, or one rig drawn from its seed (run 0)."""
+    return s if s.random_views is None else with_drawn_views(s, s.seed, 0)
+
+
 def pose_of(cam: CameraSpec) -> dict[str, float]:
     """A camera's pose as the shell's coordinates about its aim point (for reports)."""
     v = np.subtract(cam.eye_mm, cam.look_at_mm)

@@ -116,3 +116,33 @@ def test_cameras_and_random_views_exclude_each_other_and_faults_name_drawn_views
     with pytest.raises(ConfigError, match="unknown cameras"):
         parse_scenario({**data, "random_views": {"count": 3},
                         "faults": [{"camera": "cam3", "fault": "frozen"}]}, "test")
+
+
+@pytest.mark.cell
+def test_up_draws_one_rig_from_the_seed_and_writes_it_into_the_run(tmp_path) -> None:
+    """`netfusion up` on a scenario with random views: one rig, drawn from the scenario's seed,
+    served by real units (the task succeeds), and held by the run folder's scenario."""
+    import subprocess
+    import uuid
+
+    import yaml
+
+    from agents.launcher import free_tcp_port, netfusion_command
+
+    data = shipped_scenario("default").model_dump(mode="json")
+    data["cameras"], data["random_views"] = [], {"count": 3}
+    path = tmp_path / "random.yaml"
+    path.write_text(yaml.safe_dump(data), encoding="utf-8")
+    run = tmp_path / "run"
+    done = subprocess.run(
+        netfusion_command(["up", str(path), "--run-dir", str(run), "--quiet", "--port",
+                           str(free_tcp_port()), "--root", f"nf-{uuid.uuid4().hex[:8]}"]),
+        capture_output=True, text=True, timeout=180,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert ", 3 cameras," in done.stdout, done.stdout
+    written = yaml.safe_load((run / "scenario.yaml").read_text(encoding="utf-8"))
+    drawn = parse_scenario(data, "random")
+    assert written["random_views"] is None
+    assert [c["id"] for c in written["cameras"]] == ["cam0", "cam1", "cam2"]
+    assert written["cameras"] == [c.model_dump(mode="json") for c in draw_views(drawn, drawn.seed, 0)]

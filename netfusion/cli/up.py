@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from netfusion.cli import EXIT_FAILED, EXIT_OK
+from netfusion.rigs import concrete
 from netfusion.scenario import Scenario, load_scenario, shipped_names
 
 if TYPE_CHECKING:
@@ -109,6 +110,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.
 
     cell = _claim(args.port, args.root, run_dir, registration)
     print(f"netfusion up: router {cell.endpoint}, root {args.root!r}", flush=True)
+    scenario = concrete(scenario)  # random views: one rig, drawn from the scenario's seed
     print(f"netfusion up: scenario {scenario.name!r}, {len(scenario.cameras)} cameras, run folder {run_dir}")
     try:
         out = run_cell(
