@@ -122,7 +122,7 @@ class ManagerAgent:
         unit = str(sample.key_expr).rsplit("/", 1)[-1]
         dropped = self.presence.put(unit, sample.kind == zenoh.SampleKind.PUT)
         if dropped and worth_logging(self.presence.dropped):
-            self.io.log.warning("presence updates for too many units: %d oldest dropped", self.presence.dropped)
+            self.io.log.warning("presence of too many units: %d oldest dropped", self.presence.dropped)
 
     def _note(self, *events: Event) -> None:
         self.events.extend(events)
