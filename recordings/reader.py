@@ -227,6 +227,8 @@ def _chunk_records(view: mmap.mmap | bytes, pos: int, size: int) -> list[McapRec
     names_at = pos + _HEAD.size + _CHUNK_FIXED.size
     if name_len > 4 or bytes(view[names_at : names_at + name_len]) not in _COMPRESSIONS:
         return "chunk header names no known compression"
+    if length < _CHUNK_FIXED.size + name_len + 8:  # a zero-filled tail reads as such a header
+        return "chunk header lengths do not add up"
     (data_len,) = struct.unpack_from("<Q", view, names_at + name_len)
     if length != _CHUNK_FIXED.size + name_len + 8 + data_len or uncompressed > _MAX_CHUNK_BYTES:
         return "chunk header lengths do not add up"

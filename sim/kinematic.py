@@ -98,7 +98,8 @@ class KinematicWorld:
     def set_fault(self, camera_id: str, kind: str, params: dict[str, float]) -> None:
         if camera_id not in self.faults:
             raise KeyError(f"no camera {camera_id!r}")
-        self.faults[camera_id] = FeatureFault(kind=kind, params=dict(params))
+        spec = self.specs[camera_id]  # a distortion is about this camera's centre and size
+        self.faults[camera_id] = FeatureFault(kind=kind, params=dict(params), size_px=(spec.width, spec.height))
 
     def observe(self, camera_id: str) -> Features | None:
         """One frame's features of a camera (None: the camera delivered no frame)."""
