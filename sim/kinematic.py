@@ -99,7 +99,8 @@ class KinematicWorld:
         if camera_id not in self.faults:
             raise KeyError(f"no camera {camera_id!r}")
         spec = self.specs[camera_id]  # a distortion is about this camera's centre and size
-        self.faults[camera_id] = FeatureFault(kind=kind, params=dict(params), size_px=(spec.width, spec.height))
+        size = (spec.width, spec.height)
+        self.faults[camera_id] = FeatureFault(kind=kind, params=dict(params), size_px=size)
 
     def observe(self, camera_id: str) -> Features | None:
         """One frame's features of a camera (None: the camera delivered no frame)."""
