@@ -169,10 +169,17 @@ def test_inject_is_confirmed_and_its_effect_recorded(
     agents.stop("record")
 
     messages = list(read_json(recording))
-    asked = [m for topic, m in messages if topic.endswith("/log/inject/fault")]
-    assert [log["key"].split("/")[-2] for log in asked] == [CAMERA, "nosuchcam", UNIT], asked
+    logs = [m for topic, m in messages if topic.endswith("/log/inject/fault")]
+    targets = [log["key"].split("/")[-2] for log in logs]
+    # inject asks again while nobody answers (a target may still be starting): the camera and
+    # the unit answered at once, the missing camera never, however often it was asked.
+    assert [t for i, t in enumerate(targets) if i == 0 or targets[i - 1] != t] == [
+        CAMERA, "nosuchcam", UNIT], targets
+    nobody = [log for log in logs if log["key"].endswith("/nosuchcam/fault")]
+    assert len(nobody) >= 2 and all(not log["replies"] for log in nobody), nobody
+    asked = [log for log in logs if log["replies"]]
     answers = [[r["payload"] for r in log["replies"]] for log in asked]
-    assert [[a["code"] for a in got] for got in answers] == [["applied"], [], ["applied"]], answers
+    assert [[a["code"] for a in got] for got in answers] == [["applied"], ["applied"]], answers
     assert answers[0][0]["params"] == {"sigma_px": 20.0}
     # The effect in the recorded frames: the target's spread before and after the fault.
     applied_ns = asked[0]["request"]["stamp_ns"]
