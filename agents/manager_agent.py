@@ -92,7 +92,7 @@ class ManagerAgent:
         # Drawn per run: a restarted manager of the same id must not send a command id the sim
         # has executed already (it would answer the old move's result without moving).
         self.run_id = uuid.uuid4().hex[:8]
-        self.called: set[str] = set()  # units alive at some call for proposals
+        self.called: set[str] = set()  # units that bid at some call for proposals
         # Windows, not lists: a peer that makes events (refusals, bad replies) cannot make the
         # Telemetry or the TaskResult grow past what the codec sends; the drops are counted.
         self.events: DropOldest[Event] = DropOldest(MAX_RESULT_EVENTS)
@@ -101,7 +101,7 @@ class ManagerAgent:
         self.settled_ns = 0
         self.executed: tuple[float, float, float] | None = None
         self.last_tender = -np.inf
-        self.fruitless_rounds = 0  # rounds in a row that awarded nothing: they back off
+        self.fruitless_rounds = 0  # rounds in a row that gained nothing: they back off
         self.last_move = -np.inf
         self.misfits_reported: set[str] = set()
         self.steps = 0
@@ -188,7 +188,6 @@ class ManagerAgent:
 
     def _tender(self) -> None:
         self.last_tender = time.monotonic()
-        self.called |= self.alive
         step = self.book.open_round(steady_ns(), self.terms.bid_timeout_ms)
         self.apply(step)
         cfp = next(m for m in step.messages if isinstance(m, CallForProposals))
@@ -203,8 +202,15 @@ class ManagerAgent:
             self.apply(self.book.on_reply(reply, arrived_ns))
         closed = self.book.close_round(steady_ns())
         self.apply(closed)
-        served = closed.result is None or closed.result.served
-        self.fruitless_rounds = 0 if served else self.fruitless_rounds + 1
+        r = closed.result
+        # A round that staffed or gained a spare resets the back-off; one that gained nothing
+        # (nobody could serve, or a call of newcomers that all refused) lengthens it.
+        gained = r is None or bool(r.awarded or r.spares)
+        self.fruitless_rounds = 0 if gained else self.fruitless_rounds + 1
+        # Only a unit that bid is known: one that refused (no frame yet, tracking not settled)
+        # or whose answer came late is called again in a later round, so that it can still
+        # become a spare; the back-off paces those calls.
+        self.called |= {reply.unit_id for _, reply, _ in replies if isinstance(reply, Propose)}
 
     def _active(self) -> dict[str, tuple[str, str]]:
         """unit -> (contract id, camera id) of the active contracts."""

@@ -47,6 +47,7 @@ _RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor":
 # A client's zenoh.open blocks (in native code, deaf to signals) until it connects or its
 # connect timeout passes, and fails at the timeout; so a client opens in attempts this long.
 _ATTEMPT_MS = 100
+_MAX_ATTEMPT_S = 1.0
 _MIN_ATTEMPT_S = 0.05
 _log = logging.getLogger("netfusion.zenoh")
 
@@ -299,11 +300,16 @@ def _open_client(net: NetworkConfig, mode: Mode) -> zenoh.Session:
     wait = net.router_wait_s
     deadline = None if wait is None or math.isinf(wait) else time.monotonic() + wait
     told = False
+    attempt_s = _ATTEMPT_MS / 1000
     while True:
         if _stopped():
             raise OpeningInterruptedError(f"stopped while waiting for a router at {net.where()}")
         left = math.inf if deadline is None else deadline - time.monotonic()
-        attempt_ms = int(max(_MIN_ATTEMPT_S, min(_ATTEMPT_MS / 1000, left)) * 1000)
+        attempt_ms = int(max(_MIN_ATTEMPT_S, min(attempt_s, left)) * 1000)
+        # A link that needs longer than one attempt (a TLS handshake on a loaded machine, a far
+        # router) gets longer attempts, up to a second, so that it connects at all; a signal
+        # still ends the wait within about a second.
+        attempt_s = min(attempt_s * 2, _MAX_ATTEMPT_S)
         config = zenoh_config(net, mode, attempt_ms)  # a bad setting is a ConfigError at once
         started = time.monotonic()
         try:

@@ -14,5 +14,8 @@ cameras:
   - {id: cam-blind, eye_mm: [-1900.0, 300.0, 80.0], look_at_mm: [50.0, 300.0, 80.0], sees_target: false}
 contracts:
   max_contractors: 2
+  # The task lasts about 3 s, so that a unit that had no frame yet at the first call (or
+  # answered late) is called again and can bid: the manager calls it every 0.5-4 s.
+  min_move_interval_ms: 150
 servo:
   criterion: {estimate_mm: 1.5}
