@@ -266,7 +266,10 @@ def test_a_registered_router_is_found_without_flags(registry: Path) -> None:
             assert heard.is_set()
             owner.undeclare()
     finally:
-        terminate(router, 5.0)
+        # Ended by SIGTERM, the router removes its entry; the grace is long, since one killed
+        # after it (a heavily loaded machine) could not, and its entry would stay behind.
+        code = terminate(router, 30.0)
+    assert code == 0, code
     assert read_cells(registry) == []  # gone with its router
 
 
