@@ -33,6 +33,14 @@ T0 = 1_700_000_000_000_000_000
 _PROJECT = Path(__file__).resolve().parents[1]
 
 
+
+def recover_cli(src: Path, dst: Path) -> subprocess.CompletedProcess[str]:
+    """`netfusion record --recover SRC --out DST` as a user runs it."""
+    return subprocess.run(
+        netfusion_command(["record", "--recover", str(src), "--out", str(dst)]),
+        env=child_environment(), capture_output=True, text=True, timeout=60,
+    )
+
 def _move(stamper: Stamper, n: int) -> bytes:
     msg = stamper.make(
         MoveCommand, command_id=f"c{n}", manager_id="m", displacement_mm=(1.0, 2.0, float(n)),
@@ -179,13 +187,7 @@ def test_recover_cli_reports_what_it_skipped(tmp_path: Path) -> None:
     chunks = _chunks(src)
     middle = chunks[len(chunks) // 2]
     _flip(src, middle.chunk_start_offset + middle.chunk_length // 2, 4)
-    done = subprocess.run(
-        netfusion_command(["record", "--recover", str(src), "--out", str(dst)]),
-        env=child_environment(),
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    done = recover_cli(src, dst)
     assert done.returncode == 0, done.stderr
     lost = middle.message_end_time - middle.message_start_time + 1
     assert f"recovered {100 - lost} messages on 2 channels" in done.stdout
@@ -298,13 +300,7 @@ def test_recorder_on_a_full_disk_says_so_withdraws_and_its_file_recovers(
     assert 0 < written < sent
 
     saved = tmp_path / "saved.mcap"
-    done = subprocess.run(
-        netfusion_command(["record", "--recover", str(out), "--out", str(saved)]),
-        env=child_environment(),
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    done = recover_cli(out, saved)
     assert done.returncode == 0, done.stderr
     blobs = [r for r in read_records(saved, log_time_order=False) if r.topic.endswith("/blob")]
     seqs = [int(r.payload[:8]) for r in blobs]
