@@ -54,6 +54,11 @@ class CellOutcome:
     recording: str | None = None
     run_dir: str = ""
     exit_codes: dict[str, int | None] = field(default_factory=dict)
+    code: str | None = None
+    """The task result's code (protocol.TaskCode); None without a result."""
+    sigma_mm: float | None = None
+    """The 1-sigma the servo stated for the final position error, where its criterion fired."""
+    verified: bool = False
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2)
@@ -197,7 +202,9 @@ def run_cell(
         timed_out = not finished and not crashed
         reason = f"no task result within {limit:g} s" if timed_out else "no task result"
         success, iterations, events = False, 0, []
+        code, sigma, verified = None, None, False
     else:
+        code, sigma, verified = result.code, result.sigma_mm, result.verified
         reason, success, iterations = result.reason, result.success, result.iterations
         events = [e.model_dump(mode="json") for e in result.events]
     if crashed:
@@ -215,6 +222,9 @@ def run_cell(
         recording=None if recording is None else str(recording),
         run_dir=str(run_dir),
         exit_codes=exit_codes,
+        code=None if code is None else str(code),
+        sigma_mm=sigma,
+        verified=verified,
     )
 
 

@@ -196,6 +196,22 @@ class RunRecord:
     """The contracts the manager cancelled during the task: unit, iteration and why."""
     views: list[dict[str, object]] = field(default_factory=list)
     """The drawn cameras of a random rig: pose about the aim point and the drawn optics."""
+    code: str | None = None
+    """The task result's code (protocol.TaskCode)."""
+    stated_sigma_mm: float | None = None
+    """The 1-sigma the servo stated for its final error where its criterion fired."""
+    verified: bool = False
+    """Whether the views left could check each other when the criterion fired."""
+
+    @property
+    def criterion_fired(self) -> bool:
+        return self.stated_sigma_mm is not None
+
+    @property
+    def beyond_3_sigma(self) -> bool:
+        """The criterion fired, and ground truth lies beyond 3 sigma of what the servo stated."""
+        return (self.criterion_fired and self.final_distance_mm is not None
+                and self.final_distance_mm > 3.0 * self.stated_sigma_mm)
 
 
 def _found(distance_mm: float | None, found_mm: float) -> bool:
@@ -246,6 +262,9 @@ def run_record(
         recording_error=recording_error,
         cancelled=cancellations(out.events),
         views=[_view(c) for c in plan.cameras],
+        code=out.code,
+        stated_sigma_mm=out.sigma_mm,
+        verified=out.verified,
     )
 
 
@@ -284,6 +303,13 @@ class Summary:
     contractors: dict[str, int]
     runs_with_cancel: int = 0
     """Runs in which the manager cancelled at least one contract during the task."""
+    criterion_fired: int = 0
+    unverified: int = 0
+    """Runs whose criterion fired with views that could not check each other."""
+    beyond_3_sigma: int = 0
+    """Runs whose criterion fired while ground truth lay beyond 3 sigma of the stated error."""
+    fired_beyond_3mm: int = 0
+    """Runs whose criterion fired while the tool was more than 3 mm from the goal."""
 
 
 def _mean(values: Sequence[float | None]) -> float | None:
@@ -312,6 +338,10 @@ def summarise(records: Sequence[RunRecord], found_mm: float, total_wall_time_s: 
         total_wall_time_s=total_wall_time_s,
         contractors=dict(sorted(Counter(u for r in records for u in r.contractors).items())),
         runs_with_cancel=sum(bool(r.cancelled) for r in records),
+        criterion_fired=sum(r.criterion_fired for r in records),
+        unverified=sum(r.criterion_fired and not r.verified for r in records),
+        beyond_3_sigma=sum(r.beyond_3_sigma for r in records),
+        fired_beyond_3mm=sum(r.criterion_fired and (r.final_distance_mm or 0.0) > 3.0 for r in records),
     )
 
 

@@ -22,7 +22,7 @@ from agents.frames import TOOL_UNKNOWN
 from agents.runtime import AgentIO
 from agents.zenoh_session import NetworkConfig, open_session
 from netfusion.scenario import Scenario
-from netfusion.servo import Done, FusionServo, Move, Observation
+from netfusion.servo import SERVO_VERSION, Done, FusionServo, Move, Observation
 from protocol import (
     AcceptProposal,
     Agree,
@@ -42,6 +42,7 @@ from protocol import (
     Propose,
     Refuse,
     RejectProposal,
+    TaskCode,
     TaskResult,
     TaskStart,
     Telemetry,
@@ -64,6 +65,7 @@ class Outcome:
     iterations: int
     contractors: tuple[str, ...] = ()
     events: list[Event] = field(default_factory=list)
+    code: TaskCode | None = None
 
 
 class ManagerAgent:
@@ -392,20 +394,23 @@ class ManagerAgent:
             manager_id=self.io.id,
             task_id=self.task_id,
             servo=self.scenario.servo.model_dump(mode="json"),
+            servo_version=SERVO_VERSION,
         )
         deadline = time.monotonic() + self.terms.task_deadline_s
         self._await_units()
         short_since: float | None = None
         while not self.stop.is_set():
             if time.monotonic() > deadline:
-                return self._end(False, f"task deadline of {self.terms.task_deadline_s:g} s passed")
+                why = f"task deadline of {self.terms.task_deadline_s:g} s passed"
+                return self._end(False, TaskCode.DEADLINE, why)
             self.book = self.book.at_iteration(self.servo.iteration)
             self._presence()
             self._staff()
             if len(self._active()) < MIN_CONTRACTORS:
                 short_since = short_since or time.monotonic()
                 if time.monotonic() - short_since > self.terms.staffing_timeout_s:
-                    return self._end(False, f"fewer than two usable cameras: {self._staffing()}")
+                    why = f"fewer than two usable cameras: {self._staffing()}"
+                    return self._end(False, TaskCode.TOO_FEW_VIEWS, why)
                 if self.unsent_events:  # a lost contractor must show now, not after the next move
                     self._telemetry(None)
                 self.stop.wait(0.05)
@@ -417,21 +422,21 @@ class ManagerAgent:
                 if TOOL_UNKNOWN in failures and self.steps == 0 and self.reveals < MAX_REVEALS:
                     error = self._reveal_tool()
                     if error:
-                        return self._end(False, error)
+                        return self._end(False, TaskCode.ROBOT_FAILED, error)
                 continue  # failures are counted; measure again (frames newer than the last move)
             command = self._fuse(observations)
             self._drop_misfits()
             if isinstance(command, Done):
                 self._telemetry(None)
                 if not command.converged:
-                    return self._end(False, command.reason)
+                    return self._end(False, TaskCode(command.code), command.reason)
                 return self._finish(command)
             result = self._move(command)
             self._telemetry(command)
             if isinstance(result, str):
-                return self._end(False, result)
+                return self._end(False, TaskCode.ROBOT_FAILED, result)
             self.settled_ns, self.executed = result.settled_ns, result.executed_mm
-        return self._end(False, "stopped")
+        return self._end(False, TaskCode.STOPPED, "stopped")
 
     def _await_units(self) -> None:
         """Give the units a moment to announce themselves before the first call, so that the
@@ -447,8 +452,9 @@ class ManagerAgent:
         return f"{len(self._active())} contracted, units alive: {alive}"
 
     def _finish(self, done: Done) -> Outcome:
+        reason = done.reason if done.verified else f"{done.reason} (unverified: {done.unverified})"
         if not self.scenario.insert_peg:
-            return self._end(True, done.reason)
+            return self._end(True, TaskCode(done.code), reason, done)
         cmd = self.io.make(
             InsertCommand,
             command_id=derive_id(self.io.id, self.run_id, "insert"),
@@ -464,14 +470,18 @@ class ManagerAgent:
             topic="insert",
         )
         if not got:
-            return self._end(False, f"{done.reason}; the robot did not answer the insertion")
+            why = f"{reason}; the robot did not answer the insertion"
+            return self._end(False, TaskCode.INSERT_UNANSWERED, why, done)
         r = got[0][1]
         self._event(EventKind.AWARD if r.inserted else EventKind.FAILURE, None, f"insert: {r.reason}")
-        return self._end(r.inserted, f"{done.reason}; insertion: {r.reason}")
+        code = TaskCode.INSERTED if r.inserted else TaskCode.INSERT_FAILED
+        return self._end(r.inserted, code, f"{reason}; insertion: {r.reason}", done)
 
-    def _end(self, success: bool, reason: str) -> Outcome:
+    def _end(self, success: bool, code: TaskCode, reason: str, done: Done | None = None) -> Outcome:
+        """Publish the task's result; `done` is the servo's end where its criterion fired."""
         events = self.events.snapshot()
-        out = Outcome(success, reason, self.servo.iteration, tuple(self._active()), events)
+        out = Outcome(success, reason, self.servo.iteration, tuple(self._active()), events, code)
+        stated = done is not None and np.isfinite(done.sigma_mm)
         self._await_result_subscriber()
         self.io.publish(
             self.io.keys.manager_result(self.io.id),
@@ -480,6 +490,10 @@ class ManagerAgent:
             task_id=self.task_id,
             success=success,
             reason=reason,
+            code=code,
+            sigma_mm=float(done.sigma_mm) if stated else None,
+            verified=bool(done is not None and done.verified),
+            unverified="" if done is None else done.unverified,
             iterations=out.iterations,
             contractors=out.contractors,
             events=tuple(events),

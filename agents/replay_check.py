@@ -15,7 +15,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from netfusion.servo import Done, FusionServo, Observation, ServoConfig
+from netfusion.servo import SERVO_VERSION, Done, FusionServo, Observation, ServoConfig
 from protocol import FusionStep, ProtocolError, TaskStart
 from protocol.codec import decode
 from recordings import RecordingError, read_records
@@ -55,6 +55,13 @@ def check_recording(path: Path) -> CheckReport:
         task = (msg.manager_id, msg.task_id)
         if isinstance(msg, TaskStart):
             report.tasks += 1
+            if msg.servo_version != SERVO_VERSION:
+                incompatible.add(task)
+                report.mismatches.append(
+                    f"task {task} was recorded by an older version of the fusion (servo version "
+                    f"{msg.servo_version}; this is version {SERVO_VERSION}): not re-run"
+                )
+                continue
             try:
                 servos[task] = FusionServo(ServoConfig.model_validate(msg.servo))
             except ValidationError as e:

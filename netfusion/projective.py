@@ -10,6 +10,7 @@ camera, from the task's own moves, and says how well it knows what it projects.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -42,15 +43,25 @@ class ProjectiveModel:
 
     def difference_cov(self, a_mm: np.ndarray, b_mm: np.ndarray) -> np.ndarray:
         """Covariance (2 x 2, px^2) of the image of b minus the image of a, from the fit's."""
-        def difference(p_n: np.ndarray) -> np.ndarray:
-            P = np.linalg.solve(self.U, p_n.reshape(3, 4) @ self.T)
-            return _project(P, b_mm) - _project(P, a_mm)
+        return self._image_cov(lambda P: _project(P, b_mm) - _project(P, a_mm))
+
+    def point_cov(self, x_mm: np.ndarray) -> np.ndarray:
+        """Covariance (2 x 2, px^2) of the image of the point x, from the fit's."""
+        return self._image_cov(lambda P: _project(P, x_mm))
+
+    def point_jacobian(self, x_mm: np.ndarray) -> np.ndarray:
+        """d(image)/dx (2 x 3, px per mm) at the point x."""
+        P = self.matrix
+        h = P[:, :3] @ np.asarray(x_mm, dtype=float) + P[:, 3]
+        return (P[:2, :3] - np.outer(h[:2] / h[2], P[2, :3])) / h[2]
+
+    def _image_cov(self, image: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+        """Covariance of image(P) through the fit's parameter covariance (central differences)."""
+        def of(p_n: np.ndarray) -> np.ndarray:
+            return image(np.linalg.solve(self.U, p_n.reshape(3, 4) @ self.T))
 
         p, eps = self.P_n.ravel(), 1e-7
-        J = np.stack(
-            [(difference(p + eps * e) - difference(p - eps * e)) / (2 * eps) for e in np.eye(12)],
-            axis=1,
-        )
+        J = np.stack([(of(p + eps * e) - of(p - eps * e)) / (2 * eps) for e in np.eye(12)], axis=1)
         return J @ self.cov @ J.T
 
 
@@ -125,3 +136,37 @@ def triangulate(models: list[ProjectiveModel], pixels: np.ndarray) -> np.ndarray
             rhs.append(-r[3])
     x, *_ = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)
     return x
+
+
+@dataclass(frozen=True)
+class Located:
+    """A point placed by several fitted views: where, how well (3 x 3 covariance, mm^2), and the
+    weighted residual's chi-square (2K - 3 degrees of freedom) that tests the views' agreement."""
+
+    point_mm: np.ndarray
+    cov_mm2: np.ndarray
+    chi2: float
+    dof: int
+
+
+def locate(
+    models: list[ProjectiveModel], pixels: np.ndarray, pixel_cov: np.ndarray, *, iterations: int = 10
+) -> Located:
+    """The robot-frame point whose images best match `pixels` (K x 2), each known with covariance
+    `pixel_cov` (K x 2 x 2) and each fit with its own (the fit's image covariance at the point):
+    weighted least squares by Gauss-Newton from the linear triangulation. Its covariance is the
+    inverse of the summed information, so a point the fits only reach by extrapolation is stated
+    to be known that much worse."""
+    x = triangulate(models, pixels)
+    for _ in range(iterations):
+        A, b, chi2 = np.zeros((3, 3)), np.zeros(3), 0.0
+        for m, u, c in zip(models, np.asarray(pixels, dtype=float), pixel_cov, strict=True):
+            J = m.point_jacobian(x)
+            W = np.linalg.inv(m.point_cov(x) + c)
+            r = u - m.project(x)
+            A, b, chi2 = A + J.T @ W @ J, b + J.T @ W @ r, chi2 + float(r @ W @ r)
+        step = np.linalg.solve(A, b)
+        x = x + step
+        if np.linalg.norm(step) < 1e-6:
+            break
+    return Located(point_mm=x, cov_mm2=np.linalg.inv(A), chi2=chi2, dof=2 * len(models) - 3)

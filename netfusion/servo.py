@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
+from enum import StrEnum
 from typing import Literal
 
 import numpy as np
@@ -40,23 +41,18 @@ from netfusion.fusion import (
     test_move_matrix,
 )
 from netfusion.iteration import iterate, learn
-from netfusion.projective import fit_projective, triangulate
+from netfusion.projective import Located, ProjectiveModel, fit_projective, locate
+from netfusion.stats import chi2_quantile
 from netfusion.termination import Criterion, fired, parse_criterion
 from netfusion.views import Views
 
 Vec3 = tuple[float, float, float]
 
-MAX_SAMPLES = 64
-"""Tool positions kept per camera for its pinhole fit (the most recent)."""
-SURE_PX = 0.6
-"""RMS error (px, the root of the covariance's trace) to which a view's fit must know the
-offset's image to help place the target."""
-AGREEMENT_PX = 1.0
-"""Pixels a pinhole image of the offset may differ from the parallel one beyond its share."""
-PINHOLE_AGREEMENT = 0.15
-"""Share of the parallel model's offset image by which a pinhole fit's may differ (perspective
-changes it by a few per cent; more means the fit is wrong)."""
-
+SERVO_VERSION = 2
+"""The decisions' version: a recording is re-run (`replay --check`) only by the same one.
+2: the goal offset's pinhole images from the target placed by weighted least squares."""
+MIN_CHECKING_VIEWS = 3
+"""Views that leave redundancy to catch a biased one (2J - 3 > 1 degrees of freedom)."""
 
 class ServoConfig(BaseModel):
     """Everything the servo needs; defaults follow the paper, with netfusion's estimator."""
@@ -85,6 +81,11 @@ class ServoConfig(BaseModel):
         description="how the goal offset is projected: 'parallel' with the test moves (the paper), "
         "'pinhole' with each camera's projection fitted to the executed moves where it fits",
     )
+    fit_samples: int = Field(64, ge=8, description="tool positions kept per camera for its pinhole fit")
+    fit_false_alarm: float = Field(
+        1e-3, gt=0, lt=1, description="chance that views whose fits agree on the target's place "
+        "are taken to disagree (the chi-square test that drops a fit)"
+    )
 
 
 @dataclass(frozen=True)
@@ -103,11 +104,33 @@ class Move:
     iteration: int
 
 
+class DoneCode(StrEnum):
+    """Why the servo stopped (the values are the task result's codes of the same ends)."""
+
+    CONVERGED = "converged"
+    """The criterion fired, the views left checked each other, and the stated error meets the
+    criterion's own bound."""
+    UNVERIFIED = "unverified"
+    """The criterion fired on the filter, but the claim cannot be checked (see `unverified`)."""
+    ITERATION_LIMIT = "iteration_limit"
+    TOO_FEW_VIEWS = "too_few_views"
+
+
 @dataclass(frozen=True)
 class Done:
     converged: bool
     reason: str
     iteration: int
+    code: DoneCode = DoneCode.CONVERGED
+    sigma_mm: float = float("nan")
+    """The stated 1-sigma of the final position error (mm, root of the covariance's trace): the
+    filter's, and how well the goal itself is known (nan: not stated)."""
+    verified: bool = False
+    """Whether the claim holds up: the views left could check each other (three or more passed
+    the innovation test), the goal offset's projection error is known, and the stated error is
+    within the criterion's bound (code CONVERGED)."""
+    unverified: str = ""
+    """Why not, where not."""
 
 
 Command = Move | Done
@@ -157,6 +180,8 @@ class FusionServo:
         self._done: Done | None = None
         self.used: tuple[str, ...] = ()
         self._pinhole: dict[str, np.ndarray] = {}  # fixed pinhole images of the goal offset
+        # How well the goal is known (mm^2): zero without an offset, None until it is placed.
+        self._goal_cov: np.ndarray | None = None if np.any(self._goal_xi) else np.zeros((3, 3))
 
     # --- read-only views for telemetry -------------------------------------------------------
     @property
@@ -213,7 +238,7 @@ class FusionServo:
         self._views = self._views.observe_target(target, seen).report_noise(noise)
         self._last_tool = {cam: t for cam, (t, _) in seen_now.items()}
         for cam, (t, _) in seen_now.items():
-            kept = self._samples.setdefault(cam, [])[-(MAX_SAMPLES - 1):]
+            kept = self._samples.setdefault(cam, [])[-(self.config.fit_samples - 1):]
             self._samples[cam] = [*kept, (self._travelled_mm.copy(), t)]
 
         if self._test_index < 3:
@@ -311,7 +336,7 @@ class FusionServo:
 
     def _retest(self, why: str) -> Command:
         if self._retests >= self.config.max_retests:
-            return self._finish(False, f"fewer than two usable cameras: {why}")
+            return self._finish(False, f"fewer than two usable cameras: {why}", DoneCode.TOO_FEW_VIEWS)
         self._retests += 1
         self._test_index = 0
         # Fixed pinhole images stay: they depend on the cameras and the target, not on where
@@ -343,9 +368,10 @@ class FusionServo:
                 # A goal offset is projected into the images with the test moves' projections,
                 # which perspective makes wrong far from where they were made: test here.
                 return self._retest("test moves again where the goal is")
-            return self._finish(True, f"criterion {c.name} fired")
+            return self._claim(f"criterion {c.name} fired")
         if self._corrections >= c.max_iterations:
-            return self._finish(False, f"iteration limit {c.max_iterations} reached")
+            why = f"iteration limit {c.max_iterations} reached"
+            return self._finish(False, why, DoneCode.ITERATION_LIMIT)
         self._corrections += 1
         d = tuple(float(x) for x in command_mm)
         self._pending = Move(displacement_mm=d, kind="correction", iteration=self._corrections)
@@ -359,19 +385,24 @@ class FusionServo:
         return np.array([self._pinhole.get(cam, (np.nan, np.nan)) for cam in self._ids], dtype=float)
 
     def _fix_pinhole_offset(self, usable: np.ndarray) -> None:
-        """Fix, once, the goal offset's image in each view by pinhole fits to the executed moves.
+        """Place the goal once by pinhole fits to the executed moves, and say how well it is known.
 
         Tried at each step after test moves made where the servo now is (or anywhere, once no
-        retest is left), until two usable views have fits that extrapolate well down to the
-        target (SURE_PX): those place the target (from its mean image) and project the offset;
-        the other views take their fit's image of the goal, which lies among their samples,
-        against their mean target. Fixed, the images do not jitter as fits change; the switch
-        from the parallel images moves the goal, and the filter's estimate with it. A view keeps
-        the parallel image where its pinhole one differs by more than PINHOLE_AGREEMENT of it
-        plus a pixel: perspective changes it by a few per cent, more means a bad fit.
+        retest is left). The views' fits place the target from its mean image by weighted least
+        squares (netfusion.projective.locate), each fit weighed by how well it knows the target's
+        image, which lies below every tool sample; a fit that disagrees with the others beyond
+        chance (`fit_false_alarm`) is dropped while three remain. The goal is the target plus the
+        offset, and each kept view's offset image is its fit's image of the goal less its mean
+        target image: an error of the placed target moves the goal alike in every view, so the
+        views stay consistent and only the goal moves, by an error of known covariance.
+
+        Where that error is larger than the parallel model's (its images differ from the pinhole
+        ones by no more than the placement's own uncertainty explains) the parallel images stay;
+        either way the goal's covariance is kept, for the result's stated uncertainty. Fixed, the
+        images do not jitter as fits change; the switch moves the goal, and the filter with it.
         """
         c = self.config
-        if self._pinhole or c.offset_model != "pinhole" or not np.any(self._goal_xi):
+        if self._goal_cov is not None or c.offset_model != "pinhole":
             return
         if self._test_moves_too_far():
             return
@@ -383,33 +414,44 @@ class FusionServo:
                 model = fit_projective(np.array(points), np.array(pixels))
                 if model is not None:
                     fits[j] = model
-        if len(fits) < 2:
+        placed = _place_target(fits, self._views, self._target_mean_cov(), c.fit_false_alarm)
+        if placed is None:
             return
-        target = self._views.noise_mean  # the static target's mean image, not one frame's
+        kept, where = placed
         offset_mm = np.asarray(c.goal_offset_mm)
-        rough = triangulate(list(fits.values()), target[list(fits)])
-        sure = {j: m for j, m in fits.items()
-                if np.trace(m.difference_cov(rough, rough + offset_mm)) <= SURE_PX**2}
-        if len(sure) < 2:
-            return
-        target_mm = triangulate(list(sure.values()), target[list(sure)])
-        goal_mm = target_mm + offset_mm
+        goal_mm = where.point_mm + offset_mm
         F = self._views.projections()
         parallel = parallel_offset(F, self._goal_xi)
+        target = self._views.noise_mean  # the static target's mean image, not one frame's
         change = np.zeros_like(parallel)
-        for j, model in fits.items():
-            pinhole = model.project(goal_mm) - (model.project(target_mm) if j in sure else target[j])
-            limit = PINHOLE_AGREEMENT * np.linalg.norm(parallel[j]) + AGREEMENT_PX
-            if np.linalg.norm(pinhole - parallel[j]) <= limit:
-                self._pinhole[self._ids[j]] = pinhole
-                change[j] = pinhole - parallel[j]
-        if len(self._pinhole) < 2:
-            self._pinhole = {}
-            return
+        pinhole = {j: fits[j].project(goal_mm) - target[j] for j in kept}
+        for j, image in pinhole.items():
+            change[j] = image - parallel[j]
         # The residuals all change by `change`: in xi, the least-squares move of the goal.
         H, z = fusion_equation(F, change, usable)
         shift = np.linalg.lstsq(H, z, rcond=None)[0]
+        shift_mm = self._D @ shift
+        placement = np.trace(where.cov_mm2)
+        # Parallel images err by the shift (less the placement's noise in it); pinhole ones by
+        # the placement's error: take the smaller expected error.
+        if float(shift_mm @ shift_mm) - placement <= placement:
+            self._goal_cov = where.cov_mm2 + np.outer(shift_mm, shift_mm)
+            return
+        self._goal_cov = where.cov_mm2
+        self._pinhole = {self._ids[j]: image for j, image in pinhole.items()}
         self._filter = replace(self._filter, xi=self._filter.xi + shift)
+
+    def _target_mean_cov(self) -> np.ndarray:
+        """Covariance (J x 2 x 2, px^2) of each view's mean target image: one position's variance,
+        not the mean's. A static target's frames differ by the sensor's noise only; what the
+        unit's figure adds is its tracker's bias (a rim's centroid is not its centre's image seen
+        obliquely), which no averaging removes."""
+        e = self.config.estimator
+        noise = e if isinstance(e, NetfusionFilterConfig) else NetfusionFilterConfig()
+        var = self._views.position_variance(
+            noise.noise_prior_px2, noise.noise_prior_weight, noise.noise_floor_px2
+        )
+        return var[:, None, None] * np.eye(2)
 
     def _test_moves_too_far(self) -> bool:
         limit = self.config.local_retest_mm
@@ -417,10 +459,54 @@ class FusionServo:
             return False
         return bool(np.linalg.norm(self._travelled_mm - self._test_site_mm) > limit)
 
-    def _finish(self, converged: bool, reason: str) -> Done:
-        self._done = Done(converged=converged, reason=reason, iteration=self._corrections)
+    def _finish(self, converged: bool, reason: str, code: DoneCode, *, sigma_mm: float = float("nan"),
+                unverified: str = "") -> Done:
+        self._done = Done(converged=converged, reason=reason, iteration=self._corrections, code=code,
+                          sigma_mm=sigma_mm, verified=code is DoneCode.CONVERGED, unverified=unverified)
         self._pending = None
         return self._done
+
+    def _claim(self, reason: str) -> Done:
+        """End where the criterion fired: claimed (CONVERGED) only where the views left can check
+        each other and the stated error, the filter's spread and the goal's, is within the
+        criterion's bound; else UNVERIFIED, saying why. Either way the move is done."""
+        filter_mm = float(self._history.sigma_mm[-1])
+        bound = self.config.criterion.estimate_mm
+        if self._goal_cov is None:
+            # The parallel model's perspective error along the offset is not known: no figure.
+            return self._finish(True, reason, DoneCode.UNVERIFIED,
+                                unverified="the goal offset's perspective error is not known")
+        sigma = float(np.sqrt(filter_mm**2 + np.trace(self._goal_cov)))
+        why = ""
+        if len(self.used) < MIN_CHECKING_VIEWS:
+            why = f"{len(self.used)} views cannot check each other"
+        elif bound is not None and sigma >= bound:
+            why = f"the goal is known to {sigma:.2f} mm (1-sigma), not below {bound:g} mm"
+        code = DoneCode.UNVERIFIED if why else DoneCode.CONVERGED
+        return self._finish(True, reason, code, sigma_mm=sigma, unverified=why)
+
+
+def _place_target(
+    fits: dict[int, ProjectiveModel], views: Views, pixel_cov: np.ndarray, false_alarm: float
+) -> tuple[list[int], Located] | None:
+    """The views whose fits agree on the target's place, and that place; None where fewer than
+    two fits agree. The fit with the largest weighted residual goes while the test fails."""
+    kept = sorted(fits)
+    target = views.noise_mean
+    while len(kept) >= 2:
+        where = locate([fits[j] for j in kept], target[kept], pixel_cov[kept])
+        if where.chi2 <= chi2_quantile(where.dof, 1.0 - false_alarm):
+            return kept, where
+        if len(kept) == 2:
+            return None
+        worst = max(kept, key=lambda j: _misfit(fits[j], target[j], pixel_cov[j], where.point_mm))
+        kept.remove(worst)
+    return None
+
+
+def _misfit(model: ProjectiveModel, pixel: np.ndarray, cov: np.ndarray, x_mm: np.ndarray) -> float:
+    r = pixel - model.project(x_mm)
+    return float(r @ np.linalg.solve(model.point_cov(x_mm) + cov, r))
 
 
 def _fields(v: Views) -> tuple[np.ndarray, ...]:

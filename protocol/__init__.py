@@ -52,7 +52,15 @@ from protocol.presence import UnitDescription, UnitState
 from protocol.registry import BY_KIND, MESSAGE_TYPES, kind_of
 from protocol.robot import InsertCommand, InsertResult, MoveCommand, MoveRefusal, MoveResult, Truth
 from protocol.schemas import PUBLISHED, model_for_key, schema_for, schema_name
-from protocol.telemetry import Event, EventKind, QueryLog, QueryReply, TaskResult, Telemetry
+from protocol.telemetry import (
+    Event,
+    EventKind,
+    QueryLog,
+    QueryReply,
+    TaskCode,
+    TaskResult,
+    Telemetry,
+)
 
 __all__ = [
     "BY_KIND",
@@ -103,6 +111,7 @@ __all__ = [
     "RejectProposal",
     "SensorFault",
     "Stamper",
+    "TaskCode",
     "TaskResult",
     "TaskStart",
     "Telemetry",

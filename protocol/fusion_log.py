@@ -26,6 +26,8 @@ class TaskStart(Message):
     manager_id: Ident
     task_id: Ident
     servo: JsonValue
+    servo_version: NonNegInt = 1
+    """The fusion's algorithm version (netfusion.servo.SERVO_VERSION); 1 in older recordings."""
 
 
 class FusionStep(Message):

@@ -75,14 +75,46 @@ class Telemetry(Message):
     """Events since the last Telemetry that did not fit in `events` (the oldest)."""
 
 
+class TaskCode(StrEnum):
+    """How a task ended, for programs; the result's `reason` explains it to people."""
+
+    CONVERGED = "converged"
+    """The servo's criterion fired and was verified (and no insertion was asked for)."""
+    UNVERIFIED = "unverified"
+    """The criterion fired on the filter but could not be verified (and no insertion was asked
+    for): see `unverified`."""
+    INSERTED = "inserted"
+    INSERT_FAILED = "insert_failed"
+    """The criterion fired, and the insertion did not go in (see the reason)."""
+    INSERT_UNANSWERED = "insert_unanswered"
+    ITERATION_LIMIT = "iteration_limit"
+    TOO_FEW_VIEWS = "too_few_views"
+    """Fewer than two usable cameras: none staffed, or the servo had too few to fuse."""
+    TOOL_NOT_FOUND = "tool_not_found"
+    ROBOT_FAILED = "robot_failed"
+    """A move was refused or not answered within its deadline."""
+    DEADLINE = "deadline"
+    STOPPED = "stopped"
+
+
 class TaskResult(Message):
-    """How a task ended; failure is a result with a reason, not an exception."""
+    """How a task ended; failure is a result with a reason, not an exception.
+
+    Where the servo's criterion fired, `sigma_mm` states the 1-sigma of the final position error
+    (the filter's and the goal's own), and `verified` says whether the views left could check
+    each other; `unverified` says why not.
+    """
 
     kind: Literal["task_result"] = "task_result"
     manager_id: Ident
     task_id: Ident
     success: bool
     reason: Reason
+    code: TaskCode | None = None
+    """None only in recordings made before codes existed."""
+    sigma_mm: NonNegFloat | None = None
+    verified: bool = False
+    unverified: Reason = ""
     iterations: NonNegInt
     contractors: tuple[Ident, ...]
     events: Annotated[tuple[Event, ...], Field(max_length=MAX_RESULT_EVENTS)]

@@ -199,6 +199,20 @@ def test_sensor_fault_injected_mid_task(tmp_path: Path, fault: str) -> None:
     assert_recording_sound(rec)
 
 
+BLIND_PAIR = {"unit-cam-yz", "unit-cam-mx"}
+"""Two views of the four-camera scene that look at the target from opposite ends of one line:
+every point of that line images onto the target in both, so together they cannot find it
+(with them the servo wandered for 200 iterations, 213 mm off along x)."""
+
+
+def _victims(contractors: list[str], units: set[str]) -> list[str]:
+    """Two contractors to kill such that the one left and the spare can still see the target
+    in 3D; which three of the four were contracted depends on the bids' timing."""
+    spare = units - set(contractors)
+    keep = next(c for c in contractors if {c} | spare != BLIND_PAIR)
+    return [c for c in contractors if c != keep][:2]
+
+
 def test_malformed_payloads_are_rejected_and_the_task_succeeds(tmp_path: Path) -> None:
     """Garbage sent to a unit's cfp queryable and to the robot's move queryable is answered with
     an error naming the reason and logged; a garbage bid to the manager's next round (forced by
@@ -224,7 +238,7 @@ def test_malformed_payloads_are_rejected_and_the_task_succeeds(tmp_path: Path) -
                     )
             with watcher.lock:
                 contractors = list(watcher.contractors[-1]["ids"])
-            for victim in contractors[:2]:
+            for victim in _victims(contractors, {f"unit-{c.id}" for c in scenario.cameras}):
                 cell_.kill(f"sensor-{victim.removeprefix('unit-')}")
             assert wait_iteration(watcher, 8)
             fake.undeclare()

@@ -121,14 +121,14 @@ def _mm(v: float | None) -> str:
 
 
 def _table(exp) -> str:
-    lines = [f"{'run':>4} {'ok':>3} {'it':>4} {'dist mm':>8} {'axis mm':>8} {'found':>5} "
-             f"{'peg':>4} {'s/it':>6}  reason"]
+    lines = [f"{'run':>4} {'ok':>3} {'it':>4} {'dist mm':>8} {'sigma':>6} {'axis mm':>8} "
+             f"{'found':>5} {'peg':>4} {'s/it':>6}  reason"]
     for r in exp.records:
         peg = "-" if r.peg_inserted is None else ("yes" if r.peg_inserted else "no")
         per_it = "-" if r.s_per_iteration is None else f"{r.s_per_iteration:.3f}"
         lines.append(
             f"{r.index:>4} {'yes' if r.success else 'NO':>3} {r.iterations:>4} "
-            f"{_mm(r.final_distance_mm):>8} {_mm(r.axis_offset_mm):>8} "
+            f"{_mm(r.final_distance_mm):>8} {_mm(r.stated_sigma_mm):>6} {_mm(r.axis_offset_mm):>8} "
             f"{'yes' if r.hole_found else 'no':>5} {peg:>4} "
             f"{per_it:>6}  {r.reason}"
         )
@@ -146,6 +146,9 @@ def _table(exp) -> str:
         "contractors (runs served): "
         + (", ".join(f"{u} {n}" for u, n in s.contractors.items()) or "none"),
         f"runs with a contract cancelled during the task: {s.runs_with_cancel} of {s.runs}",
+        f"criterion fired in {s.criterion_fired} of {s.runs} runs: {s.unverified} unverified "
+        f"(too few views left to check each other); ground truth beyond 3 sigma of the stated "
+        f"error in {s.beyond_3_sigma}, more than 3 mm from the goal in {s.fired_beyond_3mm}",
     ]
     for r in exp.records:
         for c in r.cancelled:
