@@ -20,6 +20,10 @@ class Seen:
     target_px: tuple[float, float] | None
     digest: bytes | None = None
     """A hash of the frame's pixels where the unit saw pixels (frozen input shows there)."""
+    tool_quality: float = 1.0
+    """The tool track's quality (the visible share of a ball's rim); 0 where it was lost."""
+    tool_noise_px: float | None = None
+    """The tool position's own 1-sigma where the tracker can tell it (it grows with occlusion)."""
 
 
 @dataclass(frozen=True)
@@ -29,6 +33,9 @@ class Measurement:
     tool_px: tuple[float, float]
     target_px: tuple[float, float] | None
     frames_used: int
+    tool_noise_px: float | None = None
+    """The mean of the frames' own tool noise: a still tool's fit error repeats from frame to
+    frame, so it does not shrink with the number of frames."""
 
 
 TOOL_UNKNOWN = "tool not found yet: it is found from its motion"
@@ -55,7 +62,13 @@ def measure(frames: list[Seen], *, want: int, needs_target: bool) -> Measurement
         tool_px=_mean(tools),
         target_px=_mean(targets) if targets else None,
         frames_used=len(use),
+        tool_noise_px=_mean_noise([f.tool_noise_px for f in use if f.tool_px is not None]),
     )
+
+
+def _mean_noise(values: list[float | None]) -> float | None:
+    known = [v for v in values if v is not None]
+    return float(np.mean(known)) if known else None
 
 
 def frozen(frames: list[Seen]) -> bool:

@@ -141,9 +141,14 @@ class SensorAgent:
         if image is None or image.shape[:2] != (header.height, header.width):
             raise ProtocolError(f"{header.encoding} data does not decode to the header's size")
         tracks = self.tracker.update(image)
-        tool = tracks.tool.position_px if tracks.tool is not None and tracks.tool.ok else None
+        seen_tool = tracks.tool is not None and tracks.tool.ok
+        tool = tracks.tool.position_px if seen_tool else None
         digest = hashlib.blake2b(pixels, digest_size=8).digest()
-        self.frames.add(Seen(header.frame_seq, header.capture_ns, tool, tracks.target.position_px, digest))
+        # The tool is lost only where its tracker lost it; a partly hidden ball is still seen,
+        # with a lower quality and a larger noise.
+        self.frames.add(Seen(header.frame_seq, header.capture_ns, tool, tracks.target.position_px, digest,
+                             tool_quality=tracks.tool.quality if seen_tool else 0.0,
+                             tool_noise_px=tracks.tool.noise_px if seen_tool else None))
         self.noise.add(tracks.target)
         self._judge()
 
@@ -158,7 +163,10 @@ class SensorAgent:
             quality = 0.5 * targets / max(len(recent), 1)
         else:
             tools = sum(s.tool_px is not None for s in recent)
-            quality = min(tools, targets) / max(len(recent), 1)
+            # Ranked by how much of the tool is seen where both are (a partly hidden ball's
+            # point is noisier), not only by how often.
+            quality = sum(s.tool_quality for s in recent if s.tool_px is not None
+                          and s.target_px is not None) / max(len(recent), 1)
         with self.lock:
             self.side = self.side.with_ability(
                 Ability(
@@ -286,6 +294,10 @@ class SensorAgent:
             )
             return
         sigma = self._noise_px()
+        if sigma is not None:
+            sigma /= result.frames_used**0.5
+            if result.tool_noise_px is not None:
+                sigma = max(sigma, result.tool_noise_px)
         self.io.reply(
             query,
             Inform,
@@ -296,7 +308,7 @@ class SensorAgent:
             capture_ns=result.capture_ns,
             tool_px=(float(tool[0]), float(tool[1])),
             target_px=None if target is None else (float(target[0]), float(target[1])),
-            noise_px=None if sigma is None else sigma / result.frames_used**0.5,
+            noise_px=sigma,
             quality=self.side.ability.quality,
             frames_used=result.frames_used,
         )

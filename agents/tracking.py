@@ -16,6 +16,8 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from agents.circle_fit import fit_visible_circle
+
 TrackStatus = Literal["ok", "lost"]
 
 MIN_IMAGE_SIDE = 8
@@ -52,12 +54,14 @@ def _validate_point(point: tuple[float, float] | None, name: str) -> tuple[float
 
 @dataclass(frozen=True)
 class Track:
-    """One tracking result: a sub-pixel position and a quality in [0, 1], or LOST with a reason."""
+    """One tracking result: a sub-pixel position and a quality in [0, 1], or LOST with a reason;
+    `noise_px` is the position's own 1-sigma per axis where the tracker can tell it."""
 
     position_px: tuple[float, float] | None
     quality: float
     status: TrackStatus
     reason: str = ""
+    noise_px: float | None = None
 
     @classmethod
     def lost(cls, reason: str) -> Track:
@@ -332,6 +336,55 @@ class BlobTracker(_WindowedTracker):
             self.reference_area_px = self._last_area
         else:
             self.reference_area_px += self.area_follow * (self._last_area - self.reference_area_px)
+
+
+class BallTracker(_WindowedTracker):
+    """A ball's image centre from the circle through the part of its outline that borders the
+    background (`agents.circle_fit`), so that whatever hides part of it does not move the point.
+
+    quality is the share of the circle's circumference seen as rim and `noise_px` the fit's
+    1-sigma; both follow the occlusion. LOST only when no circle is left to fit: no blob of the
+    colour, too short a rim, or a blob that is not round.
+    """
+
+    def __init__(self, spec: ColourSpec, window: int = 96, radius_px: float | None = None,
+                 min_area_px: int = 6, radius_follow: float = 0.2) -> None:
+        super().__init__(window)
+        self.spec = spec
+        self.radius_px = radius_px
+        self.min_area_px = min_area_px
+        self.radius_follow = radius_follow
+        self._last_radius = 0.0
+
+    def _min_window(self) -> int:
+        return max(self.window, round(6 * (self.radius_px or 0.0)))
+
+    def _locate(self, image: np.ndarray, window: tuple[int, int, int, int]) -> _Hit:
+        x0, y0, x1, y1 = window
+        mask = self.spec.mask_bgr(image[y0:y1, x0:x1])
+        count, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        if count <= 1 or stats[1:, cv2.CC_STAT_AREA].max() < self.min_area_px:
+            return _Hit(Track.lost(NO_BLOB), retry=True)
+        best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        left, top, w, h = (int(v) for v in stats[best, :4])
+        at_image, at_window = _edge_flags((left, top, left + w, top + h), window, image.shape)
+        if at_image:
+            return _Hit(Track.lost("blob touches the image border"))
+        if at_window:
+            return _Hit(Track.lost("blob crosses the search window"), retry=True)
+        fit = fit_visible_circle(mask, self.radius_px)
+        if fit is None:
+            return _Hit(Track.lost("too little of the ball's rim is visible"))
+        self._last_radius = fit.radius
+        cx, cy = fit.centre
+        return _Hit(Track((cx + x0, cy + y0), fit.visible_share, "ok", noise_px=fit.sigma_px))
+
+    def _accept(self, track: Track) -> None:
+        # The radius seeds the next fit; a well-seen rim teaches it, a sliver does not.
+        if self.radius_px is None:
+            self.radius_px = self._last_radius
+        elif track.quality >= 0.5:
+            self.radius_px += self.radius_follow * (self._last_radius - self.radius_px)
 
 
 class TemplateTracker(_WindowedTracker):

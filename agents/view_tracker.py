@@ -5,13 +5,13 @@ tracked. Nothing here knows true positions or camera matrices: only pixels.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from agents.motion_detect import MotionDetectionError, detect_moving_object
-from agents.tracking import BlobTracker, ColourSpec, Track, search_windows, validate_image
+from agents.tracking import BallTracker, ColourSpec, Track, search_windows, validate_image
 from netfusion.scenario import HsvRange
 
 
@@ -81,19 +81,29 @@ def filled_outline(mask: np.ndarray) -> np.ndarray:
 
 
 class ColourCentroid:
-    """Centroid of every pixel of a colour in a window around the prediction: a thin, small
-    marker (the rim around the hole) falls apart into pieces, each too small to track alone.
-    quality is the pixel count against the first one; a sudden drop (occlusion) is LOST."""
+    """A small marker of a colour (the rim around the hole) in a window around the prediction.
+
+    Found by its contrast along its hue (`marker_contrast`): blur and distance mix the thin rim
+    with the cube around it, so that few or none of its pixels pass the colour box, and the
+    centroid of the few that do is off by pixels (3.6 px at 1 px blur, 2 m away, measured). Where
+    no contrast stands out, the centroid of every pixel in the colour box (filled outline), as a
+    thin marker falls apart into pieces too small to track alone. quality is the contrast mass
+    (or pixel count) against the first one; a sudden drop (occlusion) is LOST."""
 
     def __init__(self, spec: ColourSpec, window_px: int = 96, min_quality: float = 0.5,
                  min_pixels: int = 6) -> None:
         self.spec, self.window_px = spec, window_px
         self.min_quality, self.min_pixels = min_quality, min_pixels
         self.reference_px: float | None = None
+        self.reference_contrast: float | None = None
+        self._direction = hue_direction(spec)
 
     def update(self, image: np.ndarray, predicted: tuple[float, float] | None) -> Track:
         image = validate_image(image)
         predicted = predicted or self._locate(image)
+        by_contrast = self._by_contrast(image, predicted)
+        if by_contrast.ok or "ratio" in by_contrast.reason:
+            return by_contrast
         for x0, y0, x1, y1 in search_windows(image.shape, predicted, self.window_px):
             m = cv2.moments(filled_outline(self.spec.mask_bgr(image[y0:y1, x0:x1])), binaryImage=True)
             if m["m00"] >= self.min_pixels:
@@ -109,6 +119,22 @@ class ColourCentroid:
             self.reference_px = count
         return Track((x0 + m["m10"] / count, y0 + m["m01"] / count), quality, "ok")
 
+    def _by_contrast(self, image: np.ndarray, predicted: tuple[float, float] | None) -> Track:
+        for x0, y0, x1, y1 in search_windows(image.shape, predicted, self.window_px):
+            found = marker_contrast(image[y0:y1, x0:x1], self._direction)
+            if found is not None:
+                break
+        else:
+            return Track.lost("no contrast of the target's colour")
+        (cx, cy), mass = found
+        reference = self.reference_contrast or mass
+        quality = min(mass, reference) / max(mass, reference)
+        if quality < self.min_quality:
+            return Track.lost(f"target contrast ratio {quality:.2f} below {self.min_quality}")
+        if self.reference_contrast is None:
+            self.reference_contrast = mass
+        return Track((x0 + cx, y0 + cy), quality, "ok")
+
     def _locate(self, image: np.ndarray) -> tuple[float, float] | None:
         """Where the marker is in the whole frame: its pieces joined, the biggest group wins
         (stray pixels of the colour elsewhere stay out of the window)."""
@@ -118,6 +144,50 @@ class ColourCentroid:
             return None
         best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
         return float(centroids[best][0]), float(centroids[best][1])
+
+
+CONTRAST_SE_PX = 25
+"""The top-hat's disc: wider than the blurred marker (the rim with its hole, 8 to 24 px in the
+views a rig draws), narrower than the big regions around it (the cube's top, the table)."""
+MIN_CONTRAST = 25.0
+"""Least top-hat peak (grey levels along the marker's hue) that is a marker, not sensor noise."""
+
+
+def hue_direction(spec: ColourSpec) -> np.ndarray:
+    """The unit BGR direction of the spec's middle hue at full saturation, less its grey part."""
+    lo, hi = spec.hue_lo, spec.hue_hi + (180 if spec.hue_hi < spec.hue_lo else 0)
+    hue = round((lo + hi) / 2) % 180
+    bgr = cv2.cvtColor(np.uint8([[[hue, 255, 255]]]), cv2.COLOR_HSV2BGR)[0, 0].astype(np.float64)
+    chroma = bgr - bgr.mean()
+    return chroma / np.linalg.norm(chroma)
+
+
+def marker_contrast(window: np.ndarray, direction: np.ndarray) -> tuple[tuple[float, float], float] | None:
+    """Centre (px in the window) and mass of a small marker of the hue `direction` that blur has
+    mixed with its surroundings, or None.
+
+    Each pixel's chroma along the hue less its chroma off the hue (so that another vivid colour,
+    the red tool, scores low), and the white top-hat of that: what stands above its surroundings
+    in a structure smaller than CONTRAST_SE_PX. The weighted centroid of the top-hat's half-peak
+    blob around its maximum: blur spreads the marker's colour but keeps its centroid."""
+    bgr = window.astype(np.float32)
+    chroma = bgr - bgr.mean(axis=2, keepdims=True)
+    along = chroma @ direction.astype(np.float32)
+    off = np.sqrt(np.maximum((chroma * chroma).sum(axis=2) - along * along, 0.0))
+    score = along - off
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (CONTRAST_SE_PX, CONTRAST_SE_PX))
+    top = score - cv2.morphologyEx(score, cv2.MORPH_OPEN, disc)
+    peak = float(top.max())
+    if peak < MIN_CONTRAST:
+        return None
+    strong = (top > 0.5 * peak).astype(np.uint8)
+    _, labels = cv2.connectedComponents(strong, connectivity=8)
+    blob = labels == labels[np.unravel_index(int(np.argmax(top)), top.shape)]
+    weights = np.where(blob, top, 0.0).astype(np.float32)
+    m = cv2.moments(weights)
+    if m["m00"] <= 0:
+        return None
+    return (m["m10"] / m["m00"], m["m01"] / m["m00"]), float(m["m00"])
 
 
 @dataclass(frozen=True)
@@ -135,7 +205,7 @@ class ViewTracker:
         self.target_colour = target_colour
         self.window_px = window_px
         self._target = ColourCentroid(target_colour, window_px)
-        self._tool: BlobTracker | None = None
+        self._tool: BallTracker | None = None
         self._reference: np.ndarray | None = None
         self._target_at: tuple[float, float] | None = None
         self._tool_at: tuple[float, float] | None = None
@@ -151,25 +221,10 @@ class ViewTracker:
         self._target_at = target.position_px if target.ok else None
         if self._tool is None:
             return ViewTracks(self._discover(image), target)
-        tool = self._round_centre(image, self._tool.update(image, self._tool_at))
+        tool = self._tool.update(image, self._tool_at)
         if tool.ok:
             self._tool_at = tool.position_px
         return ViewTracks(tool, target)
-
-    def _round_centre(self, image: np.ndarray, track: Track) -> Track:
-        """A round tool's centre from its rim: the centroid of what is visible slides away from
-        whatever hides part of it (the wrist above a ball, in a view from above)."""
-        if not track.ok or self._tool is None or track.position_px is None:
-            return track
-        x, y = track.position_px
-        h, w = image.shape[:2]
-        half = self.window_px // 2
-        x0, y0 = max(0, int(x) - half), max(0, int(y) - half)
-        x1, y1 = min(w, int(x) + half + 1), min(h, int(y) + half + 1)
-        circle = visible_circle(self._tool.spec.mask_bgr(image[y0:y1, x0:x1]))
-        if circle is None:
-            return track
-        return replace(track, position_px=(x0 + circle[0], y0 + circle[1]))
 
     def _discover(self, image: np.ndarray) -> Track | None:
         """Compare with the reference frame; learn the tool's appearance once it has moved."""
@@ -182,9 +237,8 @@ class ViewTracker:
         except MotionDetectionError as e:
             self.search_reason = str(e)
             return None
-        self._tool = BlobTracker(learnt.spec, window=self.window_px,
-                                 expected_area_px=learnt.area_px)
+        self._tool = BallTracker(learnt.spec, window=self.window_px)
         self._reference = None
-        found = self._round_centre(image, Track(learnt.position_px, 1.0, "ok"))
-        self._tool_at = found.position_px
+        found = self._tool.update(image, learnt.position_px)
+        self._tool_at = found.position_px if found.ok else learnt.position_px
         return found

@@ -396,3 +396,56 @@ def test_frozen_input_detector() -> None:
     assert detector.update(noisy(blank(), 5.0, 2)) is False
     with pytest.raises(ValueError):
         FrozenInputDetector(frames=1)
+
+
+# --- rendered views nobody tuned: real PyBullet frames against the true projections ---------
+
+def _robust_bench():  # the bench's scene making and truth, one copy of it
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "bench" / "bench_tracking_robust.py"
+    spec = importlib.util.spec_from_file_location("bench_tracking_robust", path)
+    module = importlib.util.module_from_spec(spec)
+    assert spec.loader is not None
+    sys.modules[spec.name] = module  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_partly_hidden_ball_keeps_its_point_in_rendered_views() -> None:
+    """Views from above at growing elevation: the wrist hides up to about half the ball. The
+    point stays within 1.0 px of the projected centre (measured at most 0.47 px, where the
+    centroid of what is visible was 7 px off), quality falls and the noise grows with the
+    hidden share, and the track is kept. Rendering is deterministic (fixed seeds), so this
+    cannot fail by chance."""
+    bench = _robust_bench()
+    results = bench.measure_views(bench.occlusion_views((20.0, 35.0, 50.0)))
+    half = [r for r in results if r.occlusion <= 0.55]
+    assert len(half) >= 7 and max(r.occlusion for r in half) > 0.45
+    for r in half:
+        assert r.tool_error_px is not None, (r.camera, r.tool_reason)
+        assert r.tool_error_px < 1.0, r
+    by_share = sorted(half, key=lambda r: r.occlusion)
+    least, most = by_share[0], by_share[-1]
+    assert most.tool_quality < least.tool_quality - 0.2, (least, most)
+    assert most.tool_noise_px > least.tool_noise_px, (least, most)
+
+
+def test_target_found_through_blur_and_in_drawn_rigs() -> None:
+    """2 m in front with 2 px blur the target is found within 0.5 px at 50 deg elevation
+    (measured 0.32; before, it was not found at all past 1 px blur), and in three
+    rigs of four views drawn by netfusion.rigs within 1.2 px (measured at most 0.97). The tool, where it is
+    tracked in those rigs (some views see the ball hidden by more than 80 %: lost, rightly),
+    within 1.0 px (measured at most 0.41)."""
+    bench = _robust_bench()
+    blurred = bench.measure_views(bench.target_views((50.0,), (2.0,)))
+    assert blurred[0].target_error_px is not None and blurred[0].target_error_px < 0.5, blurred
+    rigs = bench.measure_views(bench.rig_cameras(range(3)))
+    for r in rigs:
+        assert r.target_error_px is not None and r.target_error_px < 1.2, r
+        if r.occlusion < 0.6:
+            assert r.tool_error_px is not None and r.tool_error_px < 1.0, r
+        if r.tool_error_px is None:
+            assert r.occlusion > 0.75, r
