@@ -73,10 +73,8 @@ def _algebraic(points: np.ndarray) -> tuple[float, float, float]:
 
 
 def _hull_points(points: np.ndarray) -> np.ndarray:
-    """The outline points on the convex hull: the rim and at most the occluder's corners."""
-    hull = cv2.convexHull(points.astype(np.float32))
-    inside = np.array([cv2.pointPolygonTest(hull, (float(x), float(y)), True) for x, y in points])
-    return points[inside < 0.75]
+    """The corners of the outline's convex hull: the rim and at most the occluder's corners."""
+    return cv2.convexHull(points.astype(np.float32)).reshape(-1, 2).astype(np.float64)
 
 
 def _span(angles: np.ndarray) -> float:
@@ -108,7 +106,10 @@ def fit_visible_circle(mask: np.ndarray, radius_hint: float | None = None) -> Ci
         if use.sum() < MIN_RIM_POINTS:
             return None
         J = np.c_[-dx[use] / dist[use], -dy[use] / dist[use], -np.ones(int(use.sum()))]
-        step, *_ = np.linalg.lstsq(J, -residual[use], rcond=None)
+        try:
+            step = np.linalg.solve(J.T @ J, -J.T @ residual[use])
+        except np.linalg.LinAlgError:
+            return None
         a, b, r = a + step[0], b + step[1], r + step[2]
         if not (np.all(np.isfinite((a, b, r))) and r > 1.0):
             return None

@@ -111,12 +111,9 @@ class ColourCentroid:
         else:
             return Track.lost("no pixel of the target's colour")
         count = m["m00"]
-        reference = self.reference_px or count
-        quality = min(count, reference) / max(count, reference)
+        quality = self._against_first("reference_px", count)
         if quality < self.min_quality:
             return Track.lost(f"target colour area ratio {quality:.2f} below {self.min_quality}")
-        if self.reference_px is None:
-            self.reference_px = count
         return Track((x0 + m["m10"] / count, y0 + m["m01"] / count), quality, "ok")
 
     def _by_contrast(self, image: np.ndarray, predicted: tuple[float, float] | None) -> Track:
@@ -127,13 +124,19 @@ class ColourCentroid:
         else:
             return Track.lost("no contrast of the target's colour")
         (cx, cy), mass = found
-        reference = self.reference_contrast or mass
-        quality = min(mass, reference) / max(mass, reference)
+        quality = self._against_first("reference_contrast", mass)
         if quality < self.min_quality:
             return Track.lost(f"target contrast ratio {quality:.2f} below {self.min_quality}")
-        if self.reference_contrast is None:
-            self.reference_contrast = mass
         return Track((x0 + cx, y0 + cy), quality, "ok")
+
+    def _against_first(self, name: str, amount: float) -> float:
+        """amount against the first one kept under `name`, as a ratio in (0, 1]; the first
+        acceptable amount becomes the reference."""
+        reference = getattr(self, name) or amount
+        quality = min(amount, reference) / max(amount, reference)
+        if getattr(self, name) is None and quality >= self.min_quality:
+            setattr(self, name, amount)
+        return quality
 
     def _locate(self, image: np.ndarray) -> tuple[float, float] | None:
         """Where the marker is in the whole frame: its pieces joined, the biggest group wins
@@ -147,8 +150,9 @@ class ColourCentroid:
 
 
 CONTRAST_SE_PX = 25
-"""The top-hat's disc: wider than the blurred marker (the rim with its hole, 8 to 24 px in the
-views a rig draws), narrower than the big regions around it (the cube's top, the table)."""
+"""The top-hat's square (separable, so cheap): wider than the blurred marker (the rim with its
+hole, 8 to 24 px in the views a rig draws), narrower than the big regions around it (the cube's
+top, the table)."""
 MIN_CONTRAST = 25.0
 """Least top-hat peak (grey levels along the marker's hue) that is a marker, not sensor noise."""
 
@@ -175,8 +179,8 @@ def marker_contrast(window: np.ndarray, direction: np.ndarray) -> tuple[tuple[fl
     along = chroma @ direction.astype(np.float32)
     off = np.sqrt(np.maximum((chroma * chroma).sum(axis=2) - along * along, 0.0))
     score = along - off
-    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (CONTRAST_SE_PX, CONTRAST_SE_PX))
-    top = score - cv2.morphologyEx(score, cv2.MORPH_OPEN, disc)
+    square = np.ones((CONTRAST_SE_PX, CONTRAST_SE_PX), np.uint8)
+    top = score - cv2.morphologyEx(score, cv2.MORPH_OPEN, square)
     peak = float(top.max())
     if peak < MIN_CONTRAST:
         return None
