@@ -1,17 +1,16 @@
 """The sim process: owns the world, publishes camera frames, executes robot moves, takes faults.
 
-The world is the scenario's backend: kinematic (feature frames) or PyBullet (rendered images,
-encoded, on `cam/<id>/frame`). Ground truth goes on its own key (`sim/truth`), for evaluation
-and recording only.
+The world is the scenario's backend, held through the one contract `sim.contract.World`:
+kinematic (feature frames) or PyBullet (rendered images, encoded, on `cam/<id>/frame`). Ground
+truth goes on its own key (`sim/truth`), for evaluation and recording only.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-import uuid
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, Union
+from typing import Any
 
 from agents.bounded import DropOldest, worth_logging
 from agents.clock import steady_ns
@@ -23,7 +22,6 @@ from protocol import (
     FaultAck,
     FaultCode,
     FaultError,
-    FaultLevel,
     FeatureFrame,
     InsertCommand,
     InsertResult,
@@ -34,13 +32,8 @@ from protocol import (
 from protocol.faults import effective, fault_params
 from protocol.image_codec import encode_image_frame
 from protocol.measurement import ImageFrame
+from sim.contract import EncodedFrame, Features, Observation, World
 from sim.kinematic import KinematicWorld
-
-if TYPE_CHECKING:
-    from sim.pybullet_backend import PybulletBackend
-
-World = Union[KinematicWorld, "PybulletBackend"]
-
 
 ANSWER_MIN_KEEP_S = 30.0
 """Executed moves' replies are kept at least this long (and twice the move deadline) for
@@ -55,18 +48,15 @@ class SimAgent:
 
     def __init__(self, io: AgentIO, world: World) -> None:
         self.io, self.world = io, world
-        self.rendered = not isinstance(world, KinematicWorld)
         self.lock = threading.Lock()
         # Every world call runs on the thread that serves the world: a GL context (EGL) renders
         # only on the thread it was made on, and a move must not block Zenoh's callbacks.
         self.jobs: DropOldest[tuple[Callable[[Request, Any], None], Request, Any]] = DropOldest(MAX_JOBS)
-        self.frame_seq = dict.fromkeys(world.cameras, 0)
+        self.frame_seq = dict.fromkeys(world.camera_ids, 0)
         self.corrections = 0
-        self.inserted = False
         # Executed moves' replies by command id, with the monotonic time they were made.
         self.answered: dict[str, tuple[float, dict[str, Any]]] = {}
         self.keep_answers_s = max(ANSWER_MIN_KEEP_S, 2 * world.scenario.contracts.move_timeout_ms / 1000)
-        self.world_id = uuid.uuid4().hex[:12]
         self.last_command = ""  # the last command the robot executed: ground truth names it
         self._script(0)
 
@@ -76,7 +66,7 @@ class SimAgent:
         self.io.serve(k.robot_insert(), InsertCommand, self._later(self.on_insert))
         # A fault put on the key is applied and logged; one asked (`inject`) is answered.
         self.io.subscribe(k.pattern("cam_fault"), CameraFault, self.on_fault)
-        for cam in self.world.cameras:  # one queryable per camera: nobody answers for another
+        for cam in self.world.camera_ids:  # one queryable per camera: nobody answers for another
             self.io.serve(k.cam_fault(cam), CameraFault, lambda request, f: self.on_fault(f, request))
         self.io.declare(self.io.session.liveliness().declare_token(k.alive("sim", self.io.id)))
 
@@ -115,6 +105,7 @@ class SimAgent:
             return
         with self.lock:
             ex = self.world.move(cmd.displacement_mm, now_s=now)
+            world_id = self.world.truth().world_id
             if ex.accepted:
                 self.last_command = cmd.command_id
                 if not cmd.test_move:
@@ -124,7 +115,7 @@ class SimAgent:
             self.io.log.warning("move %s %s", cmd.command_id, ex.reason)
         answer = dict(command_id=cmd.command_id, accepted=ex.accepted, reason=ex.reason,
                       executed_mm=ex.executed_mm, tcp_mm=ex.tcp_mm, settled_ns=steady_ns(),
-                      world_id=self.world_id, refusal=ex.refusal, retry_after_s=ex.retry_after_s)
+                      world_id=world_id, refusal=ex.refusal, retry_after_s=ex.retry_after_s)
         if ex.accepted:  # a refused move did nothing: sending it again is safe
             self.answered[cmd.command_id] = (time.monotonic(), answer)
         self.io.reply(query, MoveResult, **answer)
@@ -151,25 +142,19 @@ class SimAgent:
 
     def on_insert(self, query: Request, cmd: InsertCommand) -> None:
         with self.lock:
-            if isinstance(self.world, KinematicWorld):
-                inserted, reason, _ = self.world.insert()
-                depth = cmd.depth_mm if inserted else 0.0
-            else:
-                inserted, reason, depth = self.world.insert(
-                    depth_mm=cmd.depth_mm, force_n=cmd.max_force_n
-                )
-            self.inserted = inserted
+            out = self.world.insert(depth_mm=cmd.depth_mm, max_force_n=cmd.max_force_n)
             self.last_command = cmd.command_id
-            tcp = tuple(self.world.tcp)
-        self.io.log.info("insert %s: %s", cmd.command_id, reason)
+        self.io.log.info("insert %s: %s", cmd.command_id, out.reason)
         self.io.reply(
             query,
             InsertResult,
             command_id=cmd.command_id,
-            inserted=inserted,
-            reason=reason,
-            depth_mm=depth,
-            tcp_mm=tcp,
+            inserted=out.inserted,
+            reason=out.reason,
+            depth_mm=out.depth_mm,
+            tcp_mm=out.tcp_mm,
+            code=out.code,
+            peak_force_n=out.peak_force_n,
         )
         query.close()
         self.publish_truth()
@@ -178,12 +163,12 @@ class SimAgent:
     def on_fault(self, fault: CameraFault, request: Request | None = None) -> None:
         """Apply a camera fault, checked against the registry at this world's level; a fault
         asked as a query is answered with a FaultAck (applied, or refused with its code)."""
-        level = FaultLevel.IMAGE if self.rendered else FaultLevel.FEATURES
+        level = self.world.fault_level
         kind, params, cam = fault.fault, dict(fault.params), fault.camera_id
         applied: dict[str, float] = {}
         try:
             wrong_key = request is not None and request.key != self.io.keys.cam_fault(cam)
-            if cam not in self.world.cameras or wrong_key:
+            if cam not in self.world.camera_ids or wrong_key:
                 raise FaultError(FaultCode.WRONG_TARGET, f"camera {cam} is not this key's camera")
             settings = fault_params(kind, params, level)
             with self.lock:
@@ -199,66 +184,45 @@ class SimAgent:
             request.close()
 
     def publish_frames(self) -> None:
-        if self.rendered:
-            self._publish_images()
-        else:
-            self._publish_features()
-
-    def _publish_images(self) -> None:
-        """Render every camera (the world is still meanwhile) and publish the encoded frames."""
-        for cam in self.world.cameras:
+        """What every camera sees now (the world is still meanwhile), published as it came:
+        image features, or an encoded picture."""
+        for cam in self.world.camera_ids:
             with self.lock:
-                frame = self.world.encoded(cam)  # type: ignore[union-attr]
+                seen = self.world.observe(cam)
                 capture_ns = steady_ns()
                 seq = self.frame_seq[cam]
                 self.frame_seq[cam] += 1
-            if frame.data is None:
-                continue
-            header = self.io.make(
-                ImageFrame,
-                camera_id=cam,
-                frame_seq=seq,
-                capture_ns=capture_ns,
-                width=frame.width,
-                height=frame.height,
-                encoding=frame.encoding,
-            )
-            self.io.session.put(self.io.keys.cam_frame(cam), encode_image_frame(header, frame.data))
+            self._publish(seen, seq, capture_ns)
 
-    def _publish_features(self) -> None:
-        for cam, spec in self.world.specs.items():
-            with self.lock:
-                f = self.world.observe(cam)
-                seq = self.frame_seq[cam]
-                self.frame_seq[cam] += 1
-            if f is None:
-                continue
-            self.io.publish(
-                self.io.keys.cam_features(cam),
-                FeatureFrame,
-                camera_id=cam,
-                frame_seq=seq,
-                capture_ns=steady_ns(),
-                width=spec.width,
-                height=spec.height,
-                tool_px=f.tool_px,
-                target_px=f.target_px,
-            )
+    def _publish(self, seen: Observation | None, seq: int, capture_ns: int) -> None:
+        match seen:
+            case Features():
+                self.io.publish(self.io.keys.cam_features(seen.camera_id), FeatureFrame,
+                                camera_id=seen.camera_id, frame_seq=seq, capture_ns=capture_ns,
+                                width=seen.width, height=seen.height, tool_px=seen.tool_px,
+                                target_px=seen.target_px)
+            case EncodedFrame(data=bytes() as data):
+                header = self.io.make(ImageFrame, camera_id=seen.camera_id, frame_seq=seq,
+                                      capture_ns=capture_ns, width=seen.width,
+                                      height=seen.height, encoding=seen.encoding)
+                self.io.session.put(self.io.keys.cam_frame(seen.camera_id),
+                                    encode_image_frame(header, data))
+            case _:  # the camera delivered no frame
+                pass
 
     def publish_truth(self) -> None:
-        w = self.world
         with self.lock:
-            tcp, target, goal = tuple(w.tcp), tuple(w.target), tuple(w.goal_mm)
+            t = self.world.truth()
             command = self.last_command
         self.io.publish(
             self.io.keys.sim_truth(),
             Truth,
-            tcp_mm=tcp,
-            target_mm=target,
-            goal_mm=goal,
-            peg_inserted=self.inserted,
+            tcp_mm=t.tool_mm,
+            target_mm=t.target_mm,
+            goal_mm=t.goal_mm,
+            peg_inserted=t.peg_inserted,
             command_id=command,
-            world_id=self.world_id,
+            world_id=t.world_id,
         )
 
 
@@ -300,6 +264,5 @@ def run_sim(
             finally:
                 io.close()
     finally:
-        if not isinstance(world, KinematicWorld):
-            world.close()
+        world.close()
     return 0

@@ -50,7 +50,15 @@ from protocol.measurement import (
 )
 from protocol.presence import UnitDescription, UnitState
 from protocol.registry import BY_KIND, MESSAGE_TYPES, kind_of
-from protocol.robot import InsertCommand, InsertResult, MoveCommand, MoveRefusal, MoveResult, Truth
+from protocol.robot import (
+    InsertCode,
+    InsertCommand,
+    InsertResult,
+    MoveCommand,
+    MoveRefusal,
+    MoveResult,
+    Truth,
+)
 from protocol.schemas import PUBLISHED, model_for_key, schema_for, schema_name
 from protocol.telemetry import Event, EventKind, QueryLog, QueryReply, TaskResult, Telemetry
 
@@ -84,6 +92,7 @@ __all__ = [
     "ImageEncoding",
     "ImageFrame",
     "Inform",
+    "InsertCode",
     "InsertCommand",
     "InsertResult",
     "Keys",

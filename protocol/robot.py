@@ -18,6 +18,21 @@ class MoveRefusal(StrEnum):
     """The step or its end point breaks the safety envelope: sending it again cannot help."""
 
 
+class InsertCode(StrEnum):
+    """How a guarded insertion ended: the code decides, the reason explains."""
+
+    INSERTED = "inserted"
+    """The peg is in the hole (on its floor, or as deep as asked)."""
+    BLOCKED = "blocked"
+    """The contact force passed the guard before the peg entered: it struck the top."""
+    MISSED = "missed"
+    """The peg went as deep as asked without entering the hole (beside the target)."""
+    NOT_REACHED = "not_reached"
+    """The arm could not follow the descent (a joint limit) before the peg entered."""
+    REFUSED = "refused"
+    """Bad depth or force, or a descent leaving the workspace: nothing moved."""
+
+
 class MoveCommand(Message):
     """A Cartesian displacement of the TCP in the robot frame."""
 
@@ -65,6 +80,10 @@ class InsertResult(Message):
     reason: Reason
     depth_mm: float
     tcp_mm: Vec3
+    code: InsertCode | None = None
+    """How it ended; None only in messages recorded before insertions had codes."""
+    peak_force_n: NonNegFloat | None = None
+    """The largest contact force measured during the insertion (None: the world measures none)."""
 
 
 class Truth(Message):

@@ -8,6 +8,9 @@ from numbers import Real
 import numpy as np
 from numpy.typing import ArrayLike
 
+from protocol.robot import MoveRefusal
+from sim.contract import MoveAnswer, t3
+
 
 @dataclass(frozen=True)
 class SafetyEnvelope:
@@ -54,6 +57,15 @@ class SafetyEnvelope:
             return f"refused: goal {np.round(goal, 1).tolist()} mm is outside the workspace box"
         return ""
 
+    def insert_refusal(self, tcp_mm: ArrayLike, depth_mm: float, max_force_n: float) -> str:
+        """Why a guarded descent by depth_mm from tcp_mm must not start ('' if it may)."""
+        if not (np.isfinite(depth_mm) and np.isfinite(max_force_n) and depth_mm > 0
+                and max_force_n > 0):
+            return "refused: depth and force must be positive"
+        if not self.contains(np.asarray(tcp_mm, dtype=float) - (0.0, 0.0, depth_mm)):
+            return "refused: insertion would leave the workspace box"
+        return ""
+
     def rate_refusal(self, *, since_last_s: float) -> str:
         """Why a command this soon after the last executed one must not run ('' if it may)."""
         if since_last_s < 1.0 / self.max_rate_hz:
@@ -64,6 +76,20 @@ class SafetyEnvelope:
         """Why the move must not be executed ('' if it may). The rate comes first, as in the
         PyBullet backend (whose world checks the step), so both backends name the same limit."""
         return self.rate_refusal(since_last_s=since_last_s) or self.step_refusal(tcp_mm, displacement_mm)
+
+
+def rate_refused(envelope: SafetyEnvelope, tcp_mm: ArrayLike, since_last_s: float) -> MoveAnswer | None:
+    """The refusal of a move that comes too soon after the last one, with how long to wait."""
+    reason = envelope.rate_refusal(since_last_s=since_last_s)
+    if not reason:
+        return None
+    wait = max(1.0 / envelope.max_rate_hz - since_last_s, 0.0)
+    return MoveAnswer(False, reason, (0.0, 0.0, 0.0), t3(tcp_mm), MoveRefusal.RATE, wait)
+
+
+def limits_refused(reason: str, tcp_mm: ArrayLike) -> MoveAnswer:
+    """The refusal of a move that breaks the step or the box: it did nothing."""
+    return MoveAnswer(False, reason, (0.0, 0.0, 0.0), t3(tcp_mm), MoveRefusal.LIMITS)
 
 
 def _finite3(value: object) -> bool:

@@ -4,43 +4,18 @@ and each camera is a pinhole model reporting the tool's and target's image posit
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from netfusion.cameras import PinholeCamera
 from netfusion.scenario import CameraSpec, Scenario
-from protocol.robot import MoveRefusal
-from sim.envelope import SafetyEnvelope
+from protocol.faults import FaultLevel
+from protocol.robot import InsertCode
+from sim.contract import Features, GroundTruth, InsertAnswer, MoveAnswer, new_world_id, t3
+from sim.envelope import SafetyEnvelope, limits_refused, rate_refused
 from sim.feature_faults import FeatureFault, apply_fault
 
-
-@dataclass(frozen=True)
-class Executed:
-    """What a move did: the robot's odometry."""
-
-    accepted: bool
-    reason: str
-    executed_mm: tuple[float, float, float]
-    tcp_mm: tuple[float, float, float]
-    refusal: MoveRefusal | None = None
-    retry_after_s: float = 0.0
-
-
-def rate_refused(envelope: SafetyEnvelope, tcp_mm: np.ndarray, since_last_s: float) -> Executed | None:
-    """The refusal of a move that comes too soon after the last one, with how long to wait."""
-    reason = envelope.rate_refusal(since_last_s=since_last_s)
-    if not reason:
-        return None
-    wait = max(1.0 / envelope.max_rate_hz - since_last_s, 0.0)
-    return Executed(False, reason, (0.0, 0.0, 0.0), _t3(tcp_mm), MoveRefusal.RATE, wait)
-
-
-@dataclass(frozen=True)
-class Features:
-    camera_id: str
-    tool_px: tuple[float, float] | None
-    target_px: tuple[float, float] | None
+CLEARANCE_MM = 2.0
+"""How far off the hole's axis the kinematic peg still enters (the PyBullet peg's clearance)."""
 
 
 def camera_model(spec: CameraSpec) -> PinholeCamera:
@@ -57,43 +32,72 @@ def camera_model(spec: CameraSpec) -> PinholeCamera:
 
 
 class KinematicWorld:
-    """The robot, the target and the cameras of a scenario, with runtime feature faults."""
+    """The robot, the target and the cameras of a scenario, with runtime feature faults; a
+    `sim.contract.World`."""
+
+    fault_level = FaultLevel.FEATURES
 
     def __init__(self, scenario: Scenario, *, seed: int | None = None) -> None:
         self.scenario = scenario
-        self.rng = np.random.default_rng(scenario.seed if seed is None else seed)
         r = scenario.robot
         self.envelope = SafetyEnvelope(r.max_step_mm, r.workspace_min_mm, r.workspace_max_mm, r.max_rate_hz)
-        self.tcp = np.array(r.start_mm, dtype=float)
         self.target = np.array(scenario.target.position_mm, dtype=float)
         self.specs = {c.id: c for c in scenario.cameras}
         self.cameras = {c.id: camera_model(c) for c in scenario.cameras}
         self.faults: dict[str, FeatureFault] = {c.id: FeatureFault() for c in scenario.cameras}
-        self._last_move_s = -np.inf
+        self.reset(seed=seed)
+
+    @property
+    def camera_ids(self) -> tuple[str, ...]:
+        return tuple(self.cameras)
 
     @property
     def goal_mm(self) -> np.ndarray:
         return self.target + np.asarray(self.scenario.servo.goal_offset_mm)
 
-    def move(self, displacement_mm: object, *, now_s: float) -> Executed:
+    def reset(self, *, seed: int | None = None) -> GroundTruth:
+        """The tool back at the scenario's start, a new noise generator, a new world id."""
+        self.rng = np.random.default_rng(self.scenario.seed if seed is None else seed)
+        self.tcp = np.array(self.scenario.robot.start_mm, dtype=float)
+        self.peg_inserted = False
+        self.world_id = new_world_id()
+        self._last_move_s = -np.inf
+        return self.truth()
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+    def truth(self) -> GroundTruth:
+        return GroundTruth(self.world_id, t3(self.tcp), t3(self.target), t3(self.goal_mm),
+                           self.peg_inserted)
+
+    def move(self, displacement_mm: object, *, now_s: float) -> MoveAnswer:
         too_soon = rate_refused(self.envelope, self.tcp, now_s - self._last_move_s)
         if too_soon is not None:
             return too_soon
         reason = self.envelope.step_refusal(self.tcp, displacement_mm)
         if reason:
-            return Executed(False, reason, (0.0, 0.0, 0.0), _t3(self.tcp), MoveRefusal.LIMITS)
+            return limits_refused(reason, self.tcp)
         d = np.asarray(displacement_mm, dtype=float)
         self.tcp = self.tcp + d
         self._last_move_s = now_s
-        return Executed(True, "", _t3(d), _t3(self.tcp))
+        return MoveAnswer(True, "", t3(d), t3(self.tcp))
 
-    def insert(self, *, clearance_mm: float = 2.0) -> tuple[bool, str, float]:
+    def insert(self, *, depth_mm: float, max_force_n: float) -> InsertAnswer:
         """Kinematic stand-in for the guarded insertion: the peg enters where it is laterally
-        within the hole's clearance of the hole's axis; (inserted, reason, lateral offset mm)."""
+        within CLEARANCE_MM of the hole's axis, else it strikes the top; no force is measured
+        and the tool stays where it is."""
         offset = float(np.linalg.norm(self.tcp[:2] - self.target[:2]))
-        if offset <= clearance_mm:
-            return True, f"peg inserted ({offset:.2f} mm off the hole axis)", offset
-        return False, f"peg hit the top: {offset:.2f} mm off the hole axis", offset
+        self.peg_inserted = False
+        refusal = self.envelope.insert_refusal(self.tcp, depth_mm, max_force_n)
+        if refusal:
+            return InsertAnswer(InsertCode.REFUSED, refusal, 0.0, t3(self.tcp), offset)
+        if offset <= CLEARANCE_MM:
+            self.peg_inserted = True
+            return InsertAnswer(InsertCode.INSERTED, f"peg inserted ({offset:.2f} mm off the hole axis)",
+                                float(depth_mm), t3(self.tcp), offset)
+        return InsertAnswer(InsertCode.BLOCKED, f"peg hit the top: {offset:.2f} mm off the hole axis",
+                            0.0, t3(self.tcp), offset)
 
     def set_fault(self, camera_id: str, kind: str, params: dict[str, float]) -> None:
         if camera_id not in self.faults:
@@ -113,7 +117,7 @@ class KinematicWorld:
         if out is None:
             return None
         t, g = (_inside(x, spec) for x in out)
-        return Features(camera_id, t, g)
+        return Features(camera_id, spec.width, spec.height, t, g)
 
 
 def _inside(x: np.ndarray | None, spec: CameraSpec) -> tuple[float, float] | None:
@@ -122,6 +126,3 @@ def _inside(x: np.ndarray | None, spec: CameraSpec) -> tuple[float, float] | Non
         return None
     return (float(x[0]), float(x[1]))
 
-
-def _t3(v: np.ndarray) -> tuple[float, float, float]:
-    return (float(v[0]), float(v[1]), float(v[2]))

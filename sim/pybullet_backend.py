@@ -6,33 +6,20 @@ image-level faults, encoded as the scenario says.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from netfusion.scenario import CameraSpec, Scenario
-from protocol.robot import MoveRefusal
-from sim.envelope import SafetyEnvelope
+from protocol.faults import FaultLevel
+from sim.contract import EncodedFrame, GroundTruth, InsertAnswer, MoveAnswer, new_world_id, t3
+from sim.envelope import SafetyEnvelope, rate_refused
 from sim.image_faults import FaultInjector, ImageFault
-from sim.kinematic import Executed, rate_refused
 from sim.render import CameraConfig, Renderer, projected_box
 from sim.world import PybulletWorld, WorldConfig
 
 DEFAULT_FOV_DEG = 32.0
 OCCLUSION_PARTS = {"occlude_tool": "tool", "occlude_target": "target"}
-
-
-@dataclass(frozen=True)
-class EncodedFrame:
-    """One camera's encoded picture (None data: the camera delivered no frame)."""
-
-    camera_id: str
-    width: int
-    height: int
-    encoding: str
-    data: bytes | None
-    render_s: float
 
 
 def world_config(scenario: Scenario, seed: int | None = None) -> WorldConfig:
@@ -70,7 +57,10 @@ def camera_config(spec: CameraSpec) -> CameraConfig:
 
 
 class PybulletBackend:
-    """A scenario's PyBullet world for the sim agent; not thread-safe (the agent holds a lock)."""
+    """A scenario's PyBullet world for the sim agent, a `sim.contract.World`; not thread-safe
+    (the agent runs every call on one thread)."""
+
+    fault_level = FaultLevel.IMAGE
 
     def __init__(self, scenario: Scenario, *, seed: int | None = None) -> None:
         self.scenario = scenario
@@ -83,10 +73,29 @@ class PybulletBackend:
         self.renderer = Renderer(self.world.client, list(self.cameras.values()),
                                  self.world.render_backend, seed=base)
         self.injectors = {c: FaultInjector(base + i) for i, c in enumerate(self.cameras)}
+        self._fresh()
+
+    def _fresh(self) -> None:
+        self.world_id = new_world_id()
+        self.peg_inserted = False
         self._last_move_s = -np.inf
+
+    def reset(self, *, seed: int | None = None) -> GroundTruth:
+        """Target and arm placed anew from the config (jittered from seed when it randomises)."""
+        self.world.reset(self.world.config.seed if seed is None else seed)
+        self._fresh()
+        return self.truth()
 
     def close(self) -> None:
         self.world.close()
+
+    @property
+    def camera_ids(self) -> tuple[str, ...]:
+        return tuple(self.cameras)
+
+    def truth(self) -> GroundTruth:
+        return GroundTruth(self.world_id, t3(self.tcp), t3(self.target), t3(self.goal_mm),
+                           self.peg_inserted)
 
     @property
     def tcp(self) -> np.ndarray:
@@ -103,27 +112,23 @@ class PybulletBackend:
         """Where the peg tip should end before the insertion: above the hole by the hover height."""
         return self.target + np.array([0.0, 0.0, self.scenario.render.hover_mm])
 
-    def move(self, displacement_mm: object, *, now_s: float) -> Executed:
-        """Check the envelope's rate, then move (the world checks step and box); a move stopped
-        by contact or a joint limit is accepted with what it executed and why it stopped."""
+    def move(self, displacement_mm: object, *, now_s: float) -> MoveAnswer:
+        """Check the envelope's rate, then move (the world checks step and box)."""
         started = time.perf_counter()
-        too_soon = rate_refused(self.envelope, self.tcp, now_s - self._last_move_s)
+        too_soon = rate_refused(self.envelope, self.world.tcp_fk_mm(), now_s - self._last_move_s)
         if too_soon is not None:
             return too_soon
         out = self.world.move(displacement_mm)
-        if out.status == "refused":
-            return Executed(False, out.reason, (0.0, 0.0, 0.0), out.tcp_mm, MoveRefusal.LIMITS)
-        # The rate is counted from the end of a move: a rendered move takes a while itself.
-        self._last_move_s = now_s + (time.perf_counter() - started)
-        return Executed(True, out.reason, out.executed_mm, self.world.tcp_fk_mm())
+        if out.accepted:
+            # The rate is counted from the end of a move: a rendered move takes a while itself.
+            self._last_move_s = now_s + (time.perf_counter() - started)
+        return out
 
-    def insert(self, *, depth_mm: float, force_n: float) -> tuple[bool, str, float]:
-        """The force-guarded downward move: (inserted, reason, depth below the cube's top)."""
-        o = self.world.insert(depth_mm, force_n)
-        verdict = "peg inserted" if o.success else "peg not inserted"
-        reason = (f"{verdict} ({o.reason}; depth {o.depth_mm:.1f} mm, "
-                  f"{o.lateral_offset_mm:.2f} mm off the hole axis, peak {o.max_force_n:.1f} N)")
-        return o.success, reason, max(o.depth_mm, 0.0) if o.success else 0.0
+    def insert(self, *, depth_mm: float, max_force_n: float) -> InsertAnswer:
+        """The force-guarded downward move of the world."""
+        out = self.world.insert(depth_mm, max_force_n)
+        self.peg_inserted = out.inserted
+        return out
 
     def set_fault(self, camera_id: str, kind: str, params: dict[str, float]) -> ImageFault:
         """Apply a fault to a camera's pictures; FaultError when the registry refuses it."""
@@ -144,7 +149,7 @@ class PybulletBackend:
             box = projected_box(self.cameras[camera_id], outline)
         return injector.apply(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), box)
 
-    def encoded(self, camera_id: str) -> EncodedFrame:
+    def observe(self, camera_id: str) -> EncodedFrame:
         """Render and encode one camera's frame as the scenario says."""
         t0 = time.perf_counter()
         image = self.render(camera_id)
@@ -171,6 +176,3 @@ def encode_image(image: np.ndarray, encoding: str, jpeg_quality: int = 90) -> by
         raise ValueError(f"OpenCV could not encode a {encoding} image")
     return buf.tobytes()
 
-
-def _t3(v: np.ndarray) -> tuple[float, float, float]:
-    return (float(v[0]), float(v[1]), float(v[2]))

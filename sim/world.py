@@ -14,7 +14,9 @@ from typing import Literal
 import numpy as np
 import pybullet as p
 
-from sim.envelope import SafetyEnvelope
+from protocol.robot import InsertCode
+from sim.contract import InsertAnswer, MoveAnswer, t3
+from sim.envelope import SafetyEnvelope, limits_refused
 from sim.puma import N_JOINTS, TCP_LINK, PumaSpec, forward_kinematics, puma_urdf
 from sim.render import Backend, attach_renderer
 
@@ -42,8 +44,8 @@ def _vec3(values: tuple[float, float, float] | np.ndarray, what: str) -> np.ndar
 
 
 @dataclass(frozen=True)
-class TargetSpec:
-    """Target cube with a square hole whose inscribed radius is hole_radius_mm."""
+class CubeSpec:
+    """The target cube with a square hole whose inscribed radius is hole_radius_mm."""
 
     size_mm: float = 60.0
     hole_radius_mm: float = 8.0
@@ -53,9 +55,9 @@ class TargetSpec:
 
     def __post_init__(self) -> None:
         if not 0 < self.hole_radius_mm + self.rim_width_mm < self.size_mm / 2:
-            raise ValueError("TargetSpec: hole plus rim must fit inside the cube")
+            raise ValueError("CubeSpec: hole plus rim must fit inside the cube")
         if not 0 < self.rim_height_mm < self.hole_depth_mm < self.size_mm:
-            raise ValueError("TargetSpec: need 0 < rim height < hole depth < cube size")
+            raise ValueError("CubeSpec: need 0 < rim height < hole depth < cube size")
 
 
 @dataclass(frozen=True)
@@ -69,7 +71,7 @@ class WorldConfig:
     start_tcp_mm: tuple[float, float, float] = (470.0, -60.0, 240.0)
     start_jitter_mm: float = 0.0
     seed: int | None = None
-    target: TargetSpec = field(default_factory=TargetSpec)
+    cube: CubeSpec = field(default_factory=CubeSpec)
     puma: PumaSpec = field(default_factory=PumaSpec)
     envelope: SafetyEnvelope = DEFAULT_ENVELOPE
     ik_step_mm: float = 5.0
@@ -93,39 +95,6 @@ class WorldConfig:
                 raise ValueError(f"WorldConfig: {name} must be >= 0")
 
 
-MoveStatus = Literal["done", "stopped", "refused"]
-NOT_COMMANDED = (float("nan"),) * 3
-"""The commanded displacement of a refused move: it need not have been a vector at all."""
-
-
-@dataclass(frozen=True)
-class MoveOutcome:
-    """What a move command did: executed displacement and final TCP are the robot's odometry;
-    commanded_mm is NOT_COMMANDED (NaN) for a refused move."""
-
-    status: MoveStatus
-    commanded_mm: tuple[float, float, float]
-    executed_mm: tuple[float, float, float]
-    tcp_mm: tuple[float, float, float]
-    reason: str = ""
-
-
-@dataclass(frozen=True)
-class InsertOutcome:
-    """Result of a force-guarded downward move; depth is below the cube's top surface."""
-
-    success: bool
-    tip_mm: tuple[float, float, float]
-    depth_mm: float
-    lateral_offset_mm: float
-    max_force_n: float
-    reason: str
-
-
-def _t3(v: np.ndarray) -> tuple[float, float, float]:
-    return (float(v[0]), float(v[1]), float(v[2]))
-
-
 def _frame_boxes(inner: float, outer: float, z0: float, z1: float) -> list[tuple[np.ndarray, ...]]:
     """Four boxes (half extents, centre) forming a square frame between two half-widths."""
     hz, cz, w = (z1 - z0) / 2, (z0 + z1) / 2, (outer - inner) / 2
@@ -138,7 +107,7 @@ def _frame_boxes(inner: float, outer: float, z0: float, z1: float) -> list[tuple
     ]
 
 
-def target_boxes(spec: TargetSpec) -> list[tuple[np.ndarray, np.ndarray, bool]]:
+def target_boxes(spec: CubeSpec) -> list[tuple[np.ndarray, np.ndarray, bool]]:
     """Boxes (half extents m, centre m in the cube frame, is_rim) making the cube with its hole."""
     s, r = spec.size_mm * MM / 2, spec.hole_radius_mm * MM
     top, rim_w, rim_h = 2 * s, spec.rim_width_mm * MM, spec.rim_height_mm * MM
@@ -207,7 +176,7 @@ class PybulletWorld:
     def _build_target(self) -> int:
         cid = self.client
         shapes = []
-        for half, centre, is_rim in target_boxes(self.config.target):
+        for half, centre, is_rim in target_boxes(self.config.cube):
             col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
             vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half,
                                       rgbaColor=RIM_RGBA if is_rim else TARGET_RGBA,
@@ -237,7 +206,7 @@ class PybulletWorld:
         yaw = np.radians(cfg.target_yaw_deg + rng.uniform(-1, 1) * cfg.target_yaw_jitter_deg)
         start = np.asarray(cfg.start_tcp_mm) + rng.uniform(-1, 1, 3) * cfg.start_jitter_mm
         self._target_xy_m, self._target_yaw = xy * MM, float(yaw)
-        floor_half = target_boxes(cfg.target)[0][1][2]
+        floor_half = target_boxes(cfg.cube)[0][1][2]
         orn = p.getQuaternionFromEuler((0, 0, yaw))
         p.resetBasePositionAndOrientation(self.target, (*self._target_xy_m, floor_half), orn,
                                           physicsClientId=cid)
@@ -279,16 +248,16 @@ class PybulletWorld:
 
     def tcp_mm(self) -> tuple[float, float, float]:
         """Ground truth TCP (peg tip) in the robot frame."""
-        return _t3(self._tcp_m() / MM)
+        return t3(self._tcp_m() / MM)
 
     def tcp_fk_mm(self) -> tuple[float, float, float]:
         """TCP from the numpy DH model and the measured joint angles (what a controller knows)."""
-        return _t3(forward_kinematics(self.config.puma, self.joint_angles())[:3, 3] / MM)
+        return t3(forward_kinematics(self.config.puma, self.joint_angles())[:3, 3] / MM)
 
     def hole_mm(self) -> tuple[float, float, float]:
         """Ground truth centre of the hole opening (on the cube's top surface)."""
         return (float(self._target_xy_m[0] / MM), float(self._target_xy_m[1] / MM),
-                self.config.target.size_mm)
+                self.config.cube.size_mm)
 
     def outline_mm(self, part: Literal["tool", "target"]) -> np.ndarray:
         """Corner points (N x 3) of the tool (cube and peg tip) or of the target cube."""
@@ -302,7 +271,7 @@ class PybulletWorld:
             rot = np.reshape(p.getMatrixFromQuaternion(state[5]), (3, 3))
             return (np.asarray(local) @ rot.T + np.asarray(state[4])) / MM
         if part == "target":
-            h = self.config.target.size_mm / 2
+            h = self.config.cube.size_mm / 2
             c, s = np.cos(self._target_yaw), np.sin(self._target_yaw)
             corners = np.array([(x, y) for x in (-h, h) for y in (-h, h)]) @ [[c, s], [-s, c]]
             xy = corners + self._target_xy_m / MM
@@ -337,15 +306,16 @@ class PybulletWorld:
         spec = self.config.puma
         return bool(np.all(q >= spec.lower_rad) and np.all(q <= spec.upper_rad))
 
-    def move(self, displacement_mm: object) -> MoveOutcome:
+    def move(self, displacement_mm: object) -> MoveAnswer:
         """Move the TCP by a Cartesian displacement, peg kept pointing down; never raises.
-        The envelope's step and box are checked here; its rate is the caller's, who knows time."""
+        The envelope's step and box are checked here; its rate is the caller's, who knows time.
+        A move stopped by contact or a joint limit is accepted with what it executed and why it
+        stopped; the TCP answered is the controller's (forward kinematics of the joints)."""
         start = np.asarray(self.tcp_mm())
         refusal = self.config.envelope.step_refusal(start, displacement_mm)
         if refusal:
-            return MoveOutcome("refused", NOT_COMMANDED, (0.0, 0.0, 0.0), _t3(start), refusal)
+            return limits_refused(refusal, self.tcp_fk_mm())
         d = np.asarray(displacement_mm, dtype=float)
-        commanded = _t3(d)
         goal_m = (start + d) * MM
         n = max(1, int(np.ceil(np.linalg.norm(d) / self.config.ik_step_mm)))
         reason = ""
@@ -359,9 +329,7 @@ class PybulletWorld:
                 if np.linalg.norm(self._tcp_m() - goal_m) < 1e-6:
                     break
                 reason = self._step_towards(goal_m)
-        tcp = self._tcp_m() / MM
-        status: MoveStatus = "stopped" if reason else "done"
-        return MoveOutcome(status, commanded, _t3(tcp - start), _t3(tcp), reason)
+        return MoveAnswer(True, reason, t3(self._tcp_m() / MM - start), self.tcp_fk_mm())
 
     def _step_towards(self, waypoint_m: np.ndarray) -> str:
         q = self._ik(waypoint_m)
@@ -375,48 +343,65 @@ class PybulletWorld:
         points = p.getContactPoints(self.arm, self.target, physicsClientId=self.client)
         return float(sum(pt[9] for pt in points))
 
-    def insert(self, max_depth_mm: float, max_force_n: float) -> InsertOutcome:
+    def insert(self, max_depth_mm: float, max_force_n: float) -> InsertAnswer:
         """Force-guarded move straight down by up to max_depth_mm; stops at max_force_n."""
-        if not (np.isfinite(max_depth_mm) and np.isfinite(max_force_n)
-                and max_depth_mm > 0 and max_force_n > 0):
-            return self._insert_outcome(0.0, "refused: depth and force must be positive")
         start = np.asarray(self.tcp_mm())
+        refusal = self.config.envelope.insert_refusal(start, max_depth_mm, max_force_n)
+        if refusal:
+            return self._insert_answer(refusal, None, 0.0, 0)
         goal = start - (0.0, 0.0, max_depth_mm)
-        if not self.config.envelope.contains(goal):
-            return self._insert_outcome(0.0, "refused: insertion would leave the workspace box")
         n = int(np.ceil(max_depth_mm / self.config.insert_step_mm))
-        peak, reason = 0.0, "reached max depth"
+        peak, peak_step, steps, stop = 0.0, 0, 0, "reached max depth"
         for k in range(1, n + 1):
             q = self._ik((start + (goal - start) * k / n) * MM)
             if not self._within_limits(q):
-                reason = "stopped: joint limit"
+                stop = "stopped: joint limit"
                 break
             self._command(q)
             force = 0.0
             for _ in range(self.config.settle_steps // 4):
                 p.stepSimulation(physicsClientId=self.client)
+                steps += 1
                 force = self._contact_force()
-                peak = max(peak, force)
+                if force > peak:
+                    peak, peak_step = force, steps
                 if force > max_force_n:
                     break
             if force > max_force_n:
-                reason = f"stopped: contact force {force:.1f} N"
+                stop = f"stopped: contact force {force:.1f} N"
                 break
         # Hold where the peg is, so it does not keep pushing after the guarded move.
         self._command(self.joint_angles())
-        return self._insert_outcome(peak, reason)
+        return self._insert_answer(stop, stop.startswith("stopped: contact"), peak, peak_step)
 
-    def _insert_outcome(self, peak: float, reason: str) -> InsertOutcome:
+    def _insert_answer(self, stop: str, by_force: bool | None, peak: float,
+                       peak_step: int) -> InsertAnswer:
+        """Judge where the peg ended: in the hole when its whole section is within the opening
+        and it is below the top (by_force None: the descent was refused)."""
         tip = np.asarray(self.tcp_mm())
-        top = self.config.target.size_mm
         c, s = np.cos(self._target_yaw), np.sin(self._target_yaw)
         rel = tip[:2] - self._target_xy_m / MM
         local = np.array([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]])
-        depth = float(top - tip[2])
+        depth = float(self.config.cube.size_mm - tip[2])
         lateral = float(np.linalg.norm(rel))
         # The whole peg section must be within the opening; an edge resting on the rim can
         # dent the top by a fraction of a millimetre without being in the hole.
-        clearance = self.config.target.hole_radius_mm - self.config.puma.peg_radius / MM
+        clearance = self.config.cube.hole_radius_mm - self.config.puma.peg_radius / MM
         inside = bool(np.all(np.abs(local) <= clearance + CONTACT_TOLERANCE_MM))
-        success = depth > 0 and inside and not reason.startswith("refused")
-        return InsertOutcome(success, _t3(tip), depth, lateral, peak, reason)
+        if by_force is None:
+            code = InsertCode.REFUSED
+        elif depth > 0 and inside:
+            code = InsertCode.INSERTED
+        elif by_force:
+            code = InsertCode.BLOCKED
+        elif stop.endswith("joint limit"):
+            code = InsertCode.NOT_REACHED
+        else:
+            code = InsertCode.MISSED
+        verdict = "peg inserted" if code is InsertCode.INSERTED else "peg not inserted"
+        reason = stop if code is InsertCode.REFUSED else (
+            f"{verdict} ({stop}; depth {depth:.1f} mm, {lateral:.2f} mm off the hole axis, "
+            f"peak {peak:.1f} N at physics step {peak_step})")
+        in_depth = max(depth, 0.0) if code is InsertCode.INSERTED else 0.0
+        return InsertAnswer(code, reason, in_depth, self.tcp_fk_mm(), lateral,
+                            None if by_force is None else peak, peak_step or None)

@@ -6,6 +6,7 @@ import numpy as np
 import pybullet as p
 import pytest
 
+from protocol.robot import InsertCode, MoveRefusal
 from sim import render
 from sim.envelope import SafetyEnvelope
 from sim.image_faults import (
@@ -73,7 +74,7 @@ def test_move_is_accurate_and_reports_odometry(world: PybulletWorld, move: tuple
     before = np.asarray(world.tcp_mm())
     outcome = world.move(move)
     after = np.asarray(world.tcp_mm())
-    assert outcome.status == "done", outcome.reason
+    assert outcome.accepted and outcome.reason == "", outcome.reason
     assert np.linalg.norm(after - before - move) < 0.05
     assert np.allclose(outcome.executed_mm, after - before)
     assert np.allclose(outcome.tcp_mm, after)
@@ -95,7 +96,7 @@ def test_envelope_refuses_without_moving(world: PybulletWorld, command: object,
     world.reset()
     before = world.tcp_mm()
     outcome = world.move(command)
-    assert outcome.status == "refused"
+    assert not outcome.accepted and outcome.refusal is MoveRefusal.LIMITS
     assert outcome.reason.startswith("refused: ") and reason in outcome.reason
     assert outcome.executed_mm == (0.0, 0.0, 0.0)
     assert np.allclose(world.tcp_mm(), before, atol=1e-6)
@@ -108,7 +109,7 @@ def test_move_stops_at_a_joint_limit() -> None:
     with PybulletWorld(WorldConfig(puma=spec, start_tcp_mm=(500.0, -150.0, 250.0),
                                    renderer="tiny")) as w:
         outcome = w.move((0.0, 250.0, 0.0))
-        assert outcome.status == "stopped" and "joint limit" in outcome.reason
+        assert outcome.accepted and "joint limit" in outcome.reason
         assert 0 < outcome.executed_mm[1] < 250.0
         assert np.allclose(outcome.tcp_mm, w.tcp_mm())
 
@@ -128,31 +129,34 @@ def test_seeded_reset_randomises_reproducibly() -> None:
 def _above_hole(world: PybulletWorld, offset_x_mm: float) -> None:
     world.reset()
     goal = np.add(world.hole_mm(), (offset_x_mm, 0.0, 15.0))
-    assert world.move(goal - np.asarray(world.tcp_mm())).status == "done"
+    outcome = world.move(goal - np.asarray(world.tcp_mm()))
+    assert outcome.accepted and outcome.reason == "", outcome.reason
 
 
 def test_insertion_from_directly_above_succeeds(world: PybulletWorld) -> None:
     _above_hole(world, 0.0)
     outcome = world.insert(max_depth_mm=60.0, max_force_n=20.0)
-    assert outcome.success, outcome
+    assert outcome.code is InsertCode.INSERTED and outcome.inserted, outcome
     # The hole is 30 mm deep: the peg descends into it and stops on its floor.
     assert "contact force" in outcome.reason
-    assert outcome.depth_mm == pytest.approx(world.config.target.hole_depth_mm, abs=1.0)
+    assert outcome.depth_mm == pytest.approx(world.config.cube.hole_depth_mm, abs=1.0)
 
 
 def test_insertion_5mm_off_hits_the_top(world: PybulletWorld) -> None:
     _above_hole(world, 5.0)
     outcome = world.insert(max_depth_mm=60.0, max_force_n=20.0)
-    assert not outcome.success
+    assert outcome.code is InsertCode.BLOCKED and not outcome.inserted
     assert "contact force" in outcome.reason
-    assert outcome.depth_mm < 1.0
-    assert outcome.max_force_n > 20.0
+    assert outcome.depth_mm == 0.0
+    assert outcome.peak_force_n > 20.0
 
 
 def test_insertion_refuses_bad_arguments(world: PybulletWorld) -> None:
     world.reset()
-    assert "refused" in world.insert(float("nan"), 10.0).reason
-    assert "refused" in world.insert(10.0, -1.0).reason
+    for depth, force in ((float("nan"), 10.0), (10.0, -1.0), (500.0, 10.0)):
+        outcome = world.insert(depth, force)
+        assert outcome.code is InsertCode.REFUSED and outcome.reason.startswith("refused: ")
+        assert outcome.peak_force_n is None
 
 
 def _sphere_scene(backend: str) -> tuple[int, str]:
