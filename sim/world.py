@@ -31,6 +31,8 @@ HOME_Q = (0.0, np.pi / 4, -np.pi, 0.0, -np.pi / 4, 0.0)
 PEG_DOWN = p.getQuaternionFromEuler((np.pi, 0.0, 0.0))
 MM = 1e-3
 CONTACT_TOLERANCE_MM = 0.05
+WAYPOINT_STEPS = 6
+"""Physics steps between the guarded descent's waypoints (0.05 mm apart at 2 mm/s)."""
 DEFAULT_ENVELOPE = SafetyEnvelope(max_step_mm=300.0, workspace_min_mm=(200.0, -450.0, 5.0),
                                   workspace_max_mm=(850.0, 450.0, 650.0))
 """The default envelope: the table's reach in front of the arm, just above its top."""
@@ -78,14 +80,27 @@ class WorldConfig:
     time_step_s: float = 1 / 240
     position_gain: float = 0.5
     settle_steps: int = 120
-    insert_step_mm: float = 0.25
+    insert_speed_mm_s: float = 2.0
+    """Speed of the guarded descent: the force of the first contact's physics step grows with
+    it (measured on the shipped cell's cube: at most 23 N at 2 mm/s, 32 N at 3, 38 N at 4)."""
+    insert_push_factor: float = 1.5
+    """The motors of the descent can push down with at most this many times the guard: enough
+    to pass the guard and stop, too little to ram."""
+    insert_hold_torque_nm: float = 5.0
+    """The least motor torque of every joint during the descent, to hold the peg's posture."""
+    insert_stall_mm: float = 0.5
+    """In contact, a tip this far behind or beside its descending setpoint is blocked."""
+    insert_relax_steps: int = 60
+    """Physics steps after the stop that the force is still measured while the arm eases off."""
     gravity: float = 9.81
     renderer: Literal["auto", "egl", "tiny"] = "auto"
 
     def __post_init__(self) -> None:
         _vec3(self.start_tcp_mm, "start_tcp_mm")
         _vec3((*self.target_xy_mm, 0.0), "target_xy_mm")
-        positive = ("ik_step_mm", "time_step_s", "position_gain", "settle_steps", "insert_step_mm")
+        positive = ("ik_step_mm", "time_step_s", "position_gain", "settle_steps",
+                    "insert_speed_mm_s", "insert_push_factor", "insert_hold_torque_nm",
+                    "insert_stall_mm", "insert_relax_steps")
         for name in positive:
             if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
                 raise ValueError(f"WorldConfig: {name} must be positive")
@@ -340,29 +355,84 @@ class PybulletWorld:
         return ""
 
     def _contact_force(self) -> float:
-        points = p.getContactPoints(self.arm, self.target, physicsClientId=self.client)
-        return float(sum(pt[9] for pt in points))
+        """Magnitude of the total force (normal and friction) that everything in contact with
+        the arm exerts on it in the last physics step, in newtons."""
+        total = np.zeros(3)
+        for pt in p.getContactPoints(bodyA=self.arm, physicsClientId=self.client):
+            total += (pt[9] * np.asarray(pt[7]) + pt[10] * np.asarray(pt[11])
+                      + pt[12] * np.asarray(pt[13]))
+        return float(np.linalg.norm(total))
+
+    def _gravity_torques(self) -> list[float]:
+        """Joint torques that hold the arm against gravity where it is (inverse dynamics)."""
+        q = self.joint_angles().tolist()
+        zero = [0.0] * N_JOINTS
+        return list(p.calculateInverseDynamics(self.arm, q, zero, zero, physicsClientId=self.client))
+
+    def _push_limits(self, q: np.ndarray, push_n: float) -> tuple[np.ndarray, np.ndarray]:
+        """Motor torque limits (N m) with which the arm, gravity compensated, pushes down with at
+        most about push_n: the joint rates u of a unit downward TCP velocity (J u = -e_z) do
+        work tau . u = F_z at equilibrium, so limits m with sum m |u| <= push_n bound F_z; the
+        share is the least-norm one (m ~ |u|), each joint keeping insert_hold_torque_nm.
+        Also u itself (rad per metre of descent)."""
+        zero = [0.0] * N_JOINTS
+        lin, ang = p.calculateJacobian(self.arm, self.tcp_link, [0.0, 0.0, 0.0], q.tolist(), zero,
+                                       zero, physicsClientId=self.client)
+        u = np.linalg.lstsq(np.vstack([lin, ang]), [0, 0, -1, 0, 0, 0], rcond=None)[0]
+        share = push_n * np.abs(u) / float(u @ u)
+        limits = np.minimum(np.maximum(share, self.config.insert_hold_torque_nm),
+                            self.config.puma.max_torque_nm)
+        return limits, u
+
+    def _compliant_target(self, q: np.ndarray, qdot: np.ndarray, limits: np.ndarray) -> None:
+        """Drive the joints along q at rates qdot with force-limited motors (gravity is
+        _compliant_step's): the rates keep the descent's speed steady between waypoints."""
+        p.setJointMotorControlArray(self.arm, range(N_JOINTS), p.POSITION_CONTROL,
+                                    targetPositions=q, targetVelocities=qdot, forces=limits,
+                                    positionGains=[self.config.position_gain] * N_JOINTS,
+                                    velocityGains=[1.0] * N_JOINTS,
+                                    physicsClientId=self.client)
+
+    def _compliant_step(self) -> float:
+        """One physics step with gravity compensated (joint torques last one step); the contact
+        force it measured."""
+        p.setJointMotorControlArray(self.arm, range(N_JOINTS), p.TORQUE_CONTROL,
+                                    forces=self._gravity_torques(), physicsClientId=self.client)
+        p.stepSimulation(physicsClientId=self.client)
+        return self._contact_force()
 
     def insert(self, max_depth_mm: float, max_force_n: float) -> InsertAnswer:
-        """Force-guarded move straight down by up to max_depth_mm; stops at max_force_n."""
+        """Force-guarded move straight down by up to max_depth_mm at insert_speed_mm_s: a
+        compliant descent (gravity-compensated, force-limited motors) that stops at the first
+        physics step whose contact force exceeds max_force_n, or once, in contact, the tip is
+        held back from its setpoint. The force is measured at every physics step, the stop's
+        relaxation included; the peak and its step are reported."""
+        cfg = self.config
         start = np.asarray(self.tcp_mm())
-        refusal = self.config.envelope.insert_refusal(start, max_depth_mm, max_force_n)
+        refusal = cfg.envelope.insert_refusal(start, max_depth_mm, max_force_n)
         if refusal:
             return self._insert_answer(refusal, None, 0.0, 0)
-        goal = start - (0.0, 0.0, max_depth_mm)
-        n = int(np.ceil(max_depth_mm / self.config.insert_step_mm))
+        # A waypoint every WAYPOINT_STEPS physics steps: a new setpoint, an IK solution and
+        # the motor limits of that posture; the force is measured at every physics step.
+        step_mm = cfg.insert_speed_mm_s * cfg.time_step_s * WAYPOINT_STEPS
+        n = int(np.ceil(max_depth_mm / step_mm))
+        push_n = cfg.insert_push_factor * max_force_n
         peak, peak_step, steps, stop = 0.0, 0, 0, "reached max depth"
-        for k in range(1, n + 1):
-            q = self._ik((start + (goal - start) * k / n) * MM)
+        limits, _ = self._push_limits(self.joint_angles(), push_n)
+        goal_m = (start - (0.0, 0.0, max_depth_mm)) * MM
+        arrived = False
+        # The setpoint descends for n waypoints, then waits there for the arm to arrive.
+        for k in range(1, n + cfg.settle_steps // WAYPOINT_STEPS + 1):
+            q = self._ik((start - (0.0, 0.0, min(k * step_mm, max_depth_mm))) * MM)
             if not self._within_limits(q):
                 stop = "stopped: joint limit"
                 break
-            self._command(q)
-            force = 0.0
-            for _ in range(self.config.settle_steps // 4):
-                p.stepSimulation(physicsClientId=self.client)
+            limits, rates = self._push_limits(q, push_n)
+            descending = k * step_mm < max_depth_mm
+            self._compliant_target(q, rates * cfg.insert_speed_mm_s * MM * descending, limits)
+            for _ in range(WAYPOINT_STEPS):
+                force = self._compliant_step()
                 steps += 1
-                force = self._contact_force()
                 if force > peak:
                     peak, peak_step = force, steps
                 if force > max_force_n:
@@ -370,9 +440,26 @@ class PybulletWorld:
             if force > max_force_n:
                 stop = f"stopped: contact force {force:.1f} N"
                 break
-        # Hold where the peg is, so it does not keep pushing after the guarded move.
+            # A compliant arm held up by contact lags its setpoint (or is pushed aside) rather
+            # than pressing harder: that, in contact, is blocked too.
+            setpoint = start - (0.0, 0.0, min(k * step_mm, max_depth_mm))
+            lag = np.abs(self._tcp_m() / MM - setpoint)
+            if force > 0 and max(lag[2], np.hypot(lag[0], lag[1])) > cfg.insert_stall_mm:
+                stop = f"stopped: blocked by contact ({force:.1f} N)"
+                break
+            arrived = k >= n and np.linalg.norm(self._tcp_m() - goal_m) < 1e-5
+            if arrived:
+                break
+        # Ease off where the peg is (still measuring), then hold it there with the full motors.
+        self._compliant_target(self.joint_angles(), np.zeros(N_JOINTS), limits)
+        for _ in range(cfg.insert_relax_steps):
+            force = self._compliant_step()
+            steps += 1
+            if force > peak:
+                peak, peak_step = force, steps
         self._command(self.joint_angles())
-        return self._insert_answer(stop, stop.startswith("stopped: contact"), peak, peak_step)
+        blocked = stop.startswith(("stopped: contact", "stopped: blocked"))
+        return self._insert_answer(stop, blocked, peak, peak_step)
 
     def _insert_answer(self, stop: str, by_force: bool | None, peak: float,
                        peak_step: int) -> InsertAnswer:

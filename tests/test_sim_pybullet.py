@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pybullet as p
 import pytest
 
+from netfusion.scenario import load_scenario
 from protocol.robot import InsertCode, MoveRefusal
 from sim import render
+from sim.contract import InsertAnswer
 from sim.envelope import SafetyEnvelope
 from sim.image_faults import (
     OCCLUDER_GREY,
@@ -20,6 +24,7 @@ from sim.image_faults import (
     occluded,
 )
 from sim.puma import PumaSpec, forward_kinematics
+from sim.pybullet_backend import world_config
 from sim.render import (
     CameraConfig,
     Renderer,
@@ -29,7 +34,7 @@ from sim.render import (
     projected_box,
     six_cameras,
 )
-from sim.world import PybulletWorld, WorldConfig
+from sim.world import WAYPOINT_STEPS, PybulletWorld, WorldConfig
 
 
 @pytest.fixture(scope="module")
@@ -126,29 +131,87 @@ def test_seeded_reset_randomises_reproducibly() -> None:
         assert np.allclose(w.tcp_mm(), first[1], atol=1e-3)
 
 
+SHIPPED = load_scenario("pybullet")
+
+
+@pytest.fixture(scope="module")
+def shipped() -> PybulletWorld:
+    """The shipped rendered cell's world (its cube, start and envelope), not rendered."""
+    w = PybulletWorld(replace(world_config(SHIPPED), renderer="tiny"))
+    yield w
+    w.close()
+
+
 def _above_hole(world: PybulletWorld, offset_x_mm: float) -> None:
+    """The peg tip at the scenario's hover height over the hole, offset_x_mm off its axis."""
     world.reset()
-    goal = np.add(world.hole_mm(), (offset_x_mm, 0.0, 15.0))
-    outcome = world.move(goal - np.asarray(world.tcp_mm()))
-    assert outcome.accepted and outcome.reason == "", outcome.reason
+    goal = np.add(world.hole_mm(), (offset_x_mm, 0.0, SHIPPED.render.hover_mm))
+    for _ in range(3):  # the IK closes the remaining error in a move or two
+        outcome = world.move(goal - np.asarray(world.tcp_mm()))
+        assert outcome.accepted and outcome.reason == "", outcome.reason
+    assert np.linalg.norm(np.subtract(world.tcp_mm(), goal)) < 0.05
 
 
-def test_insertion_from_directly_above_succeeds(world: PybulletWorld) -> None:
-    _above_hole(world, 0.0)
-    outcome = world.insert(max_depth_mm=60.0, max_force_n=20.0)
+def _insert(world: PybulletWorld) -> InsertAnswer:
+    return world.insert(max_depth_mm=SHIPPED.insert_depth_mm, max_force_n=SHIPPED.insert_force_n)
+
+
+@pytest.mark.parametrize("offset_x_mm", [0.0, 1.5, -1.5])
+def test_a_peg_within_the_clearance_goes_in_gently(shipped: PybulletWorld,
+                                                   offset_x_mm: float) -> None:
+    """Centred, or 1.5 mm off (the clearance is 2 mm): the peg descends into the 30 mm hole and
+    stops on its floor by the force guard, never pressing more than twice the guard."""
+    _above_hole(shipped, offset_x_mm)
+    outcome = _insert(shipped)
     assert outcome.code is InsertCode.INSERTED and outcome.inserted, outcome
-    # The hole is 30 mm deep: the peg descends into it and stops on its floor.
-    assert "contact force" in outcome.reason
-    assert outcome.depth_mm == pytest.approx(world.config.cube.hole_depth_mm, abs=1.0)
+    assert "stopped: contact force" in outcome.reason or "blocked by contact" in outcome.reason
+    assert outcome.depth_mm == pytest.approx(shipped.config.cube.hole_depth_mm, abs=0.5)
+    assert 0 < outcome.peak_force_n <= 2 * SHIPPED.insert_force_n, outcome
+    assert outcome.peak_step is not None and outcome.peak_step > 0
+    # The peg still points straight down after the compliant descent.
+    state = p.getLinkState(shipped.arm, shipped.tcp_link, physicsClientId=shipped.client)
+    z_axis = np.reshape(p.getMatrixFromQuaternion(state[5]), (3, 3))[:, 2]
+    assert z_axis @ (0, 0, -1) > np.cos(np.radians(0.5))
 
 
-def test_insertion_5mm_off_hits_the_top(world: PybulletWorld) -> None:
-    _above_hole(world, 5.0)
-    outcome = world.insert(max_depth_mm=60.0, max_force_n=20.0)
-    assert outcome.code is InsertCode.BLOCKED and not outcome.inserted
-    assert "contact force" in outcome.reason
+@pytest.mark.parametrize("offset_x_mm", [10.0, -10.0, 5.0])
+def test_a_peg_off_the_hole_strikes_the_top_gently(shipped: PybulletWorld,
+                                                   offset_x_mm: float) -> None:
+    """10 mm off the axis (on the rim) or 5 mm (half over the opening): the peg strikes the top
+    and stops there, never pressing more than twice the guard."""
+    _above_hole(shipped, offset_x_mm)
+    outcome = _insert(shipped)
+    assert outcome.code is InsertCode.BLOCKED and not outcome.inserted, outcome
+    assert "stopped: contact force" in outcome.reason or "blocked by contact" in outcome.reason
     assert outcome.depth_mm == 0.0
-    assert outcome.peak_force_n > 20.0
+    assert shipped.tcp_mm()[2] > shipped.config.cube.size_mm - 0.5  # on the top, not beside
+    assert 0 < outcome.peak_force_n <= 2 * SHIPPED.insert_force_n, outcome
+
+
+class ForceLog(PybulletWorld):
+    """The shipped world, keeping every contact force it measures."""
+
+    def __init__(self) -> None:
+        self.forces: list[float] = []
+        super().__init__(replace(world_config(SHIPPED), renderer="tiny"))
+
+    def _contact_force(self) -> float:
+        force = super()._contact_force()
+        self.forces.append(force)
+        return force
+
+
+def test_the_peak_is_that_of_a_physics_step_not_of_a_waypoint() -> None:
+    """Every physics step of the descent is measured: the peak reported is the largest of them
+    and its step is the one that measured it, between two waypoints."""
+    with ForceLog() as w:
+        _above_hole(w, 10.0)
+        w.forces.clear()
+        outcome = _insert(w)
+    assert outcome.peak_force_n == max(w.forces)
+    assert outcome.peak_step == int(np.argmax(w.forces)) + 1
+    assert outcome.peak_step % WAYPOINT_STEPS != 0
+    assert w.forces[outcome.peak_step - 2] < outcome.peak_force_n
 
 
 def test_insertion_refuses_bad_arguments(world: PybulletWorld) -> None:
