@@ -14,7 +14,9 @@ from typing import Literal
 import numpy as np
 import pybullet as p
 
-from sim.envelope import SafetyEnvelope
+from protocol.robot import InsertCode
+from sim.contract import InsertAnswer, MoveAnswer, t3
+from sim.envelope import SafetyEnvelope, limits_refused
 from sim.puma import N_JOINTS, TCP_LINK, PumaSpec, forward_kinematics, puma_urdf
 from sim.render import Backend, attach_renderer
 
@@ -29,6 +31,8 @@ HOME_Q = (0.0, np.pi / 4, -np.pi, 0.0, -np.pi / 4, 0.0)
 PEG_DOWN = p.getQuaternionFromEuler((np.pi, 0.0, 0.0))
 MM = 1e-3
 CONTACT_TOLERANCE_MM = 0.05
+WAYPOINT_STEPS = 6
+"""Physics steps between the guarded descent's waypoints (0.05 mm apart at 2 mm/s)."""
 DEFAULT_ENVELOPE = SafetyEnvelope(max_step_mm=300.0, workspace_min_mm=(200.0, -450.0, 5.0),
                                   workspace_max_mm=(850.0, 450.0, 650.0))
 """The default envelope: the table's reach in front of the arm, just above its top."""
@@ -42,8 +46,8 @@ def _vec3(values: tuple[float, float, float] | np.ndarray, what: str) -> np.ndar
 
 
 @dataclass(frozen=True)
-class TargetSpec:
-    """Target cube with a square hole whose inscribed radius is hole_radius_mm."""
+class CubeSpec:
+    """The target cube with a square hole whose inscribed radius is hole_radius_mm."""
 
     size_mm: float = 60.0
     hole_radius_mm: float = 8.0
@@ -53,9 +57,9 @@ class TargetSpec:
 
     def __post_init__(self) -> None:
         if not 0 < self.hole_radius_mm + self.rim_width_mm < self.size_mm / 2:
-            raise ValueError("TargetSpec: hole plus rim must fit inside the cube")
+            raise ValueError("CubeSpec: hole plus rim must fit inside the cube")
         if not 0 < self.rim_height_mm < self.hole_depth_mm < self.size_mm:
-            raise ValueError("TargetSpec: need 0 < rim height < hole depth < cube size")
+            raise ValueError("CubeSpec: need 0 < rim height < hole depth < cube size")
 
 
 @dataclass(frozen=True)
@@ -69,21 +73,34 @@ class WorldConfig:
     start_tcp_mm: tuple[float, float, float] = (470.0, -60.0, 240.0)
     start_jitter_mm: float = 0.0
     seed: int | None = None
-    target: TargetSpec = field(default_factory=TargetSpec)
+    cube: CubeSpec = field(default_factory=CubeSpec)
     puma: PumaSpec = field(default_factory=PumaSpec)
     envelope: SafetyEnvelope = DEFAULT_ENVELOPE
     ik_step_mm: float = 5.0
     time_step_s: float = 1 / 240
     position_gain: float = 0.5
     settle_steps: int = 120
-    insert_step_mm: float = 0.25
+    insert_speed_mm_s: float = 2.0
+    """Speed of the guarded descent: the force of the first contact's physics step grows with
+    it (measured on the shipped cell's cube: at most 23 N at 2 mm/s, 32 N at 3, 38 N at 4)."""
+    insert_push_factor: float = 1.5
+    """The motors of the descent can push down with at most this many times the guard: enough
+    to pass the guard and stop, too little to ram."""
+    insert_hold_torque_nm: float = 5.0
+    """The least motor torque of every joint during the descent, to hold the peg's posture."""
+    insert_stall_mm: float = 0.5
+    """In contact, a tip this far behind or beside its descending setpoint is blocked."""
+    insert_relax_steps: int = 60
+    """Physics steps after the stop that the force is still measured while the arm eases off."""
     gravity: float = 9.81
     renderer: Literal["auto", "egl", "tiny"] = "auto"
 
     def __post_init__(self) -> None:
         _vec3(self.start_tcp_mm, "start_tcp_mm")
         _vec3((*self.target_xy_mm, 0.0), "target_xy_mm")
-        positive = ("ik_step_mm", "time_step_s", "position_gain", "settle_steps", "insert_step_mm")
+        positive = ("ik_step_mm", "time_step_s", "position_gain", "settle_steps",
+                    "insert_speed_mm_s", "insert_push_factor", "insert_hold_torque_nm",
+                    "insert_stall_mm", "insert_relax_steps")
         for name in positive:
             if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
                 raise ValueError(f"WorldConfig: {name} must be positive")
@@ -91,39 +108,6 @@ class WorldConfig:
         for name in jitters:
             if not np.isfinite(getattr(self, name)) or getattr(self, name) < 0:
                 raise ValueError(f"WorldConfig: {name} must be >= 0")
-
-
-MoveStatus = Literal["done", "stopped", "refused"]
-NOT_COMMANDED = (float("nan"),) * 3
-"""The commanded displacement of a refused move: it need not have been a vector at all."""
-
-
-@dataclass(frozen=True)
-class MoveOutcome:
-    """What a move command did: executed displacement and final TCP are the robot's odometry;
-    commanded_mm is NOT_COMMANDED (NaN) for a refused move."""
-
-    status: MoveStatus
-    commanded_mm: tuple[float, float, float]
-    executed_mm: tuple[float, float, float]
-    tcp_mm: tuple[float, float, float]
-    reason: str = ""
-
-
-@dataclass(frozen=True)
-class InsertOutcome:
-    """Result of a force-guarded downward move; depth is below the cube's top surface."""
-
-    success: bool
-    tip_mm: tuple[float, float, float]
-    depth_mm: float
-    lateral_offset_mm: float
-    max_force_n: float
-    reason: str
-
-
-def _t3(v: np.ndarray) -> tuple[float, float, float]:
-    return (float(v[0]), float(v[1]), float(v[2]))
 
 
 def _frame_boxes(inner: float, outer: float, z0: float, z1: float) -> list[tuple[np.ndarray, ...]]:
@@ -138,7 +122,7 @@ def _frame_boxes(inner: float, outer: float, z0: float, z1: float) -> list[tuple
     ]
 
 
-def target_boxes(spec: TargetSpec) -> list[tuple[np.ndarray, np.ndarray, bool]]:
+def target_boxes(spec: CubeSpec) -> list[tuple[np.ndarray, np.ndarray, bool]]:
     """Boxes (half extents m, centre m in the cube frame, is_rim) making the cube with its hole."""
     s, r = spec.size_mm * MM / 2, spec.hole_radius_mm * MM
     top, rim_w, rim_h = 2 * s, spec.rim_width_mm * MM, spec.rim_height_mm * MM
@@ -207,7 +191,7 @@ class PybulletWorld:
     def _build_target(self) -> int:
         cid = self.client
         shapes = []
-        for half, centre, is_rim in target_boxes(self.config.target):
+        for half, centre, is_rim in target_boxes(self.config.cube):
             col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
             vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half,
                                       rgbaColor=RIM_RGBA if is_rim else TARGET_RGBA,
@@ -237,7 +221,7 @@ class PybulletWorld:
         yaw = np.radians(cfg.target_yaw_deg + rng.uniform(-1, 1) * cfg.target_yaw_jitter_deg)
         start = np.asarray(cfg.start_tcp_mm) + rng.uniform(-1, 1, 3) * cfg.start_jitter_mm
         self._target_xy_m, self._target_yaw = xy * MM, float(yaw)
-        floor_half = target_boxes(cfg.target)[0][1][2]
+        floor_half = target_boxes(cfg.cube)[0][1][2]
         orn = p.getQuaternionFromEuler((0, 0, yaw))
         p.resetBasePositionAndOrientation(self.target, (*self._target_xy_m, floor_half), orn,
                                           physicsClientId=cid)
@@ -279,16 +263,16 @@ class PybulletWorld:
 
     def tcp_mm(self) -> tuple[float, float, float]:
         """Ground truth TCP (peg tip) in the robot frame."""
-        return _t3(self._tcp_m() / MM)
+        return t3(self._tcp_m() / MM)
 
     def tcp_fk_mm(self) -> tuple[float, float, float]:
         """TCP from the numpy DH model and the measured joint angles (what a controller knows)."""
-        return _t3(forward_kinematics(self.config.puma, self.joint_angles())[:3, 3] / MM)
+        return t3(forward_kinematics(self.config.puma, self.joint_angles())[:3, 3] / MM)
 
     def hole_mm(self) -> tuple[float, float, float]:
         """Ground truth centre of the hole opening (on the cube's top surface)."""
         return (float(self._target_xy_m[0] / MM), float(self._target_xy_m[1] / MM),
-                self.config.target.size_mm)
+                self.config.cube.size_mm)
 
     def outline_mm(self, part: Literal["tool", "target"]) -> np.ndarray:
         """Corner points (N x 3) of the tool (cube and peg tip) or of the target cube."""
@@ -302,7 +286,7 @@ class PybulletWorld:
             rot = np.reshape(p.getMatrixFromQuaternion(state[5]), (3, 3))
             return (np.asarray(local) @ rot.T + np.asarray(state[4])) / MM
         if part == "target":
-            h = self.config.target.size_mm / 2
+            h = self.config.cube.size_mm / 2
             c, s = np.cos(self._target_yaw), np.sin(self._target_yaw)
             corners = np.array([(x, y) for x in (-h, h) for y in (-h, h)]) @ [[c, s], [-s, c]]
             xy = corners + self._target_xy_m / MM
@@ -337,15 +321,16 @@ class PybulletWorld:
         spec = self.config.puma
         return bool(np.all(q >= spec.lower_rad) and np.all(q <= spec.upper_rad))
 
-    def move(self, displacement_mm: object) -> MoveOutcome:
+    def move(self, displacement_mm: object) -> MoveAnswer:
         """Move the TCP by a Cartesian displacement, peg kept pointing down; never raises.
-        The envelope's step and box are checked here; its rate is the caller's, who knows time."""
+        The envelope's step and box are checked here; its rate is the caller's, who knows time.
+        A move stopped by contact or a joint limit is accepted with what it executed and why it
+        stopped; the TCP answered is the controller's (forward kinematics of the joints)."""
         start = np.asarray(self.tcp_mm())
         refusal = self.config.envelope.step_refusal(start, displacement_mm)
         if refusal:
-            return MoveOutcome("refused", NOT_COMMANDED, (0.0, 0.0, 0.0), _t3(start), refusal)
+            return limits_refused(refusal, self.tcp_fk_mm())
         d = np.asarray(displacement_mm, dtype=float)
-        commanded = _t3(d)
         goal_m = (start + d) * MM
         n = max(1, int(np.ceil(np.linalg.norm(d) / self.config.ik_step_mm)))
         reason = ""
@@ -359,9 +344,7 @@ class PybulletWorld:
                 if np.linalg.norm(self._tcp_m() - goal_m) < 1e-6:
                     break
                 reason = self._step_towards(goal_m)
-        tcp = self._tcp_m() / MM
-        status: MoveStatus = "stopped" if reason else "done"
-        return MoveOutcome(status, commanded, _t3(tcp - start), _t3(tcp), reason)
+        return MoveAnswer(True, reason, t3(self._tcp_m() / MM - start), self.tcp_fk_mm())
 
     def _step_towards(self, waypoint_m: np.ndarray) -> str:
         q = self._ik(waypoint_m)
@@ -372,51 +355,140 @@ class PybulletWorld:
         return ""
 
     def _contact_force(self) -> float:
-        points = p.getContactPoints(self.arm, self.target, physicsClientId=self.client)
-        return float(sum(pt[9] for pt in points))
+        """Magnitude of the total force (normal and friction) that everything in contact with
+        the arm exerts on it in the last physics step, in newtons."""
+        total = np.zeros(3)
+        for pt in p.getContactPoints(bodyA=self.arm, physicsClientId=self.client):
+            total += (pt[9] * np.asarray(pt[7]) + pt[10] * np.asarray(pt[11])
+                      + pt[12] * np.asarray(pt[13]))
+        return float(np.linalg.norm(total))
 
-    def insert(self, max_depth_mm: float, max_force_n: float) -> InsertOutcome:
-        """Force-guarded move straight down by up to max_depth_mm; stops at max_force_n."""
-        if not (np.isfinite(max_depth_mm) and np.isfinite(max_force_n)
-                and max_depth_mm > 0 and max_force_n > 0):
-            return self._insert_outcome(0.0, "refused: depth and force must be positive")
+    def _gravity_torques(self) -> list[float]:
+        """Joint torques that hold the arm against gravity where it is (inverse dynamics)."""
+        q = self.joint_angles().tolist()
+        zero = [0.0] * N_JOINTS
+        return list(p.calculateInverseDynamics(self.arm, q, zero, zero, physicsClientId=self.client))
+
+    def _push_limits(self, q: np.ndarray, push_n: float) -> tuple[np.ndarray, np.ndarray]:
+        """Motor torque limits (N m) with which the arm, gravity compensated, pushes down with at
+        most about push_n: the joint rates u of a unit downward TCP velocity (J u = -e_z) do
+        work tau . u = F_z at equilibrium, so limits m with sum m |u| <= push_n bound F_z; the
+        share is the least-norm one (m ~ |u|), each joint keeping insert_hold_torque_nm.
+        Also u itself (rad per metre of descent)."""
+        zero = [0.0] * N_JOINTS
+        lin, ang = p.calculateJacobian(self.arm, self.tcp_link, [0.0, 0.0, 0.0], q.tolist(), zero,
+                                       zero, physicsClientId=self.client)
+        u = np.linalg.lstsq(np.vstack([lin, ang]), [0, 0, -1, 0, 0, 0], rcond=None)[0]
+        share = push_n * np.abs(u) / float(u @ u)
+        limits = np.minimum(np.maximum(share, self.config.insert_hold_torque_nm),
+                            self.config.puma.max_torque_nm)
+        return limits, u
+
+    def _compliant_target(self, q: np.ndarray, qdot: np.ndarray, limits: np.ndarray) -> None:
+        """Drive the joints along q at rates qdot with force-limited motors (gravity is
+        _compliant_step's): the rates keep the descent's speed steady between waypoints."""
+        p.setJointMotorControlArray(self.arm, range(N_JOINTS), p.POSITION_CONTROL,
+                                    targetPositions=q, targetVelocities=qdot, forces=limits,
+                                    positionGains=[self.config.position_gain] * N_JOINTS,
+                                    velocityGains=[1.0] * N_JOINTS,
+                                    physicsClientId=self.client)
+
+    def _compliant_step(self) -> float:
+        """One physics step with gravity compensated (joint torques last one step); the contact
+        force it measured."""
+        p.setJointMotorControlArray(self.arm, range(N_JOINTS), p.TORQUE_CONTROL,
+                                    forces=self._gravity_torques(), physicsClientId=self.client)
+        p.stepSimulation(physicsClientId=self.client)
+        return self._contact_force()
+
+    def insert(self, max_depth_mm: float, max_force_n: float) -> InsertAnswer:
+        """Force-guarded move straight down by up to max_depth_mm at insert_speed_mm_s: a
+        compliant descent (gravity-compensated, force-limited motors) that stops at the first
+        physics step whose contact force exceeds max_force_n, or once, in contact, the tip is
+        held back from its setpoint. The force is measured at every physics step, the stop's
+        relaxation included; the peak and its step are reported."""
+        cfg = self.config
         start = np.asarray(self.tcp_mm())
-        goal = start - (0.0, 0.0, max_depth_mm)
-        if not self.config.envelope.contains(goal):
-            return self._insert_outcome(0.0, "refused: insertion would leave the workspace box")
-        n = int(np.ceil(max_depth_mm / self.config.insert_step_mm))
-        peak, reason = 0.0, "reached max depth"
-        for k in range(1, n + 1):
-            q = self._ik((start + (goal - start) * k / n) * MM)
+        refusal = cfg.envelope.insert_refusal(start, max_depth_mm, max_force_n)
+        if refusal:
+            return self._insert_answer(refusal, None, 0.0, 0)
+        # A waypoint every WAYPOINT_STEPS physics steps: a new setpoint, an IK solution and
+        # the motor limits of that posture; the force is measured at every physics step.
+        step_mm = cfg.insert_speed_mm_s * cfg.time_step_s * WAYPOINT_STEPS
+        n = int(np.ceil(max_depth_mm / step_mm))
+        push_n = cfg.insert_push_factor * max_force_n
+        peak, peak_step, steps, stop = 0.0, 0, 0, "reached max depth"
+        limits, _ = self._push_limits(self.joint_angles(), push_n)
+        goal_m = (start - (0.0, 0.0, max_depth_mm)) * MM
+        arrived = False
+        # The setpoint descends for n waypoints, then waits there for the arm to arrive.
+        for k in range(1, n + cfg.settle_steps // WAYPOINT_STEPS + 1):
+            q = self._ik((start - (0.0, 0.0, min(k * step_mm, max_depth_mm))) * MM)
             if not self._within_limits(q):
-                reason = "stopped: joint limit"
+                stop = "stopped: joint limit"
                 break
-            self._command(q)
-            force = 0.0
-            for _ in range(self.config.settle_steps // 4):
-                p.stepSimulation(physicsClientId=self.client)
-                force = self._contact_force()
-                peak = max(peak, force)
+            limits, rates = self._push_limits(q, push_n)
+            descending = k * step_mm < max_depth_mm
+            self._compliant_target(q, rates * cfg.insert_speed_mm_s * MM * descending, limits)
+            for _ in range(WAYPOINT_STEPS):
+                force = self._compliant_step()
+                steps += 1
+                if force > peak:
+                    peak, peak_step = force, steps
                 if force > max_force_n:
                     break
             if force > max_force_n:
-                reason = f"stopped: contact force {force:.1f} N"
+                stop = f"stopped: contact force {force:.1f} N"
                 break
-        # Hold where the peg is, so it does not keep pushing after the guarded move.
+            # A compliant arm held up by contact lags its setpoint (or is pushed aside) rather
+            # than pressing harder: that, in contact, is blocked too.
+            setpoint = start - (0.0, 0.0, min(k * step_mm, max_depth_mm))
+            lag = np.abs(self._tcp_m() / MM - setpoint)
+            if force > 0 and max(lag[2], np.hypot(lag[0], lag[1])) > cfg.insert_stall_mm:
+                stop = f"stopped: blocked by contact ({force:.1f} N)"
+                break
+            arrived = k >= n and np.linalg.norm(self._tcp_m() - goal_m) < 1e-5
+            if arrived:
+                break
+        # Ease off where the peg is (still measuring), then hold it there with the full motors.
+        self._compliant_target(self.joint_angles(), np.zeros(N_JOINTS), limits)
+        for _ in range(cfg.insert_relax_steps):
+            force = self._compliant_step()
+            steps += 1
+            if force > peak:
+                peak, peak_step = force, steps
         self._command(self.joint_angles())
-        return self._insert_outcome(peak, reason)
+        blocked = stop.startswith(("stopped: contact", "stopped: blocked"))
+        return self._insert_answer(stop, blocked, peak, peak_step)
 
-    def _insert_outcome(self, peak: float, reason: str) -> InsertOutcome:
+    def _insert_answer(self, stop: str, by_force: bool | None, peak: float,
+                       peak_step: int) -> InsertAnswer:
+        """Judge where the peg ended: in the hole when its whole section is within the opening
+        and it is below the top (by_force None: the descent was refused)."""
         tip = np.asarray(self.tcp_mm())
-        top = self.config.target.size_mm
         c, s = np.cos(self._target_yaw), np.sin(self._target_yaw)
         rel = tip[:2] - self._target_xy_m / MM
         local = np.array([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]])
-        depth = float(top - tip[2])
+        depth = float(self.config.cube.size_mm - tip[2])
         lateral = float(np.linalg.norm(rel))
         # The whole peg section must be within the opening; an edge resting on the rim can
         # dent the top by a fraction of a millimetre without being in the hole.
-        clearance = self.config.target.hole_radius_mm - self.config.puma.peg_radius / MM
+        clearance = self.config.cube.hole_radius_mm - self.config.puma.peg_radius / MM
         inside = bool(np.all(np.abs(local) <= clearance + CONTACT_TOLERANCE_MM))
-        success = depth > 0 and inside and not reason.startswith("refused")
-        return InsertOutcome(success, _t3(tip), depth, lateral, peak, reason)
+        if by_force is None:
+            code = InsertCode.REFUSED
+        elif depth > 0 and inside:
+            code = InsertCode.INSERTED
+        elif by_force:
+            code = InsertCode.BLOCKED
+        elif stop.endswith("joint limit"):
+            code = InsertCode.NOT_REACHED
+        else:
+            code = InsertCode.MISSED
+        verdict = "peg inserted" if code is InsertCode.INSERTED else "peg not inserted"
+        reason = stop if code is InsertCode.REFUSED else (
+            f"{verdict} ({stop}; depth {depth:.1f} mm, {lateral:.2f} mm off the hole axis, "
+            f"peak {peak:.1f} N at physics step {peak_step})")
+        in_depth = max(depth, 0.0) if code is InsertCode.INSERTED else 0.0
+        return InsertAnswer(code, reason, in_depth, self.tcp_fk_mm(), lateral,
+                            None if by_force is None else peak, peak_step or None)
