@@ -252,7 +252,8 @@ def run_record(
         axis_offset_mm=axis,
         end_offset_mm=offset,
         hole_found=_found(axis if insert_peg else dist, found_mm),
-        peg_inserted=(truth is not None and truth.peg_inserted) if insert_peg else None,
+        # Any truth of the robot that served the task: the one at done precedes the insertion.
+        peg_inserted=out.peg_inserted if insert_peg else None,
         wall_time_s=out.wall_time_s,
         task_time_s=task.task_time_s,
         s_per_iteration=per_it,
@@ -308,8 +309,9 @@ class Summary:
     """Runs whose criterion fired with views that could not check each other."""
     beyond_3_sigma: int = 0
     """Runs whose criterion fired while ground truth lay beyond 3 sigma of the stated error."""
-    fired_beyond_3mm: int = 0
-    """Runs whose criterion fired while the tool was more than 3 mm from the goal."""
+    claimed_beyond_3mm: int = 0
+    """Runs whose criterion fired verified (claimed) while the tool was more than 3 mm from the
+    goal: what the servo must never do."""
 
 
 def _mean(values: Sequence[float | None]) -> float | None:
@@ -341,7 +343,7 @@ def summarise(records: Sequence[RunRecord], found_mm: float, total_wall_time_s: 
         criterion_fired=sum(r.criterion_fired for r in records),
         unverified=sum(r.criterion_fired and not r.verified for r in records),
         beyond_3_sigma=sum(r.beyond_3_sigma for r in records),
-        fired_beyond_3mm=sum(r.criterion_fired and (r.final_distance_mm or 0.0) > 3.0 for r in records),
+        claimed_beyond_3mm=sum(r.verified and (r.final_distance_mm or 0.0) > 3.0 for r in records),
     )
 
 

@@ -233,3 +233,28 @@ def test_random_rig_runs_hold_their_cameras_and_repeat_from_their_folder(tmp_pat
     assert again.success and again.recording is not None
     assert load_scenario(tmp_path / "again" / "scenario.yaml").cameras == plans[0].cameras
     _done_pixels_fit(again.recording, first)
+
+
+def test_a_peg_inserted_after_done_counts_and_the_stated_error_is_judged() -> None:
+    """The truth at done precedes the insertion: whether the peg went in is the cell's answer
+    (the robot's truths over the whole task), and 'beyond 3 sigma' compares ground truth at done
+    with the error the servo stated."""
+    from agents.cell_runner import CellOutcome
+    from agents.experiment import RecordedTask, RunPlan, run_record, summarise
+    from protocol import Truth
+
+    at_done = Truth(v=1, sender="sim", seq=1, stamp_ns=1, tcp_mm=(0.0, 0.0, 3.0),
+                    target_mm=(0.0, 0.0, 0.0), goal_mm=(0.0, 0.0, 0.0), peg_inserted=False)
+    plan = RunPlan(index=0, seed=1, start_mm=(0.0, 0.0, 0.0), target_mm=(0.0, 0.0, 0.0))
+    records = []
+    for sigma, verified in ((0.5, True), (2.0, False)):
+        out = CellOutcome(success=True, reason="criterion fired", iterations=5,
+                          final_distance_mm=3.0, wall_time_s=1.0, peg_inserted=True,
+                          code="inserted", sigma_mm=sigma, verified=verified)
+        task = RecordedTask(truth_at_done=at_done)
+        records.append(run_record(plan, out, at_done, task, insert_peg=True, found_mm=2.0))
+    assert [r.peg_inserted for r in records] == [True, True]
+    assert [r.beyond_3_sigma for r in records] == [True, False]
+    s = summarise(records, 2.0, 2.0)
+    assert (s.pegs_inserted, s.criterion_fired, s.unverified, s.beyond_3_sigma) == (2, 2, 1, 1)
+    assert s.claimed_beyond_3mm == 0  # 3.0 mm is not more than 3 mm

@@ -146,9 +146,10 @@ def _table(exp) -> str:
         "contractors (runs served): "
         + (", ".join(f"{u} {n}" for u, n in s.contractors.items()) or "none"),
         f"runs with a contract cancelled during the task: {s.runs_with_cancel} of {s.runs}",
-        f"criterion fired in {s.criterion_fired} of {s.runs} runs: {s.unverified} unverified "
-        f"(too few views left to check each other); ground truth beyond 3 sigma of the stated "
-        f"error in {s.beyond_3_sigma}, more than 3 mm from the goal in {s.fired_beyond_3mm}",
+        f"criterion fired in {s.criterion_fired} of {s.runs} runs, {s.unverified} of them "
+        f"unverified (each run's reason says why); ground truth beyond 3 sigma of the stated "
+        f"error in {s.beyond_3_sigma}; claimed (verified) while more than 3 mm from the goal in "
+        f"{s.claimed_beyond_3mm}",
     ]
     for r in exp.records:
         for c in r.cancelled:
