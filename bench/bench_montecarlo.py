@@ -1,44 +1,101 @@
-"""All of the paper's tables, vectorised, against the same filter driven run by run.
+"""`netfusion montecarlo` with its defaults, beside the same work done the slow ways, in one run.
 
-The vectorised Monte Carlo simulates every (estimator, camera count) once for the full
-iteration budget and reads all criteria off that history: 2 estimators x 2 and 3 cameras x the
-paper's five criteria (and netfusion's own) x 1000 runs. The baseline drives one FusionServo per
-run with the same cameras, noise and iteration budget (a criterion that never fires, so it does
-the same work) for a sample of runs per pass, timed in the same process and extrapolated.
+1. The command as a user runs it, `netfusion montecarlo --no-progress` (the paper's tables and the
+   camera defects, 1000 runs), as a process: wall and CPU seconds, once with `--workers 1` and once
+   with the default (one worker per usable CPU); both must print the same figures.
+2. Floor: every pass of that command simulated for the full iteration budget in this process
+   (what the command did before a run stopped once its criteria had fired); its figures must be
+   the same as those of the early-stopping passes.
+3. Floor of the vectorisation: the four table passes for the full budget against one FusionServo
+   per run with the same cameras, noise and budget (a criterion that never fires), timed for a
+   sample of runs per pass and extrapolated.
 
-Run from the repository root: PYTHONPATH=. python bench/bench_montecarlo.py [--runs N] [--sample N]
+`--hog` runs one busy-looping process beside all of it (a machine with one core taken).
+Run from the repository root: PYTHONPATH=. python bench/bench_montecarlo.py [--sample N] [--hog]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 
 from netfusion import Done, FusionServo, Observation
+from netfusion.cli import montecarlo as cli
 from netfusion.estimators import NetfusionEstimator, NetfusionFilterConfig, PaperEstimator, PaperFilterConfig
-from netfusion.montecarlo import MonteCarloConfig, paper_cameras, sweep
+from netfusion.montecarlo import (
+    MonteCarloConfig,
+    Pass,
+    Row,
+    evaluate,
+    paper_cameras,
+    run_passes,
+    simulate,
+    summarise,
+)
 from netfusion.servo import ServoConfig
-from netfusion.termination import PAPER_CRITERIA, Criterion, parse_criterion
+from netfusion.termination import Criterion
 
 FILTERS = {"paper": PaperFilterConfig(), "netfusion": NetfusionFilterConfig()}
 CAMERAS = (2, 3)
 
 
-def vectorised(config: MonteCarloConfig) -> tuple[float, float, dict[tuple[str, int], float]]:
-    """Wall and CPU seconds for all tables, and the mean final distance at the limit per pass."""
+def command(workers: int | None) -> tuple[float, float, list[dict]]:
+    """Wall and CPU seconds (its worker processes included) of the default command, and its rows."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "mc.json"
+        argv = [sys.executable, "-m", "netfusion.cli", "montecarlo", "--no-progress", "--json", str(out)]
+        argv += [] if workers is None else ["--workers", str(workers)]
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        started = time.perf_counter()
+        subprocess.run(argv, check=True, stdout=subprocess.DEVNULL)
+        wall = time.perf_counter() - started
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+        return wall, cpu, json.loads(out.read_text())["rows"]
+
+
+def default_passes() -> tuple[MonteCarloConfig, list[Pass]]:
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    plan = cli.plan(parser.parse_args([]))
+    return plan.config, plan.passes
+
+
+def full_budget(config: MonteCarloConfig, todo: list[Pass]) -> tuple[float, float, list[Row]]:
+    """Every pass simulated for the whole iteration budget, one after another."""
+    started, cpu = time.perf_counter(), time.process_time()
+    rows = []
+    for p in todo:
+        traj = simulate(p.estimator, config, cameras=p.cameras, defect=p.defect)
+        for name, crit in p.criteria.items():
+            o = evaluate(traj, crit)
+            rows.append(summarise(o, estimator=p.name, cameras=p.cameras, criterion=name, defect=p.defect))
+    return time.perf_counter() - started, time.process_time() - cpu, rows
+
+
+def tables_at_limit(config: MonteCarloConfig) -> tuple[float, dict[tuple[str, int], float]]:
+    """Wall seconds of the four table passes for the full budget, and their mean final distance."""
     estimators = {
         "paper": PaperEstimator(FILTERS["paper"]),
         "netfusion": NetfusionEstimator(FILTERS["netfusion"]),
     }
-    criteria = {c: parse_criterion(c) for c in (*PAPER_CRITERIA, "est1.5mm")}
-    criteria["limit"] = Criterion(max_iterations=config.max_iterations)
-    started, cpu = time.perf_counter(), time.process_time()
-    rows, _ = sweep(estimators, config, cameras=CAMERAS, criteria=criteria)
-    elapsed, cpu = time.perf_counter() - started, time.process_time() - cpu
-    at_limit = {(r.estimator, r.cameras): r.mean_distance_at_limit_mm for r in rows if r.criterion == "limit"}
-    return elapsed, cpu, at_limit
+    limit = {"limit": Criterion(max_iterations=config.max_iterations)}
+    todo = [Pass(n, e, J, "none", limit) for n, e in estimators.items() for J in CAMERAS]
+    started = time.perf_counter()
+    rows, _ = run_passes(config, todo)
+    seconds = time.perf_counter() - started
+    return seconds, {(r.estimator, r.cameras): r.mean_distance_at_limit_mm for r in rows}
 
 
 def one_run(name: str, cameras: int, config: MonteCarloConfig, rng: np.random.Generator) -> float:
@@ -68,36 +125,69 @@ def one_run(name: str, cameras: int, config: MonteCarloConfig, rng: np.random.Ge
         tool = np.clip(tool + np.asarray(command.displacement_mm), -config.workspace_mm, config.workspace_mm)
 
 
+def _bare(row: dict) -> dict:
+    return {k: v for k, v in row.items() if not k.startswith("paper_")}
+
+
+@contextmanager
+def hog(enabled: bool) -> Iterator[None]:
+    """One process that keeps a core busy while the block runs."""
+    if not enabled:
+        yield
+        return
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        yield
+    finally:
+        busy.kill()
+        busy.wait()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--runs", type=int, default=1000, help="runs per configuration")
-    parser.add_argument("--sample", type=int, default=8, help="runs per pass driven one by one")
+    parser.add_argument("--sample", type=int, default=8, help="runs per table pass driven one by one")
+    parser.add_argument("--hog", action="store_true", help="keep one core busy meanwhile")
     args = parser.parse_args()
-    config = MonteCarloConfig(runs=args.runs)
+    print(f"load average {os.getloadavg()[0]:.1f}; {cli._usable_cpus()} usable CPUs; hog: {args.hog}")
+    with hog(args.hog):
+        serial = command(1)
+        default = command(None)
+        config, todo = default_passes()
+        floor = full_budget(config, todo)
+        tables = tables_at_limit(config)
+        rng = np.random.default_rng(1)
+        per_run = {}
+        for name in FILTERS:
+            for cams in CAMERAS:
+                started = time.perf_counter()
+                final = [one_run(name, cams, config, rng) for _ in range(args.sample)]
+                per_run[(name, cams)] = ((time.perf_counter() - started) / args.sample, float(np.mean(final)))
 
-    seconds, cpu, limit_mm = vectorised(config)
-    passes = len(FILTERS) * len(CAMERAS)
+    same = serial[2] == default[2]
+    # The command's JSON rows carry the paper's figures too; the floor's rows are bare.
+    floor_rows = [_bare({k: cli._plain(v) for k, v in vars(r).items()}) for r in floor[2]]
+    own_rows = [_bare(r) for r in default[2]]
     print(
-        f"vectorised: {passes} passes (2 estimators x 2, 3 cameras) x {args.runs} runs x "
-        f"{len(PAPER_CRITERIA) + 1} criteria: {seconds:.2f} s wall, {cpu:.2f} s CPU "
-        "(CPU is the figure to trust on a shared machine)"
+        f"netfusion montecarlo (defaults: {len(todo)} passes, {config.runs} runs, tables and defects):\n"
+        f"  --workers 1:  {serial[0]:5.2f} s wall, {serial[1]:5.2f} s CPU\n"
+        f"  default:      {default[0]:5.2f} s wall, {default[1]:5.2f} s CPU "
+        f"(same figures as --workers 1: {same}); target <= 5 s wall"
     )
-
-    rng = np.random.default_rng(1)
-    per_run_total = 0.0
-    for name in FILTERS:
-        for cams in CAMERAS:
-            started = time.perf_counter()
-            final = [one_run(name, cams, config, rng) for _ in range(args.sample)]
-            per_run = (time.perf_counter() - started) / args.sample
-            per_run_total += per_run * args.runs
-            print(
-                f"  per-run loop {name:9s} {cams} cameras: {1e3 * per_run:6.1f} ms/run; final distance "
-                f"at the limit {np.mean(final):5.2f} mm ({args.sample} runs) vs "
-                f"{limit_mm[(name, cams)]:5.2f} mm vectorised"
-            )
-    print(f"per-run FusionServo loop, extrapolated to the same work: {per_run_total:.1f} s")
-    print(f"ratio: {per_run_total / seconds:.0f}x; target for the vectorised run: <= 3 s")
+    print(
+        f"floor: the same passes for the full budget, one process: {floor[0]:5.2f} s wall, "
+        f"{floor[1]:5.2f} s CPU "
+        f"(same figures: {floor_rows == own_rows})\n"
+        f"  ratio: {floor[0] / serial[0]:.1f}x (--workers 1), {floor[0] / default[0]:.1f}x (default)"
+    )
+    extrapolated = sum(seconds * config.runs for seconds, _ in per_run.values())
+    print(f"vectorised tables for the full budget (4 passes): {tables[0]:.2f} s wall")
+    for (name, cams), (seconds, final) in per_run.items():
+        print(
+            f"  per-run loop {name:9s} {cams} cameras: {1e3 * seconds:6.1f} ms/run; final distance at the "
+            f"limit {final:5.2f} mm ({args.sample} runs) vs {tables[1][(name, cams)]:5.2f} mm vectorised"
+        )
+    print(f"floor: per-run FusionServo loop, extrapolated to the same work: {extrapolated:.1f} s")
+    print(f"  ratio: {extrapolated / tables[0]:.0f}x")
 
 
 if __name__ == "__main__":

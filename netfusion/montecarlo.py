@@ -1,21 +1,22 @@
 """The paper's simulation (section 3), vectorised across runs: every run is a row of one array.
 
 The trajectory of a run does not depend on the termination criterion (a criterion only says
-when to stop), so each (estimator, cameras, defect) is simulated once for the full iteration
-budget and every criterion is read off the same history.
+when to stop), so each (estimator, cameras, defect) is simulated once and every criterion is read
+off the same history; a run is simulated only until the last of those criteria has fired.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from functools import partial
 from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from netfusion.cameras import ParallelCamera, PinholeCamera
-from netfusion.estimators import Estimator
+from netfusion.estimators import Estimator, FilterState
 from netfusion.iteration import iterate, learn
 from netfusion.termination import Criterion, fired
 from netfusion.views import Views
@@ -112,7 +113,11 @@ class Outcome:
 
 
 class _Eyes:
-    """The cameras with noise and one defective view, as the sensor units would report them."""
+    """The cameras with noise and one defective view, as the sensor units would report them.
+
+    Noise is drawn for all runs at every observation and kept for the runs asked about
+    (`rows`), so a run's draws do not depend on which other runs are still simulated.
+    """
 
     def __init__(
         self,
@@ -128,19 +133,25 @@ class _Eyes:
         self.seen = np.ones(len(cams), dtype=bool)
         if defect == "dead":
             self.seen[0] = False
+        var = np.full(len(cams), config.noise_var_px2)
+        if defect in ("noisy", "noisy-averaged"):
+            var[0] = config.defect_noise_var_px2
+        self._sd = np.sqrt(var)[None, :, None]
+        if defect == "noisy-averaged":
+            var[0] /= config.averaged_frames
+        self._sd_test_move = np.sqrt(var)[None, :, None]
 
-    def __call__(self, m: np.ndarray, *, test_move: bool) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(
+        self, m: np.ndarray, *, test_move: bool, rows: np.ndarray | slice = slice(None)
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Tool and target images (n, J, 2) of the runs `rows` (all by default), tool at m (n, 3)."""
         c = self.config
         tool = np.stack([cam.project(m) for cam in self.cams], axis=1)
-        target = self.goal_px
-        var = np.full(len(self.cams), c.noise_var_px2)
-        if self.defect in ("noisy", "noisy-averaged"):
-            var[0] = c.defect_noise_var_px2
-            if self.defect == "noisy-averaged" and test_move:
-                var[0] /= c.averaged_frames
-        sd = np.sqrt(var)[None, :, None]
-        tool = tool + sd * self.rng.standard_normal(tool.shape)
-        target = target + sd * self.rng.standard_normal(target.shape)
+        target = self.goal_px[rows]
+        sd = self._sd_test_move if test_move else self._sd
+        noise = self.rng.standard_normal((2, *self.goal_px.shape))  # the stream of two draws
+        tool = tool + sd * noise[0, rows]
+        target = target + sd * noise[1, rows]
         if self.defect == "same":
             tool[:, 0] = target[:, 0] = (320.0, 240.0)
         elif self.defect == "constant":
@@ -161,11 +172,18 @@ def simulate(
     defect: Defect = "none",
     seed: int | None = None,
     task: FixedTask | None = None,
+    stop_when: Iterable[Criterion] = (),
 ) -> Trajectories:
     """Run `config.runs` tasks at once for the full iteration budget.
 
     With `task`, every run has that task's cameras, start and goal, and only the noise is
     drawn (`cameras` must be its camera count); otherwise the paper's set-up is drawn.
+
+    With `stop_when`, a run is simulated only until every one of these criteria has fired or
+    reached its iteration limit; its later updates are nan (distance, metrics) and unblocked.
+    `evaluate` with any of these criteria then finds exactly what it finds on the full
+    trajectories: a run's figures do not depend on the others (its noise is drawn as if all
+    ran), and a criterion reads nothing after it first fires. Other criteria need the full run.
     """
     rng = np.random.default_rng(config.seed if seed is None else seed)
     N, K = config.runs, config.max_iterations
@@ -197,12 +215,15 @@ def simulate(
 
     state = estimator.initial((N,))
     shape = (N, K + 1)
-    out = {k: np.full(shape, np.nan) for k in ("image_motion_px", "move_mm", "estimate_mm", "sigma_mm")}
-    error = np.empty((N, K + 1, 3))
+    # The criteria's inputs, in one array so that a look at the last updates is one copy.
+    metrics = np.full((4, *shape), np.nan)
+    out = dict(zip(("image_motion_px", "move_mm", "estimate_mm", "sigma_mm"), metrics, strict=True))
+    error = np.full((N, K + 1, 3), np.nan)
     blocked = np.zeros((N, K + 1), dtype=bool)
     moved_xi: np.ndarray | None = None
     motion: np.ndarray | None = None
     zero_goal = np.zeros(3)
+    stops = _Stops(tuple(stop_when), N, K)
     for k in range(K + 1):
         it = iterate(
             estimator,
@@ -218,27 +239,83 @@ def simulate(
             max_step_mm=config.max_step_mm,
         )
         state, views = it.filter, it.views
-        error[:, k] = m - goal
-        blocked[:, k] = np.any(np.abs(m) >= config.workspace_mm, axis=-1)
-        out["image_motion_px"][:, k] = it.image_motion_px
-        out["estimate_mm"][:, k] = it.estimate_mm
-        out["sigma_mm"][:, k] = it.sigma_mm
+        error[stops.rows, k] = m - goal
+        blocked[stops.rows, k] = np.any(np.abs(m) >= config.workspace_mm, axis=-1)
+        out["image_motion_px"][stops.rows, k] = it.image_motion_px
+        out["estimate_mm"][stops.rows, k] = it.estimate_mm
+        out["sigma_mm"][stops.rows, k] = it.sigma_mm
         if k == K:
             break
+        going = stops.going(k, out, metrics)
+        if not going.any():
+            break
+        if np.count_nonzero(going) <= (1.0 - _DROP_SHARE) * len(going):
+            # Enough runs have finished to be worth copying the others' state out: simulate
+            # only those from here (finished runs kept a little longer cost a little work).
+            stops.keep(going)
+            m, goal, tool, command = m[going], goal[going], tool[going], it.command_mm[going]
+            state, views, seen = _take(state, going), _take(views, going), seen[going]
+        else:
+            command = it.command_mm
         # The robot stops at its workspace (which keeps the tool in front of every camera) and
         # reports what it executed, as a real robot's odometry would.
-        reached = np.clip(m + it.command_mm, -config.workspace_mm, config.workspace_mm)
+        reached = np.clip(m + command, -config.workspace_mm, config.workspace_mm)
         step, m = reached - m, reached
-        out["move_mm"][:, k + 1] = np.linalg.norm(step, axis=-1)
+        out["move_mm"][stops.rows, k + 1] = np.linalg.norm(step, axis=-1)
         moved_xi = step / config.test_move_mm
         prev = tool
-        tool, target = eyes(m, test_move=False)
+        tool, target = eyes(m, test_move=False, rows=stops.rows)
         motion = tool - prev
         views = learn(estimator, views, moved_xi=moved_xi, image_motion=motion, seen=seen, test_move=False)
         views = views.observe_target(target, seen)
+    # What finished runs did after they finished is not part of the result.
+    after = np.arange(K + 1) > stops.finished[:, None]
+    error[after] = np.nan
+    blocked[after] = False
+    metrics[:, after] = np.nan
     return Trajectories(
         distance_mm=np.linalg.norm(error, axis=-1), error_mm=error, blocked=blocked, **out
     )
+
+
+_DROP_SHARE = 0.1  # of the simulated runs; 0.05 to 0.2 cost the same on the default tables
+
+
+class _Stops:
+    """The runs still simulated (`rows`, full-run indices) and which of them each `stop_when`
+    criterion is done with, update by update (`simulate`)."""
+
+    def __init__(self, criteria: tuple[Criterion, ...], runs: int, max_iterations: int):
+        self.criteria = criteria
+        self.limits = [min(max_iterations, c.max_iterations) for c in criteria]
+        self.rows: np.ndarray | slice = slice(None)
+        self.done = np.zeros((len(criteria), runs), dtype=bool)  # of the runs simulated
+        self.finished = np.full(runs, max_iterations)  # per run, the last update it is needed for
+
+    def going(self, k: int, names: Iterable[str], metrics: np.ndarray) -> np.ndarray:
+        """After update k: which of the simulated runs some criterion still needs (all of them
+        without criteria); `metrics` (M, N, K+1) holds the criteria's inputs, named `names`."""
+        if not self.criteria:
+            return np.ones(self.done.shape[1], dtype=bool)
+        # The criteria look back at most three updates (d3: the last three moves).
+        window = dict(zip(names, metrics[:, self.rows, max(0, k - 2) : k + 1], strict=True))
+        going = np.zeros(self.done.shape[1], dtype=bool)
+        for done, crit, limit in zip(self.done, self.criteria, self.limits, strict=True):
+            done |= fired(crit, **window)[:, -1] | (k >= limit)
+            going |= ~done
+        now = self.finished[self.rows]
+        self.finished[self.rows] = np.where(going, now, np.minimum(now, k))
+        return going
+
+    def keep(self, going: np.ndarray) -> None:
+        """Simulate only the runs `going` of those simulated now."""
+        self.rows = np.arange(len(self.finished))[self.rows][going]
+        self.done = self.done[:, going]
+
+
+def _take(arrays: FilterState | Views, keep: np.ndarray) -> FilterState | Views:
+    """The same dataclass of per-run arrays, for the runs `keep` only."""
+    return type(arrays)(**{f.name: getattr(arrays, f.name)[keep] for f in fields(arrays)})
 
 
 def evaluate(trajectories: Trajectories, criterion: Criterion) -> Outcome:
@@ -300,6 +377,72 @@ def summarise(
     )
 
 
+@dataclass(frozen=True)
+class Pass:
+    """One simulation of a sweep: an estimator with a camera count and a defect, read with
+    every criterion."""
+
+    name: str
+    estimator: Estimator
+    cameras: int
+    defect: Defect
+    criteria: dict[str, Criterion]
+
+
+Results = tuple[list[Row], dict[tuple[str, int, str, str], Outcome]]
+Mapper = Callable[[Callable[[Pass], Results], Iterable[Pass]], Iterable[Results]]
+
+
+def passes(
+    estimators: dict[str, Estimator],
+    *,
+    cameras: Iterable[int],
+    criteria: dict[str, Criterion],
+    defects: Iterable[Defect] = ("none",),
+) -> list[Pass]:
+    """Every (estimator, cameras, defect), in the order of the tables."""
+    cameras, defects = list(cameras), list(defects)
+    return [
+        Pass(name, est, J, defect, criteria)
+        for name, est in estimators.items()
+        for J in cameras
+        for defect in defects
+    ]
+
+
+def run_pass(config: MonteCarloConfig, p: Pass) -> Results:
+    """Simulate one pass, each run only as long as some criterion needs it, and read every criterion."""
+    traj = simulate(p.estimator, config, cameras=p.cameras, defect=p.defect, stop_when=p.criteria.values())
+    rows: list[Row] = []
+    outcomes: dict[tuple[str, int, str, str], Outcome] = {}
+    for crit_name, crit in p.criteria.items():
+        o = evaluate(traj, crit)
+        outcomes[(p.name, p.cameras, crit_name, p.defect)] = o
+        rows.append(summarise(o, estimator=p.name, cameras=p.cameras, criterion=crit_name, defect=p.defect))
+    return rows, outcomes
+
+
+def run_passes(
+    config: MonteCarloConfig,
+    todo: Iterable[Pass],
+    *,
+    progress: Callable[[str], None] | None = None,
+    mapper: Mapper = map,
+) -> Results:
+    """All passes' rows and outcomes in the order given. Passes are independent (each draws
+    from its own generator, seeded alike), so `mapper` may run them anywhere, e.g. a process
+    pool's map, and the figures stay the same."""
+    rows: list[Row] = []
+    outcomes: dict[tuple[str, int, str, str], Outcome] = {}
+    todo = list(todo)
+    for p, (more_rows, more) in zip(todo, mapper(partial(run_pass, config), todo), strict=True):
+        rows += more_rows
+        outcomes |= more
+        if progress:
+            progress(f"{p.name} {p.cameras} cameras {p.defect}")
+    return rows, outcomes
+
+
 def sweep(
     estimators: dict[str, Estimator],
     config: MonteCarloConfig,
@@ -308,18 +451,8 @@ def sweep(
     criteria: dict[str, Criterion],
     defects: Iterable[Defect] = ("none",),
     progress: Callable[[str], None] | None = None,
-) -> tuple[list[Row], dict[tuple[str, int, str, str], Outcome]]:
+    mapper: Mapper = map,
+) -> Results:
     """Every (estimator, cameras, defect), each simulated once, read with every criterion."""
-    rows: list[Row] = []
-    outcomes: dict[tuple[str, int, str, str], Outcome] = {}
-    for name, est in estimators.items():
-        for J in cameras:
-            for defect in defects:
-                traj = simulate(est, config, cameras=J, defect=defect)
-                for crit_name, crit in criteria.items():
-                    o = evaluate(traj, crit)
-                    outcomes[(name, J, crit_name, defect)] = o
-                    rows.append(summarise(o, estimator=name, cameras=J, criterion=crit_name, defect=defect))
-                if progress:
-                    progress(f"{name} {J} cameras {defect}")
-    return rows, outcomes
+    todo = passes(estimators, cameras=cameras, criteria=criteria, defects=defects)
+    return run_passes(config, todo, progress=progress, mapper=mapper)

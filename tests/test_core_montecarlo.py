@@ -1,6 +1,6 @@
 """The paper's simulation findings and netfusion's targets, on the vectorised Monte Carlo.
 
-Tables use the paper's 1000 runs (about 0.7 s per estimator and camera count). The defect
+Tables use the paper's 1000 runs (under a second per estimator and camera count). The defect
 checks compare effects that differ by factors, so 300 runs leave them far from any boundary.
 """
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from netfusion.estimators import NetfusionEstimator, PaperEstimator
-from netfusion.montecarlo import MonteCarloConfig, Row, simulate, sweep
+from netfusion.montecarlo import MonteCarloConfig, Row, evaluate, simulate, sweep
 from netfusion.termination import PAPER_CRITERIA, parse_criterion
 
 CRITERIA = {c: parse_criterion(c) for c in (*PAPER_CRITERIA, "est1.5mm")}
@@ -104,6 +104,22 @@ def test_the_same_seed_gives_the_same_trajectories_and_another_seed_does_not() -
     c = simulate(ESTIMATORS["netfusion"], config, cameras=2, seed=5)
     np.testing.assert_array_equal(a.error_mm, b.error_mm)
     assert not np.array_equal(a.error_mm, c.error_mm)
+
+
+@pytest.mark.parametrize("name, cameras, defect", [("paper", 2, "none"), ("netfusion", 3, "noisy")])
+def test_runs_stopped_once_their_criteria_fired_give_the_same_outcomes(name, cameras, defect) -> None:
+    config = MonteCarloConfig(runs=200, max_iterations=80)
+    full = simulate(ESTIMATORS[name], config, cameras=cameras, defect=defect)
+    stopped = simulate(ESTIMATORS[name], config, cameras=cameras, defect=defect, stop_when=CRITERIA.values())
+    for criterion in CRITERIA.values():
+        a, b = evaluate(full, criterion), evaluate(stopped, criterion)
+        for field in ("terminated", "iterations", "error_mm", "blocked"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+    # ... and the runs were stopped: after the last criterion fired, nothing was simulated
+    last = np.max([evaluate(full, c).iterations for c in CRITERIA.values()], axis=0)
+    assert np.any(last < config.max_iterations)
+    after = np.arange(config.max_iterations + 1) > last[:, None]
+    assert np.all(np.isnan(stopped.distance_mm[after])) and not np.any(np.isnan(stopped.distance_mm[~after]))
 
 
 def test_parallel_noise_free_simulation_reaches_the_goal() -> None:

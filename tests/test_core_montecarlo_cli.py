@@ -46,6 +46,15 @@ def test_set_up_flags_reach_the_simulation(tmp_path: Path) -> None:
     assert {r["criterion"] for r in doc["rows"]} == {"5px"}  # est1.5mm belongs to netfusion
 
 
+def test_worker_processes_give_the_same_figures(tmp_path: Path) -> None:
+    docs = []
+    for workers in ("1", "2"):
+        out = tmp_path / f"mc{workers}.json"
+        assert main([*FAST, "--defects", "noisy,drift", "--workers", workers, "--json", str(out)]) == 0
+        docs.append(json.loads(out.read_text()))
+    assert docs[0]["rows"] == docs[1]["rows"]
+
+
 @pytest.mark.parametrize(
     "bad",
     [
@@ -57,6 +66,7 @@ def test_set_up_flags_reach_the_simulation(tmp_path: Path) -> None:
         ["--defects", "broken"],
         ["--paper-gain", "1.5"],
         ["--nf-gate", "-1"],
+        ["--workers", "0"],
     ],
 )
 def test_bad_flags_exit_2_with_a_message(bad: list[str], capsys: pytest.CaptureFixture[str]) -> None:

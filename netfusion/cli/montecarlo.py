@@ -8,10 +8,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
+import os
 import sys
 import time
-from collections.abc import Callable
-from dataclasses import asdict
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, get_args
 
@@ -27,7 +31,17 @@ from netfusion.estimators import (
     PaperFilterConfig,
     make_estimator,
 )
-from netfusion.montecarlo import DEFECTS, Defect, MonteCarloConfig, Outcome, Row, sweep
+from netfusion.montecarlo import (
+    DEFECTS,
+    Defect,
+    Mapper,
+    MonteCarloConfig,
+    Outcome,
+    Pass,
+    Row,
+    passes,
+    run_passes,
+)
 from netfusion.termination import PAPER_CRITERIA, parse_criterion
 
 ESTIMATORS = ("paper", "netfusion")
@@ -46,6 +60,12 @@ FILTER_FLAGS: tuple[tuple[str, type[BaseModel], str], ...] = (
     ("nf-misfit-limit", NetfusionFilterConfig, "misfit_limit"),
     ("nf-forgetting", NetfusionFilterConfig, "forgetting"),
 )
+
+
+def _usable_cpus() -> int:
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
 
 
 def _field_flag(parser: argparse._ArgumentGroup, model: type[BaseModel], name: str, flag: str) -> None:
@@ -84,6 +104,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--defects",
         default=",".join(DEFECTS),
         help="comma list of camera defects run with 3 cameras ('' for none): " + ", ".join(DEFECTS),
+    )
+    what.add_argument(
+        "--workers",
+        type=int,
+        default=_usable_cpus(),
+        metavar="N",
+        help="processes simulating passes at once; the figures do not depend on it "
+        "[default: the CPUs this process may use]",
     )
     filters = parser.add_argument_group("estimators")
     for flag, model, name in FILTER_FLAGS:
@@ -153,6 +181,17 @@ def _progress(total: int, enabled: bool) -> Callable[[str], None]:
     return step
 
 
+@contextmanager
+def _mapper(workers: int) -> Iterator[Mapper]:
+    """`map` over worker processes (forked where possible: they start with this one's modules)."""
+    if workers <= 1:
+        yield map
+        return
+    start = "fork" if "fork" in multiprocessing.get_all_start_methods() else None
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(start)) as pool:
+        yield pool.map
+
+
 def _figures(
     directory: Path,
     outcomes: dict[tuple[str, int, str, str], Outcome],
@@ -190,7 +229,20 @@ def _drawn(label: str, outcome: Outcome) -> tuple[str, np.ndarray]:
     return (f"{label} ({lost} diverged, not drawn)" if lost else label), outcome.error_mm[~outcome.blocked]
 
 
-def run(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class Plan:
+    """What a `netfusion montecarlo` command line asks for, ready to run."""
+
+    config: MonteCarloConfig
+    estimators: dict[str, Estimator]
+    cameras: list[int]
+    defects: list[Defect]
+    shown: list[str]  # criteria in the tables, in order
+    own: dict[str, str]  # estimator -> its criterion, for the defect table and figures
+    passes: list[Pass]
+
+
+def plan(args: argparse.Namespace) -> Plan:
     config: MonteCarloConfig = _model(MonteCarloConfig, args)
     estimators = _estimators(args)
     cameras = _cameras(args.cameras)
@@ -204,33 +256,40 @@ def run(args: argparse.Namespace) -> int:
     own_criteria = {c: parse_criterion(c, max_iterations=config.max_iterations) for c in own.values()}
     if args.plot:  # the figures show each estimator with its own criterion
         criteria = criteria | own_criteria
-    passes = len(estimators) * (len(cameras) + len(defects) + (3 not in cameras and bool(defects)))
-    progress = _progress(passes, not args.no_progress)
+    todo = passes(estimators, cameras=cameras, criteria=criteria)
+    for name, estimator in estimators.items() if defects else ():
+        # The defect table reads each estimator with its own criterion only, and so is it simulated.
+        todo += passes(
+            {name: estimator},
+            cameras=[3],
+            criteria={own[name]: own_criteria[own[name]]},
+            defects=[*(["none"] if 3 not in cameras else []), *defects],
+        )
+    shown = [n for n in names if n in criteria]
+    return Plan(config, estimators, cameras, defects, shown, own, todo)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.workers < 1:
+        raise ConfigError(f"--workers takes a count of processes, at least 1; got {args.workers}")
+    p = plan(args)
+    config, estimators, cameras, defects, own = p.config, p.estimators, p.cameras, p.defects, p.own
+    progress = _progress(len(p.passes), not args.no_progress)
 
     started = time.perf_counter()
-    rows, outcomes = sweep(estimators, config, cameras=cameras, criteria=criteria, progress=progress)
-    if defects:
-        more_rows, more = sweep(
-            estimators,
-            config,
-            cameras=[3],
-            criteria=own_criteria,
-            defects=[*(["none"] if 3 not in cameras else []), *defects],
-            progress=progress,
-        )
-        rows, outcomes = rows + more_rows, outcomes | more
+    with _mapper(min(args.workers, len(p.passes))) as mapper:
+        rows, outcomes = run_passes(config, p.passes, progress=progress, mapper=mapper)
     elapsed = time.perf_counter() - started
     rows = [report.with_paper(r) for r in rows]
 
-    shown = [n for n in names if n in criteria]
     print(
         f"netfusion montecarlo: {config.runs} runs per configuration, seed {config.seed}, "
         f"{config.camera_model} cameras, {elapsed:.1f} s\n"
     )
     if 2 in cameras:
-        print(report.table_1(rows, list(estimators), shown), end="\n\n")
+        print(report.table_1(rows, list(estimators), p.shown), end="\n\n")
     if cameras == [2, 3]:
-        print(report.table_2(rows, list(estimators), shown), end="\n\n")
+        print(report.table_2(rows, list(estimators), p.shown), end="\n\n")
     if defects:
         print(report.defects_table(rows, own, defects))
     if args.json:
