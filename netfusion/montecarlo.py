@@ -246,7 +246,7 @@ def simulate(
         out["sigma_mm"][stops.rows, k] = it.sigma_mm
         if k == K:
             break
-        going = stops.going(k, out, metrics)
+        going = stops.going(k, out.keys(), metrics)
         if not going.any():
             break
         if np.count_nonzero(going) <= (1.0 - _DROP_SHARE) * len(going):
@@ -278,7 +278,7 @@ def simulate(
     )
 
 
-_DROP_SHARE = 0.1  # of the simulated runs; 0.05 to 0.2 cost the same on the default tables
+_DROP_SHARE = 0.1  # of the simulated runs; 0.05 to 0.2 cost the same on the default command
 
 
 class _Stops:
