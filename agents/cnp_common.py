@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any, NamedTuple, TypeVar
 
 from protocol.base import Message, build
+from protocol.contract_net import FailureCode, RefuseCode
 from protocol.keys import check_id
 from protocol.telemetry import Event, EventKind
 
@@ -31,6 +32,19 @@ class Needs:
 
 BOTH = Needs()
 """The usual job: the camera must see the tool and the target."""
+
+
+class Refusal(NamedTuple):
+    """Why a unit cannot take (or go on with) work: the code decides, the reason explains."""
+
+    code: RefuseCode
+    reason: str
+
+    @property
+    def as_failure(self) -> FailureCode:
+        """The same shortfall met during a contract: a view's shortfalls (tracking, tool,
+        target) have one value in both enums; BUSY never ends a held contract."""
+        return FailureCode(self.code.value)
 
 
 def derive_id(*parts: str) -> str:
@@ -74,10 +88,17 @@ class Outbox:
         self.messages.append(msg)
         return msg
 
-    def log(self, kind: EventKind, unit_id: str | None = None, detail: str = "") -> None:
-        """Record an event for the manager's telemetry."""
+    def log(
+        self,
+        kind: EventKind,
+        unit_id: str | None = None,
+        detail: str = "",
+        code: RefuseCode | FailureCode | None = None,
+    ) -> None:
+        """Record an event for the manager's telemetry, with the code of the Refuse or Failure
+        it reports (if any)."""
         self.events.append(
-            Event(kind=kind, unit_id=unit_id, detail=detail, iteration=self.iteration)
+            Event(kind=kind, unit_id=unit_id, detail=detail, iteration=self.iteration, code=code)
         )
 
 

@@ -7,8 +7,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
-from agents.cnp_common import Needs
-from protocol.contract_net import Propose
+from agents.cnp_common import Needs, Refusal
+from protocol.contract_net import Propose, RefuseCode
 
 
 @dataclass(frozen=True)
@@ -27,11 +27,20 @@ class Evaluator(Protocol):
         ...
 
 
-def shortfall(sees_tool: bool, sees_target: bool, needs: Needs) -> str | None:
+_MISSING = {
+    ("tool",): RefuseCode.NO_TOOL,
+    ("target",): RefuseCode.NO_TARGET,
+    ("tool", "target"): RefuseCode.NO_TOOL_OR_TARGET,
+}
+
+
+def shortfall(sees_tool: bool, sees_target: bool, needs: Needs) -> Refusal | None:
     """Why a view with this visibility cannot serve `needs`, or None if it can."""
     wanted = (("tool", needs.tool, sees_tool), ("target", needs.target, sees_target))
-    missing = [name for name, needed, seen in wanted if needed and not seen]
-    return f"does not see the {' or the '.join(missing)}" if missing else None
+    missing = tuple(name for name, needed, seen in wanted if needed and not seen)
+    if not missing:
+        return None
+    return Refusal(_MISSING[missing], f"does not see the {' or the '.join(missing)}")
 
 
 @dataclass(frozen=True)
@@ -47,7 +56,7 @@ class QualityFirst:
             if why is None:
                 fit.append(bid)
             else:
-                unfit.append((bid, why))
+                unfit.append((bid, why.reason))
         fit.sort(key=_quality_key)
         unfit.sort(key=lambda pair: pair[0].unit_id)
         return Ranking(fit=tuple(fit), unfit=tuple(unfit))

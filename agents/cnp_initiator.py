@@ -20,6 +20,7 @@ from protocol.contract_net import (
     CallForProposals,
     Cancel,
     Failure,
+    FailureCode,
     Propose,
     Refuse,
     RejectProposal,
@@ -192,7 +193,7 @@ class ContractBook:
             out.log(EventKind.FAULT, reply.unit_id, f"second reply in {rnd.conversation_id}")
             return self._step(out, malformed_replies=self.malformed_replies + 1)
         if isinstance(reply, Refuse):
-            out.log(EventKind.REFUSE, reply.unit_id, reply.reason)
+            out.log(EventKind.REFUSE, reply.unit_id, reply.reason, reply.code)
             rnd = replace(rnd, refusals={**rnd.refusals, reply.unit_id: reply.reason})
         else:
             rnd = replace(rnd, bids={**rnd.bids, reply.unit_id: reply})
@@ -303,20 +304,25 @@ class ContractBook:
             return Step(self)
         return Step(replace(self, contracts={**self.contracts, unit_id: replace(held, failures=0)}))
 
-    def on_measure_failure(self, unit_id: str, reason: str, now_ns: int) -> Step:
-        """A measurement went unanswered or unusable; too many in a row cancel the contract."""
+    def on_measure_failure(
+        self, unit_id: str, reason: str, now_ns: int, code: FailureCode | None = None
+    ) -> Step:
+        """A measurement went unanswered or unusable; too many in a row cancel the contract.
+        `code` is the unit's Failure code, None where the unit sent no Failure (silence, or a
+        measurement without the target)."""
         out = self._outbox(now_ns)
         held = self.contracts.get(unit_id)
         if held is None or held.status is not ContractStatus.ACTIVE:
-            out.log(EventKind.FAILURE, unit_id, f"no active contract: {reason}")
+            out.log(EventKind.FAILURE, unit_id, f"no active contract: {reason}", code)
             return self._step(out)
         failures = held.failures + 1
         limit = self.terms.max_failures
-        out.log(EventKind.FAILURE, unit_id, f"{failures}/{limit}: {reason}")
+        out.log(EventKind.FAILURE, unit_id, f"{failures}/{limit}: {reason}", code)
         if failures < limit:
             counted = replace(held, failures=failures)
             return self._step(out, contracts={**self.contracts, unit_id: counted})
-        return self._end(held, out, EventKind.CANCEL, f"{limit} failures in a row: {reason}")
+        why = f"{limit} failures in a row: {reason}"
+        return self._end(held, out, EventKind.CANCEL, why, code=code)
 
     def on_failure(self, failure: Failure, now_ns: int) -> Step:
         """The contractor says it cannot go on: its contract ends (it needs no cancel)."""
@@ -324,9 +330,10 @@ class ContractBook:
         held = self.contracts.get(failure.unit_id)
         if held is None or held.contract_id != failure.contract_id:
             why = f"failure for no held contract: {failure.reason}"
-            out.log(EventKind.LATE, failure.unit_id, why)
+            out.log(EventKind.LATE, failure.unit_id, why, failure.code)
             return self._step(out, late_replies=self.late_replies + 1)
-        return self._end(held, out, EventKind.FAILURE, failure.reason, cancel=False)
+        return self._end(held, out, EventKind.FAILURE, failure.reason, cancel=False,
+                         code=failure.code)
 
     def on_misfit(self, unit_id: str, now_ns: int) -> Step:
         """The filter marked the unit's view faulty: cancel, and bar it until it rejoins."""
@@ -390,11 +397,17 @@ class ContractBook:
         return replace(self, awards=number, contracts={**self.contracts, bid.unit_id: held})
 
     def _end(
-        self, held: Contract, out: Outbox, kind: EventKind, reason: str, cancel: bool = True
+        self,
+        held: Contract,
+        out: Outbox,
+        kind: EventKind,
+        reason: str,
+        cancel: bool = True,
+        code: FailureCode | None = None,
     ) -> Step:
         if cancel:
             out.send(Cancel, contract_id=held.contract_id, unit_id=held.unit_id, reason=reason)
-        out.log(kind, held.unit_id, f"{held.contract_id} ended: {reason}")
+        out.log(kind, held.unit_id, f"{held.contract_id} ended: {reason}", code)
         rest = {u: c for u, c in self.contracts.items() if u != held.unit_id}
         return self._step(out, contracts=rest)
 

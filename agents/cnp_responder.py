@@ -10,7 +10,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
-from agents.cnp_common import BOTH, Needs, Outbox
+from agents.cnp_common import BOTH, Needs, Outbox, Refusal
 from agents.cnp_evaluator import shortfall
 from protocol.contract_net import (
     AcceptProposal,
@@ -18,8 +18,10 @@ from protocol.contract_net import (
     CallForProposals,
     Cancel,
     Failure,
+    FailureCode,
     Propose,
     Refuse,
+    RefuseCode,
     RejectProposal,
 )
 from protocol.keys import check_id
@@ -47,10 +49,10 @@ class Ability:
         if noise is not None and not (isinstance(noise, int | float) and 0 <= noise < math.inf):
             raise ValueError(f"noise_px must be a finite number >= 0 or None, got {noise!r}")
 
-    def cannot_serve(self, needs: Needs) -> str | None:
+    def cannot_serve(self, needs: Needs) -> Refusal | None:
         """Why this ability falls short of `needs`, or None if it is enough."""
         if not self.tracking_ok:
-            return "tracking is not healthy"
+            return Refusal(RefuseCode.TRACKING, "tracking is not healthy")
         return shortfall(self.sees_tool, self.sees_target, needs)
 
 
@@ -94,9 +96,13 @@ class ContractSide:
         out = self._outbox(now_ns)
         needs = Needs(tool=cfp.needs_tool, target=cfp.needs_target)
         why = self._busy(cfp.manager_id) or self.ability.cannot_serve(needs)
-        if why:
+        if why is not None:
             reply = out.send(
-                Refuse, conversation_id=cfp.conversation_id, unit_id=self.unit_id, reason=why
+                Refuse,
+                conversation_id=cfp.conversation_id,
+                unit_id=self.unit_id,
+                code=why.code,
+                reason=why.reason,
             )
             return replace(self, seq=out.seq), reply
         bid = out.send(
@@ -135,30 +141,36 @@ class ContractSide:
     ) -> tuple[ContractSide, Failure | None]:
         """None if the request may be measured for; else the Failure to answer with."""
         held = self.contract
+        why: tuple[FailureCode, str] | None
         if request.unit_id != self.unit_id:
-            why = f"addressed to {request.unit_id}, not {self.unit_id}"
+            why = FailureCode.WRONG_UNIT, f"addressed to {request.unit_id}, not {self.unit_id}"
         elif held is None:
-            why = f"no contract is held, not {request.contract_id}"
+            why = FailureCode.NOT_HELD, f"no contract is held, not {request.contract_id}"
         elif held.contract_id != request.contract_id:
-            why = f"contract {request.contract_id} is not held (holding {held.contract_id})"
+            why = (FailureCode.NOT_HELD,
+                   f"contract {request.contract_id} is not held (holding {held.contract_id})")
         else:
-            why = self.ability.cannot_serve(self.offers.get(held.conversation_id, BOTH))
+            short = self.ability.cannot_serve(self.offers.get(held.conversation_id, BOTH))
+            why = None if short is None else (short.as_failure, short.reason)
         if why is None:
             return self, None
         out = self._outbox(now_ns)
         failure = out.send(
-            Failure, contract_id=request.contract_id, unit_id=self.unit_id, reason=why
+            Failure, contract_id=request.contract_id, unit_id=self.unit_id, code=why[0],
+            reason=why[1],
         )
         return replace(self, seq=out.seq), failure
 
-    def report_failure(self, reason: str, now_ns: int) -> tuple[ContractSide, Failure | None]:
+    def report_failure(
+        self, code: FailureCode, reason: str, now_ns: int
+    ) -> tuple[ContractSide, Failure | None]:
         """Give up the contract over the unit's own failure; None if no contract is held."""
         held = self.contract
         if held is None:
             return self, None
         out = self._outbox(now_ns)
         failure = out.send(
-            Failure, contract_id=held.contract_id, unit_id=self.unit_id, reason=reason
+            Failure, contract_id=held.contract_id, unit_id=self.unit_id, code=code, reason=reason
         )
         return replace(self, seq=out.seq, contract=None), failure
 
@@ -170,7 +182,8 @@ class ContractSide:
             why = f"already contracted to {held.manager_id}"
         else:
             needs = self.offers.get(request.conversation_id, BOTH)
-            why = self.ability.cannot_serve(needs)
+            short = self.ability.cannot_serve(needs)
+            why = None if short is None else short.reason
         if why is not None:
             return self._answer(out, request, accepted=False, reason=why)
         # The same manager awarding anew means it has already dropped the older contract.
@@ -196,12 +209,12 @@ class ContractSide:
             return self
         return replace(self, contract=None)
 
-    def _busy(self, manager_id: str) -> str | None:
+    def _busy(self, manager_id: str) -> Refusal | None:
         # The own manager may bid anew: if it still held the contract it would ignore the bid.
         held = self.contract
         if held is None or held.manager_id == manager_id:
             return None
-        return f"already contracted ({held.contract_id} for {held.manager_id})"
+        return Refusal(RefuseCode.BUSY, f"already contracted ({held.contract_id} for {held.manager_id})")
 
     def _outbox(self, now_ns: int) -> Outbox:
         return Outbox(self.unit_id, self.seq, now_ns)

@@ -5,7 +5,7 @@ Responder (sensor unit): `ContractSide` with its current `Ability`.
 Bid evaluation: the `Evaluator` strategy, `QualityFirst` by default.
 """
 
-from agents.cnp_common import BOTH, Needs, derive_id
+from agents.cnp_common import BOTH, Needs, Refusal, derive_id
 from agents.cnp_evaluator import QUALITY_FIRST, Evaluator, QualityFirst, Ranking, shortfall
 from agents.cnp_initiator import (
     MISFIT_REASON,
@@ -33,6 +33,7 @@ __all__ = [
     "Needs",
     "QualityFirst",
     "Ranking",
+    "Refusal",
     "Round",
     "RoundResult",
     "Step",

@@ -9,6 +9,8 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
+from protocol.contract_net import FailureCode
+
 
 @dataclass(frozen=True)
 class Seen:
@@ -38,23 +40,36 @@ class Measurement:
     frame, so it does not shrink with the number of frames."""
 
 
-TOOL_UNKNOWN = "tool not found yet: it is found from its motion"
-"""The reason a unit gives before it has seen the tool move; the manager then moves the robot."""
+@dataclass(frozen=True)
+class Unmeasured:
+    """Why no honest measurement exists: the code the Failure carries, and its words."""
+
+    code: FailureCode
+    reason: str
+
+
+NO_FRAME = Unmeasured(FailureCode.NO_FRAME, "no frame newer than the request arrived in time")
+TOOL_LOST = Unmeasured(FailureCode.NO_TOOL, "lost track of the tool")
+TARGET_LOST = Unmeasured(FailureCode.NO_TARGET, "lost track of the target")
+TOOL_UNKNOWN = Unmeasured(FailureCode.TOOL_UNKNOWN, "tool not found yet: it is found from its motion")
+"""Before the unit has seen the tool move; the manager then moves the robot."""
+FROZEN_INPUT = Unmeasured(FailureCode.FROZEN, "frozen input: identical frames")
+"""The unit gives its contract up."""
 
 FROZEN_AFTER = 5  # identical consecutive frames that mean the input froze
 
 
-def measure(frames: list[Seen], *, want: int, needs_target: bool) -> Measurement | str:
-    """Average the newest `want` frames; a reason string where no honest measurement exists."""
+def measure(frames: list[Seen], *, want: int, needs_target: bool) -> Measurement | Unmeasured:
+    """Average the newest `want` frames; why not where no honest measurement exists."""
     if not frames:
-        return "no frame newer than the request arrived in time"
+        return NO_FRAME
     use = frames[-want:]
     tools = [f.tool_px for f in use if f.tool_px is not None]
     targets = [f.target_px for f in use if f.target_px is not None]
     if not tools:
-        return "lost track of the tool"
+        return TOOL_LOST
     if needs_target and not targets:
-        return "lost track of the target"
+        return TARGET_LOST
     last = use[-1]
     return Measurement(
         frame_seq=last.frame_seq,

@@ -18,7 +18,6 @@ from agents.bounded import DropOldest, LatestByKey, worth_logging
 from agents.clock import steady_ns
 from agents.cnp_common import derive_id, retender_wait_ms
 from agents.cnp_initiator import ContractBook, ContractStatus, Step, TenderTerms
-from agents.frames import TOOL_UNKNOWN
 from agents.runtime import AgentIO
 from agents.zenoh_session import NetworkConfig, open_session
 from netfusion.scenario import Scenario
@@ -31,6 +30,7 @@ from protocol import (
     Event,
     EventKind,
     Failure,
+    FailureCode,
     FusionStep,
     Inform,
     InsertCommand,
@@ -223,7 +223,8 @@ class ManagerAgent:
         }
 
     # --- measuring, fusing, moving ----------------------------------------------------------
-    def _measure(self, frames: int) -> tuple[dict[str, Observation], list[str]]:
+    def _measure(self, frames: int) -> tuple[dict[str, Observation], list[FailureCode | None]]:
+        """The active contractors' observations, and the failures' codes (None: no Failure)."""
         active = self._active()
         timeout_ms = self.terms.measure_timeout_ms
         requests = []
@@ -239,7 +240,7 @@ class ManagerAgent:
             requests.append((self.io.keys.sensor_measure(unit), req))
         answers = self.io.ask_many(requests, (Inform, Failure), timeout_s=timeout_ms / 1000, topic="measure")
         observations: dict[str, Observation] = {}
-        failures: list[str] = []
+        failures: list[FailureCode | None] = []
         for (unit, (_, camera)), got in zip(active.items(), answers, strict=True):
             now = steady_ns()
             informs = [m for _, m in got if isinstance(m, Inform)]
@@ -248,11 +249,14 @@ class ManagerAgent:
                 observations[camera] = Observation(m.tool_px, m.target_px, m.noise_px)
                 self.apply(self.book.on_measure_ok(unit))
                 continue
-            why = next((m.reason for _, m in got if isinstance(m, Failure)), None)
-            why = why or ("no target in the measurement" if informs else f"no reply in {timeout_ms} ms")
-            failures.append(why)
-            if why != TOOL_UNKNOWN:
-                self.apply(self.book.on_measure_failure(unit, why, now))
+            failure = next((m for _, m in got if isinstance(m, Failure)), None)
+            code: FailureCode | None = None
+            why = "no target in the measurement" if informs else f"no reply in {timeout_ms} ms"
+            if failure is not None:
+                code, why = failure.code, failure.reason
+            failures.append(code)
+            if code is not FailureCode.TOOL_UNKNOWN:  # not yet found: the reveal move shows it
+                self.apply(self.book.on_measure_failure(unit, why, now, code))
         return observations, failures
 
     def _reveal_tool(self) -> str | None:
@@ -419,7 +423,7 @@ class ManagerAgent:
             frames = self.scenario.frames_for(self.servo.phase)
             observations, failures = self._measure(frames)
             if len(observations) < MIN_CONTRACTORS:
-                if TOOL_UNKNOWN in failures and self.steps == 0 and self.reveals < MAX_REVEALS:
+                if FailureCode.TOOL_UNKNOWN in failures and self.steps == 0 and self.reveals < MAX_REVEALS:
                     error = self._reveal_tool()
                     if error:
                         return self._end(False, TaskCode.ROBOT_FAILED, error)

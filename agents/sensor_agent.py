@@ -17,7 +17,18 @@ import zenoh
 
 from agents.bounded import DropOldest, worth_logging
 from agents.cnp_responder import Ability, ContractSide
-from agents.frames import TOOL_UNKNOWN, FrameBuffer, Latest, Measurement, Seen, frozen, measure
+from agents.frames import (
+    FROZEN_INPUT,
+    TOOL_LOST,
+    TOOL_UNKNOWN,
+    FrameBuffer,
+    Latest,
+    Measurement,
+    Seen,
+    Unmeasured,
+    frozen,
+    measure,
+)
 from agents.runtime import AgentIO, Request
 from agents.tracking import ImageInputError, PositionNoise, Track
 from agents.view_tracker import ViewTracker, colour_spec
@@ -39,7 +50,7 @@ from protocol import (
     UnitDescription,
 )
 from protocol.base import ProtocolError
-from protocol.contract_net import Failure
+from protocol.contract_net import Failure, FailureCode
 from protocol.faults import effective
 from protocol.image_codec import decode_image_frame
 from sim.feature_faults import FeatureFault, apply_fault
@@ -265,19 +276,19 @@ class SensorAgent:
     def _answer(self, query: Request, request: MeasureRequest) -> None:
         wait_s = 0.8 * request.timeout_ms / 1000.0
         frames = self.frames.wait_newer(request.newer_than_ns, request.frames, wait_s)
-        result: Measurement | str = measure(frames, want=request.frames, needs_target=True)
+        result: Measurement | Unmeasured = measure(frames, want=request.frames, needs_target=True)
         if frames and self.tracker is not None and not self.tracker.tool_known:
             result = TOOL_UNKNOWN
         if isinstance(result, Measurement) and frozen(self.frames.recent(RECENT)):
-            result = "frozen input: identical frames"
-        if isinstance(result, str):
-            if result.startswith("frozen"):
+            result = FROZEN_INPUT
+        if isinstance(result, Unmeasured):
+            if result.code is FailureCode.FROZEN:  # the unit gives its contract up
                 with self.lock:
-                    self.side, failure = self.side.report_failure(result, time.time_ns())
+                    self.side, failure = self.side.report_failure(result.code, result.reason, time.time_ns())
                 if failure is not None:
                     query.answer(failure)
                     return
-            self.io.reply(query, Failure, contract_id=request.contract_id, unit_id=self.io.id, reason=result)
+            self._fail(query, request, result)
             return
         with self.lock:
             faulty = apply_fault(self.fault, _arr(result.tool_px), _arr(result.target_px), self.rng)
@@ -285,13 +296,7 @@ class SensorAgent:
             return  # a dead unit does not answer: the manager sees no reply
         tool, target = faulty
         if tool is None:
-            self.io.reply(
-                query,
-                Failure,
-                contract_id=request.contract_id,
-                unit_id=self.io.id,
-                reason="lost track of the tool",
-            )
+            self._fail(query, request, TOOL_LOST)
             return
         sigma = self._noise_px()
         if sigma is not None:
@@ -312,6 +317,11 @@ class SensorAgent:
             quality=self.side.ability.quality,
             frames_used=result.frames_used,
         )
+
+
+    def _fail(self, query: Request, request: MeasureRequest, why: Unmeasured) -> None:
+        self.io.reply(query, Failure, contract_id=request.contract_id, unit_id=self.io.id,
+                      code=why.code, reason=why.reason)
 
 
 def _arr(p: tuple[float, float] | None) -> np.ndarray | None:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import yaml
@@ -27,20 +27,36 @@ FOV_MIN_DEG, FOV_MAX_DEG = 1.0, 170.0
 """The vertical fields of view a rendered camera takes (the renderer's rule, checked here too)."""
 
 
-def view_refusal(eye_mm: object, look_at_mm: object, up: object) -> str:
-    """Why a camera at `eye_mm` looking at `look_at_mm` with `up` has no defined view ('' if it
-    has one). The one rule for the scenario check and the renderer alike."""
-    eye, at, u = (np.asarray(v, dtype=float) for v in (eye_mm, look_at_mm, up))
-    if any(v.shape != (3,) or not np.all(np.isfinite(v)) for v in (eye, at, u)):
-        return "position, look-at and up need 3 finite numbers"
+class ViewFault(NamedTuple):
+    """Why a camera pose has no defined view, and the pose field to blame."""
+
+    field: Literal["eye_mm", "look_at_mm", "up"]
+    why: str
+
+
+def view_fault(eye_mm: object, look_at_mm: object, up: object) -> ViewFault | None:
+    """Why a camera at `eye_mm` looking at `look_at_mm` with `up` has no defined view (None if
+    it has one). The one rule for the scenario check and the renderer alike."""
+    named = (("eye_mm", eye_mm), ("look_at_mm", look_at_mm), ("up", up))
+    for name, value in named:
+        v = np.asarray(value, dtype=float)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            return ViewFault(name, "position, look-at and up need 3 finite numbers")
+    eye, at, u = (np.asarray(v, dtype=float) for _, v in named)
     forward = at - eye
     if np.linalg.norm(forward) < 1e-6:
-        return "look-at point equals the position"
+        return ViewFault("look_at_mm", "look-at point equals the position")
     if np.linalg.norm(u) < 1e-9:
-        return "up vector is zero"
+        return ViewFault("up", "up vector is zero")
     if np.linalg.norm(np.cross(forward, u)) < 1e-6 * np.linalg.norm(forward):
-        return "up vector is parallel to the view direction"
-    return ""
+        return ViewFault("up", "up vector is parallel to the view direction")
+    return None
+
+
+def view_refusal(eye_mm: object, look_at_mm: object, up: object) -> str:
+    """`view_fault`'s words alone ('' for a defined view), for callers that only report them."""
+    fault = view_fault(eye_mm, look_at_mm, up)
+    return "" if fault is None else fault.why
 
 
 class _Model(BaseModel):
@@ -231,9 +247,9 @@ def refusals(s: Scenario) -> list[tuple[str, str]]:
     from its first move: (field, why) pairs, none for a scenario that can run."""
     out: list[tuple[str, str]] = []
     for i, c in enumerate(s.cameras):
-        why = view_refusal(c.eye_mm, c.look_at_mm, c.up)
-        if why:
-            field = "up" if why.startswith("up") else "look_at_mm"
+        fault = view_fault(c.eye_mm, c.look_at_mm, c.up)
+        if fault is not None:
+            field, why = fault
             out.append((f"cameras.{i}.{field}", f"camera {c.id}: {why} "
                         f"(eye_mm {list(c.eye_mm)}, look_at_mm {list(c.look_at_mm)}, up {list(c.up)})"))
     seeing = [c.id for c in s.cameras if c.sees_target]

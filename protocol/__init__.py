@@ -19,9 +19,11 @@ from protocol.contract_net import (
     Cancel,
     ContractRequest,
     Failure,
+    FailureCode,
     ProposalReply,
     Propose,
     Refuse,
+    RefuseCode,
     RejectProposal,
 )
 from protocol.faults import (
@@ -80,6 +82,7 @@ __all__ = [
     "Event",
     "EventKind",
     "Failure",
+    "FailureCode",
     "FaultAck",
     "FaultCode",
     "FaultError",
@@ -108,6 +111,7 @@ __all__ = [
     "QueryReply",
     "Record",
     "Refuse",
+    "RefuseCode",
     "RejectProposal",
     "SensorFault",
     "Stamper",

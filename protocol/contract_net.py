@@ -1,12 +1,55 @@
-"""Contract Net performatives (FIPA SC00029H): cfp, propose/refuse, accept/reject, cancel."""
+"""Contract Net performatives (FIPA SC00029H): cfp, propose/refuse, accept/reject, cancel.
+
+A Refuse and a Failure carry a required `code`: they pass only between live agents (a recording
+keeps them as JSON inside QueryLogs and never decodes them back), so no old form needs reading.
+"""
 
 from __future__ import annotations
 
+from enum import StrEnum
 from typing import Literal, Self
 
 from pydantic import model_validator
 
 from protocol.base import Ident, Message, NonNegFloat, NonNegInt, PosInt, Reason, Unit
+
+
+class RefuseCode(StrEnum):
+    """Why a unit declines a cfp: the code decides, the `reason` explains."""
+
+    BUSY = "busy"
+    """Contracted to another manager: asking again cannot help until that contract ends."""
+    TRACKING = "tracking"
+    """Its tracking is not healthy (no frame yet, or frozen input)."""
+    NO_TOOL = "no_tool"
+    """It does not see the tool the task needs."""
+    NO_TARGET = "no_target"
+    """It does not see the target the task needs."""
+    NO_TOOL_OR_TARGET = "no_tool_or_target"
+    """It sees neither of the two the task needs."""
+
+
+class FailureCode(StrEnum):
+    """Why a contractor sends no measurement: the code decides, the `reason` explains."""
+
+    NO_FRAME = "no_frame"
+    """No frame newer than the request arrived in time."""
+    TOOL_UNKNOWN = "tool_unknown"
+    """The tool was not found yet; it is found from its motion, so the manager moves the robot."""
+    NO_TOOL = "no_tool"
+    """The tool is not seen (lost by the tracker, or hidden)."""
+    NO_TARGET = "no_target"
+    """The target is not seen."""
+    NO_TOOL_OR_TARGET = "no_tool_or_target"
+    """Neither is seen."""
+    TRACKING = "tracking"
+    """The unit's tracking is not healthy."""
+    FROZEN = "frozen"
+    """The input froze (identical frames): the unit has given its contract up."""
+    WRONG_UNIT = "wrong_unit"
+    """The request was addressed to another unit."""
+    NOT_HELD = "not_held"
+    """The unit holds no such contract."""
 
 
 class CallForProposals(Message):
@@ -36,11 +79,12 @@ class Propose(Message):
 
 
 class Refuse(Message):
-    """A sensor unit declines a cfp, saying why."""
+    """A sensor unit declines a cfp: `code` says why to programs, `reason` to people."""
 
     kind: Literal["refuse"] = "refuse"
     conversation_id: Ident
     unit_id: Ident
+    code: RefuseCode
     reason: Reason
 
 
@@ -91,11 +135,13 @@ class Agree(Message):
 
 
 class Failure(Message):
-    """A contractor cannot do (or stopped doing) the contracted work."""
+    """A contractor cannot do (or stopped doing) the contracted work: `code` says why to
+    programs, `reason` to people."""
 
     kind: Literal["failure"] = "failure"
     contract_id: Ident
     unit_id: Ident
+    code: FailureCode
     reason: Reason
 
 

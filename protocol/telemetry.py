@@ -5,7 +5,7 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Annotated, Literal
 
-from pydantic import Field, JsonValue
+from pydantic import Field, JsonValue, ValidationInfo, field_validator
 
 from protocol.base import (
     Ident,
@@ -18,6 +18,7 @@ from protocol.base import (
     Record,
     Vec3,
 )
+from protocol.contract_net import FailureCode, RefuseCode
 
 MAX_TELEMETRY_EVENTS = 64
 """Events one Telemetry carries at most: the newest; `events_dropped` counts the older ones."""
@@ -52,6 +53,17 @@ class Event(Record):
     unit_id: Ident | None = None
     detail: Reason = ""
     iteration: NonNegInt
+    code: RefuseCode | FailureCode | None = None
+    """The code of the Refuse (a `refuse` event) or Failure (any other) the event reports; None
+    where it reports neither, and in recordings made before codes existed."""
+
+    @field_validator("code", mode="before")
+    @classmethod
+    def _code_of_kind(cls, v: object, info: ValidationInfo) -> object:
+        # The two enums share values ("tracking"): the kind says which one a value belongs to.
+        if v is None or "kind" not in info.data:
+            return v
+        return (RefuseCode if info.data["kind"] is EventKind.REFUSE else FailureCode)(v)
 
 
 class Telemetry(Message):

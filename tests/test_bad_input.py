@@ -42,6 +42,7 @@ from protocol import (
     MoveCommand,
     Propose,
     Refuse,
+    RefuseCode,
     RejectProposal,
     SensorFault,
     Stamper,
@@ -221,7 +222,8 @@ def huge_refusals(cfp: bytes) -> list[bytes]:
     """Refusals of the round `cfp` opens, from the HUGE_REASONS units: in time and in the
     round's conversation, so the manager copies their reasons into its events."""
     conversation = decode_as(cfp, CallForProposals).conversation_id
-    return [changed(HOSTILE.make(Refuse, conversation_id=conversation, unit_id=unit, reason="r"),
+    return [changed(HOSTILE.make(Refuse, conversation_id=conversation, unit_id=unit,
+                                 code=RefuseCode.TRACKING, reason="r"),
                     reason=f"{unit} " + "r" * (n - len(unit) - 1))
             for unit, n in HUGE_REASONS.items()]
 

@@ -14,7 +14,16 @@ from agents.bounded import DropOldest, worth_logging
 from agents.cnp_initiator import ContractBook, TenderTerms
 from agents.runtime import AgentIO
 from agents.zenoh_session import NetworkConfig
-from protocol import MAX_JSON_BYTES, Refuse, Stamper, TaskStart, Telemetry, decode, encode
+from protocol import (
+    MAX_JSON_BYTES,
+    Refuse,
+    RefuseCode,
+    Stamper,
+    TaskStart,
+    Telemetry,
+    decode,
+    encode,
+)
 from protocol.base import MAX_REASON_CHARS
 from protocol.telemetry import MAX_TELEMETRY_EVENTS
 
@@ -83,7 +92,7 @@ def test_two_huge_refusals_make_a_telemetry_that_still_encodes() -> None:
     peer = Stamper("peer")
     for unit in ("u1", "u2"):
         sent = encode(peer.make(Refuse, conversation_id=book.round.conversation_id, unit_id=unit,
-                                reason="short"))
+                                code=RefuseCode.TRACKING, reason="short"))
         hostile = json.dumps({**json.loads(sent), "reason": "r" * 600_000}).encode()
         step = book.on_reply(decode(hostile, Refuse), now_ns=1)  # type: ignore[arg-type]
         book = step.book

@@ -26,6 +26,7 @@ from agents.replay_check import check_recording
 from netfusion.estimators import make_estimator
 from netfusion.montecarlo import FixedTask, MonteCarloConfig, evaluate, simulate
 from netfusion.scenario import Scenario, load_scenario, parse_scenario
+from protocol import RefuseCode
 from recordings import find_gaps, read_json
 from sim.kinematic import camera_model
 
@@ -274,12 +275,13 @@ def test_blind_unit_refuses_spare_is_kept(tmp_path: Path) -> None:
         r["payload"] for log in records(rec, "/log/manager/cfp") for r in log["replies"]
         if isinstance(r["payload"], dict)
     ]
-    # Units may also refuse while they have no frame yet ("tracking is not healthy"); only the
-    # blind one refuses for not seeing the target.
-    # Which of the two reasons the blind unit gives depends on whether a frame reached it before
+    # Units may also refuse while they have no frame yet (code "tracking"); only the blind one
+    # refuses for not seeing the target.
+    # Which of the two codes the blind unit gives depends on whether a frame reached it before
     # the call; either way it refuses, and it is the only one that says it sees no target.
     refusals = [p for p in replies if p["kind"] == "refuse"]
-    assert {p["sender"] for p in refusals if "target" in p["reason"]} <= {"unit-cam-blind"}
+    no_target = {RefuseCode.NO_TARGET, RefuseCode.NO_TOOL_OR_TARGET}
+    assert {p["sender"] for p in refusals if p["code"] in no_target} <= {"unit-cam-blind"}
     assert "unit-cam-blind" in {p["sender"] for p in refusals}
     assert {p["sender"] for p in replies if p["kind"] == "propose"} == {
         "unit-cam-xz", "unit-cam-yz", "unit-cam-xy"

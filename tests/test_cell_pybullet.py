@@ -22,6 +22,7 @@ from agents.tracking import ColourSpec
 from agents.view_tracker import ViewTracker, colour_spec, visible_circle
 from agents.zenoh_session import open_session, wait_connected
 from netfusion.scenario import ScriptedFault, load_scenario
+from protocol import FailureCode, TaskCode
 from recordings import TRANSFORM_TOPIC
 from sim.pybullet_backend import PybulletBackend, encode_image
 from sim.render import project_mm
@@ -48,7 +49,7 @@ def test_pybullet_cell_inserts_the_peg_and_its_recording_replays(tmp_path: Path,
     out = run_cell(load_scenario("pybullet"), tmp_path, port=free_tcp_port(), root=key_root,
                    timeout_s=120.0)
     assert out.success, out.reason
-    assert "peg inserted" in out.reason
+    assert out.code == TaskCode.INSERTED, (out.code, out.reason)
     assert out.recording is not None
     schemas = _schemas(out.recording)
     images = schemas.get("foxglove.CompressedImage", set())
@@ -68,8 +69,9 @@ def test_occluded_tool_mid_task_ends_in_success_or_a_clear_reason(tmp_path: Path
     out = run_cell(scenario, tmp_path, port=free_tcp_port(), root=key_root, timeout_s=120.0)
     assert out.success or out.reason, out
     if not out.success:
-        assert "fewer than two" in out.reason or "insertion" in out.reason, out.reason
-    faults = [e for e in out.events if "lost track" in str(e.get("detail", ""))]
+        ends = {TaskCode.TOO_FEW_VIEWS, TaskCode.INSERT_FAILED, TaskCode.INSERT_UNANSWERED}
+        assert out.code in ends, (out.code, out.reason)
+    faults = [e for e in out.events if e.get("code") in {FailureCode.NO_TOOL, FailureCode.NO_TARGET}]
     assert out.success or faults or out.reason
 
 

@@ -30,10 +30,12 @@ from protocol import (
     Cancel,
     EventKind,
     Failure,
+    FailureCode,
     MeasureRequest,
     Propose,
     ProtocolError,
     Refuse,
+    RefuseCode,
     RejectProposal,
     decode,
     encode,
@@ -119,7 +121,7 @@ def test_three_contracted_when_one_of_four_cannot_see_the_target() -> None:
     assert net.book.contractors == ("u0", "u1", "u2")
     assert not net.book.needs_tender()
     refusals = [s for s in net.log if EventKind.REFUSE in kinds(s)]
-    assert [s.events[0].unit_id for s in refusals] == ["u3"]
+    assert [(s.events[0].unit_id, s.events[0].code) for s in refusals] == [("u3", RefuseCode.NO_TARGET)]
     assert {u: s.contract is not None for u, s in net.units.items()} == {
         "u0": True, "u1": True, "u2": True, "u3": False,
     }  # fmt: skip
@@ -267,22 +269,29 @@ def test_repeated_measurement_failures_cancel_and_a_success_resets_the_count() -
     b = b.on_measure_ok("u1").book
     assert b.contracts["u1"].failures == 0
     steps = []
-    for _ in range(3):
-        steps.append(b.on_measure_failure("u1", "no reply", 2))
+    for code in (None, FailureCode.NO_TOOL, FailureCode.NO_FRAME):
+        steps.append(b.on_measure_failure("u1", "no reply", 2, code))
         b = steps[-1].book
     assert [sent(s, Cancel) for s in steps[:2]] == [[], []]
     (cancel,) = sent(steps[2], Cancel)
     assert cancel.reason == "3 failures in a row: no reply"
+    # each event carries the code of the failure it counts; the cancel, the last one's
+    assert [(e.kind, e.code) for s in steps for e in s.events] == [
+        (EventKind.FAILURE, None), (EventKind.FAILURE, FailureCode.NO_TOOL),
+        (EventKind.FAILURE, FailureCode.NO_FRAME), (EventKind.CANCEL, FailureCode.NO_FRAME),
+    ]
     assert "u1" not in b.contracts and b.needs_tender()
 
 
 def test_contractor_failure_ends_its_contract_without_cancel() -> None:
     net = Net(book(3), {s.unit_id: s for s in four_units()})
     net.tender()
-    side, failure = net.units["u0"].report_failure("frozen input", 7)
+    side, failure = net.units["u0"].report_failure(FailureCode.FROZEN, "frozen input", 7)
     assert isinstance(failure, Failure) and side.contract is None
+    assert (failure.code, failure.reason) == (FailureCode.FROZEN, "frozen input")
     step = net.book.on_failure(failure, 8)
     assert "u0" not in step.book.contracts and sent(step, Cancel) == []
+    assert [(e.kind, e.code) for e in step.events] == [(EventKind.FAILURE, FailureCode.FROZEN)]
     assert step.book.on_failure(failure, 9).book.late_replies == 1
 
 
@@ -322,6 +331,8 @@ def test_nobody_can_serve_is_a_result_with_reasons() -> None:
     assert step.result is not None
     reason = "all 4 refused: " + "; ".join(f"u{i}: tracking is not healthy" for i in range(4))
     assert step.result.reason == reason
+    codes = [e.code for s in net.log for e in s.events if e.kind is EventKind.REFUSE]
+    assert codes == [RefuseCode.TRACKING] * 4
     closed = book().close_round(0)
     assert closed.result is not None and closed.result.reason == "no round is open"
 
@@ -436,19 +447,20 @@ def test_responder_holds_one_contract_and_screens_measurements() -> None:
     assert agree.accepted and side.contract is not None and side.state.value == "contracted"
     assert side.screen_measure(measure_for("u0", "mgr.c1"), 2)[1] is None
     _, failure = side.screen_measure(measure_for("u0", "mgr.c9"), 2)
-    assert failure is not None and "mgr.c9 is not held" in failure.reason
+    assert failure is not None and failure.code is FailureCode.NOT_HELD
     _, other = side.on_request(accept_for("u0", "boss", "boss.c1"), 3)
     assert (other.accepted, other.reason) == (False, "already contracted to mgr")
     cfp = CallForProposals(
         sender="boss", seq=0, stamp_ns=0, conversation_id="boss.r1", manager_id="boss",
         task_id="t", reply_by_ns=9, max_contractors=1,
     )  # fmt: skip
-    assert isinstance(side.on_cfp(cfp, 3)[1], Refuse)
+    refuse = side.on_cfp(cfp, 3)[1]
+    assert isinstance(refuse, Refuse) and refuse.code is RefuseCode.BUSY
     own = cfp.model_copy(update={"manager_id": "mgr", "conversation_id": "mgr.r2"})
     assert isinstance(side.on_cfp(own, 3)[1], Propose)  # its own manager may re-award
     blind = side.with_ability(Ability(True, False, True, 0.5, 1.0))
     _, failure = blind.screen_measure(measure_for("u0", "mgr.c1"), 4)
-    assert failure is not None and failure.reason == "does not see the target"
+    assert failure is not None and failure.code is FailureCode.NO_TARGET
     cancel = Cancel(sender="mgr", seq=1, stamp_ns=5, contract_id="mgr.c1", unit_id="u0", reason="x")
     idle, ack = side.on_request(cancel, 5)
     assert idle.contract is None and ack.accepted and ack.contract_id == "mgr.c1"
@@ -462,8 +474,10 @@ def test_responder_refuses_what_is_not_addressed_to_it() -> None:
     _, agree = side.on_request(accept_for("u5"), 1)
     assert not agree.accepted and "addressed to u5" in agree.reason
     _, failure = side.screen_measure(measure_for("u0", "mgr.c1"), 1)
-    assert failure is not None and "no contract is held" in failure.reason
-    assert side.report_failure("lost track", 2) == (side, None)
+    assert failure is not None and failure.code is FailureCode.NOT_HELD
+    _, failure = side.screen_measure(measure_for("u5", "mgr.c1"), 1)
+    assert failure is not None and failure.code is FailureCode.WRONG_UNIT
+    assert side.report_failure(FailureCode.NO_TOOL, "lost track", 2) == (side, None)
 
 
 # --- random interleavings --------------------------------------------------------------------
@@ -566,7 +580,7 @@ class World:
             ability = ABLE if args[1] else Ability(True, False, True, 0.3, 2.0)
             self.sides[args[0]] = self.sides[args[0]].with_ability(ability)
         elif name == "report":
-            side, failure = self.sides[args[0]].report_failure("lost track", self.now)
+            side, failure = self.sides[args[0]].report_failure(FailureCode.NO_TOOL, "lost track", self.now)
             held = self.sides[args[0]].contract
             self.sides[args[0]] = side
             if failure is not None and held is not None:

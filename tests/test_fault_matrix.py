@@ -194,7 +194,7 @@ def matrix_table(results: dict[Case, list[CellOutcome]]) -> str:
     """Markdown: successes per (fault, timing); clear 'fewer than two cameras' ends counted apart."""
     def cell_text(outs: list[CellOutcome]) -> str:
         ok = sum(o.success for o in outs)
-        clear = sum(not o.success and FEWER_THAN_TWO in o.reason for o in outs)
+        clear = sum(not o.success and o.code == FEWER_THAN_TWO for o in outs)
         text = f"{ok}/{len(outs)}"
         return text + (f" (+{clear} fewer than two cameras)" if clear else "")
 

@@ -22,11 +22,12 @@ from test_cell import (
 from agents.cell_runner import Watcher
 from agents.launcher import Cell
 from agents.zenoh_session import open_session, wait_connected
+from protocol import TaskCode
 
 pytestmark = pytest.mark.cell  # every test here starts processes of a cell
 
 FOUR = "four_cameras.yaml"
-FEWER_THAN_TWO = "fewer than two usable cameras"
+FEWER_THAN_TWO = TaskCode.TOO_FEW_VIEWS  # the clear end of a cell with too few usable views
 CAMERA_FAULTS: dict[str, list[str]] = {
     "same": [],
     "constant": [],
@@ -162,7 +163,7 @@ def fault_run(tmp_path: Path, target_of, argv_of) -> tuple[object, str, int]:
 
 def assert_ended_well(out, deadline_s: float) -> None:
     assert out.iterations is not None
-    assert out.success or FEWER_THAN_TWO in out.reason, out.reason
+    assert out.success or out.code == FEWER_THAN_TWO, (out.code, out.reason)
     assert out.wall_time_s < deadline_s + 30.0
 
 

@@ -19,6 +19,7 @@ from test_faults_runtime import FEWER_THAN_TWO, assert_ended_well, first_contrac
 from agents.cell_runner import Watcher
 from agents.launcher import Cell
 from agents.zenoh_session import open_session, wait_connected
+from protocol import TaskCode
 
 pytestmark = pytest.mark.cell  # every test here starts processes of a cell
 
@@ -141,8 +142,8 @@ def test_sim_restarted_mid_task(tmp_path: Path) -> None:
 
     out = cell(scenario_file(SCENARIO), tmp_path / "run", during=during)
     print("sim restarted:", out.success, out.reason, out.iterations)
-    assert out.iterations is not None and out.reason != "no task result"
-    assert out.success or "robot" in out.reason or FEWER_THAN_TWO in out.reason, out.reason
+    assert out.iterations is not None and out.code is not None, out.reason  # a result came
+    assert out.success or out.code in {TaskCode.ROBOT_FAILED, FEWER_THAN_TWO}, (out.code, out.reason)
     assert out.wall_time_s < deadline_s() + 30.0
 
 
@@ -168,7 +169,7 @@ def test_router_restarted_mid_task(tmp_path: Path) -> None:
 
     out = cell(scenario_file(SCENARIO), tmp_path / "run", during=during)
     print("router restarted:", out.success, out.reason, out.iterations, f"{out.wall_time_s:.1f} s")
-    assert out.reason != "no task result" and not out.reason.startswith("no task result within")
+    assert out.code is not None, out.reason  # a task result came (the router's loss did not eat it)
     assert_ended_well(out, deadline_s())
 
 

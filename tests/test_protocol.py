@@ -32,7 +32,8 @@ SAMPLES: dict[type[p.Message], dict[str, Any]] = {
         conversation_id="conv-1", unit_id="unit-1", camera_id="cam1", quality=0.9,
         noise_px=None, sees_tool=True, sees_target=True,
     ),
-    p.Refuse: dict(conversation_id="conv-1", unit_id="unit-2", reason="target not visible"),
+    p.Refuse: dict(conversation_id="conv-1", unit_id="unit-2", code="no_target",
+                   reason="target not visible"),
     p.AcceptProposal: dict(
         conversation_id="conv-1", contract_id="k1", unit_id="unit-1", manager_id="mgr"
     ),
@@ -41,7 +42,7 @@ SAMPLES: dict[type[p.Message], dict[str, Any]] = {
     ),
     p.Cancel: dict(contract_id="k1", unit_id="unit-1", reason="innovation test failed"),
     p.Agree: dict(contract_id="k1", unit_id="unit-1", accepted=True),
-    p.Failure: dict(contract_id="k1", unit_id="unit-1", reason="camera dead"),
+    p.Failure: dict(contract_id="k1", unit_id="unit-1", code="no_frame", reason="camera dead"),
     p.MeasureRequest: dict(
         contract_id="k1", unit_id="unit-1", newer_than_ns=5, frames=4, timeout_ms=200
     ),
@@ -274,10 +275,11 @@ def test_fault_kinds_and_params() -> None:
 def test_stamper_counts_only_messages_it_built() -> None:
     ticks = iter(range(100, 200))
     stamper = p.Stamper("unit-1", clock=lambda: next(ticks))
-    first = stamper.make(p.Refuse, conversation_id="c", unit_id="unit-1", reason="busy")
+    busy = dict(code=p.RefuseCode.BUSY, reason="busy")
+    first = stamper.make(p.Refuse, conversation_id="c", unit_id="unit-1", **busy)
     with pytest.raises(p.ProtocolError, match="conversation_id"):
-        stamper.make(p.Refuse, conversation_id="bad id", unit_id="unit-1", reason="busy")
-    second = stamper.make(p.Refuse, conversation_id="c", unit_id="unit-1", reason="busy")
+        stamper.make(p.Refuse, conversation_id="bad id", unit_id="unit-1", **busy)
+    second = stamper.make(p.Refuse, conversation_id="c", unit_id="unit-1", **busy)
     assert (first.seq, second.seq) == (0, 1)
     assert first.sender == "unit-1" and first.stamp_ns == 100
     assert second.stamp_ns > first.stamp_ns
@@ -589,7 +591,7 @@ def test_long_labels_and_fault_parameters_are_refused() -> None:
 def _worst_event(i: int) -> dict[str, Any]:
     # Control characters take six bytes each in JSON: the largest a detail can encode to.
     return {"kind": "refuse", "unit_id": "u" * 64, "detail": "\x00" * MAX_REASON_CHARS,
-            "iteration": i}
+            "iteration": i, "code": max(p.RefuseCode, key=len)}
 
 
 def test_full_event_windows_encode_under_the_size_limit() -> None:

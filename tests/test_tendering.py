@@ -10,6 +10,7 @@ from test_cell import cell, records, with_changes
 
 from agents.cnp_common import MAX_BACKOFF, retender_wait_ms
 from netfusion.scenario import load_scenario
+from protocol import TaskCode
 
 
 def test_fruitless_rounds_double_the_wait_up_to_a_cap() -> None:
@@ -28,6 +29,6 @@ def test_a_cell_nobody_can_serve_is_tendered_with_back_off(tmp_path: Path) -> No
     scenario = with_changes(base, faults=dead,
                             contracts={**base.contracts.model_dump(), "staffing_timeout_s": 6.0})
     out = cell(scenario, tmp_path / "run")
-    assert not out.success and "fewer than two usable cameras" in out.reason, out.reason
+    assert not out.success and out.code == TaskCode.TOO_FEW_VIEWS, (out.code, out.reason)
     rounds = records(Path(out.recording), "/cfp")
     assert 2 <= len(rounds) <= 6, len(rounds)
