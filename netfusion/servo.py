@@ -82,6 +82,11 @@ class ServoConfig(BaseModel):
         "'pinhole' with each camera's projection fitted to the executed moves where it fits",
     )
     fit_samples: int = Field(64, ge=8, description="tool positions kept per camera for its pinhole fit")
+    goal_share_limit: float = Field(
+        0.8, gt=0, le=1, description="share of the estimate criterion's bound from which the goal's "
+        "own error ends the servo where the filter alone meets the criterion (unverified): below "
+        "it the servo measures on until the whole stated error does"
+    )
     fit_false_alarm: float = Field(
         1e-3, gt=0, lt=1, description="chance that views whose fits agree on the target's place "
         "are taken to disagree (the chi-square test that drops a fit)"
@@ -141,7 +146,8 @@ class _History:
     image_motion_px: list[float] = field(default_factory=list)
     move_mm: list[float] = field(default_factory=list)
     estimate_mm: list[float] = field(default_factory=list)
-    sigma_mm: list[float] = field(default_factory=list)
+    sigma_mm: list[float] = field(default_factory=list)  # the filter's
+    total_sigma_mm: list[float] = field(default_factory=list)  # the filter's and the goal's
 
 
 def _checked(camera: str, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
@@ -213,9 +219,10 @@ class FusionServo:
 
     @property
     def estimate_mm(self) -> tuple[float, float]:
-        """Estimated remaining distance and its 1-sigma (nan before the first fusion)."""
+        """Estimated remaining distance and its stated 1-sigma, the filter's and the goal's (nan
+        before the first fusion)."""
         h = self._history
-        return (h.estimate_mm[-1], h.sigma_mm[-1]) if h.estimate_mm else (np.nan, np.nan)
+        return (h.estimate_mm[-1], h.total_sigma_mm[-1]) if h.estimate_mm else (np.nan, np.nan)
 
     # --- the state machine ---------------------------------------------------------------------
     def step(self, observations: Mapping[str, Observation], *, executed_mm: Vec3 | None = None) -> Command:
@@ -352,18 +359,27 @@ class FusionServo:
         h.move_mm.append(float(np.linalg.norm(self._pending.displacement_mm)) if was_correction else np.nan)
         h.estimate_mm.append(float(it.estimate_mm))
         h.sigma_mm.append(float(it.sigma_mm))
+        goal = 0.0 if self._goal_cov is None else float(np.trace(self._goal_cov))
+        h.total_sigma_mm.append(float(np.sqrt(it.sigma_mm**2 + goal)))
 
     def _decide(self, command_mm: np.ndarray) -> Command:
         h = self._history
         c = self.config.criterion
-        stop = fired(
-            c,
-            image_motion_px=np.asarray(h.image_motion_px),
-            move_mm=np.asarray(h.move_mm),
-            estimate_mm=np.asarray(h.estimate_mm),
-            sigma_mm=np.asarray(h.sigma_mm),
-        )
-        if stop[-1]:
+        def fires(sigma: list[float]) -> bool:
+            return bool(fired(
+                c,
+                image_motion_px=np.asarray(h.image_motion_px),
+                move_mm=np.asarray(h.move_mm),
+                estimate_mm=np.asarray(h.estimate_mm),
+                sigma_mm=np.asarray(sigma),
+            )[-1])
+
+        # The criterion judges the whole stated error; where the goal's own error leaves the
+        # filter too little of the bound, more measurements cannot help: end when the filter
+        # alone meets it (the claim is then unverified).
+        goal_bound = self.config.goal_share_limit * (c.estimate_mm or np.inf)
+        goal_dominates = self._goal_cov is not None and np.sqrt(np.trace(self._goal_cov)) >= goal_bound
+        if fires(h.total_sigma_mm) or (goal_dominates and fires(h.sigma_mm)):
             if self._test_moves_too_far():
                 # A goal offset is projected into the images with the test moves' projections,
                 # which perspective makes wrong far from where they were made: test here.
@@ -470,13 +486,12 @@ class FusionServo:
         """End where the criterion fired: claimed (CONVERGED) only where the views left can check
         each other and the stated error, the filter's spread and the goal's, is within the
         criterion's bound; else UNVERIFIED, saying why. Either way the move is done."""
-        filter_mm = float(self._history.sigma_mm[-1])
         bound = self.config.criterion.estimate_mm
         if self._goal_cov is None:
             # The parallel model's perspective error along the offset is not known: no figure.
             return self._finish(True, reason, DoneCode.UNVERIFIED,
                                 unverified="the goal offset's perspective error is not known")
-        sigma = float(np.sqrt(filter_mm**2 + np.trace(self._goal_cov)))
+        sigma = self._history.total_sigma_mm[-1]
         why = ""
         if len(self.used) < MIN_CHECKING_VIEWS:
             why = f"{len(self.used)} views cannot check each other"
