@@ -255,7 +255,9 @@ class ManagerAgent:
             if failure is not None:
                 code, why = failure.code, failure.reason
             failures.append(code)
-            if code is not FailureCode.TOOL_UNKNOWN:  # not yet found: the reveal move shows it
+            # Not yet found: the reveal moves show it. A unit that has not found it after all
+            # of them fails like any other, so that a spare takes its place or the task ends.
+            if code is not FailureCode.TOOL_UNKNOWN or self.reveals >= MAX_REVEALS:
                 self.apply(self.book.on_measure_failure(unit, why, now, code))
         return observations, failures
 
@@ -270,6 +272,11 @@ class ManagerAgent:
                 return result
             self.settled_ns = result.settled_ns
             self.executed = None
+            if d[2] > 0:
+                # Each unit must track a frame of the raised tool before it comes back: a unit
+                # busy with an older frame keeps only the newest, and the tool back where it
+                # was shows no motion at all. A measurement waits for a frame newer than the move.
+                self._measure(1)
         return None
 
     def _fuse(self, observations: dict[str, Observation]) -> Move | Done:
