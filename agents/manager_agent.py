@@ -409,7 +409,9 @@ class ManagerAgent:
         )
         deadline = time.monotonic() + self.terms.task_deadline_s
         self._await_units()
-        short_since: float | None = None
+        # Since when the task has been short of two usable views without a fusion step: a view
+        # that churns in and out (awarded, failing, cancelled) must not keep it waiting forever.
+        stalled_since: float | None = None
         while not self.stop.is_set():
             if time.monotonic() > deadline:
                 why = f"task deadline of {self.terms.task_deadline_s:g} s passed"
@@ -418,23 +420,28 @@ class ManagerAgent:
             self._presence()
             self._staff()
             if len(self._active()) < MIN_CONTRACTORS:
-                short_since = short_since or time.monotonic()
-                if time.monotonic() - short_since > self.terms.staffing_timeout_s:
+                stalled_since = stalled_since or time.monotonic()
+                if time.monotonic() - stalled_since > self.terms.staffing_timeout_s:
                     why = f"fewer than two usable cameras: {self._staffing()}"
                     return self._end(False, TaskCode.TOO_FEW_VIEWS, why)
                 if self.unsent_events:  # a lost contractor must show now, not after the next move
                     self._telemetry(None)
                 self.stop.wait(0.05)
                 continue
-            short_since = None
             frames = self.scenario.frames_for(self.servo.phase)
             observations, failures = self._measure(frames)
             if len(observations) < MIN_CONTRACTORS:
+                stalled_since = stalled_since or time.monotonic()
+                if time.monotonic() - stalled_since > self.terms.staffing_timeout_s:
+                    why = (f"fewer than two usable cameras: no two measurements for "
+                           f"{self.terms.staffing_timeout_s:g} s; {self._staffing()}")
+                    return self._end(False, TaskCode.TOO_FEW_VIEWS, why)
                 if FailureCode.TOOL_UNKNOWN in failures and self.steps == 0 and self.reveals < MAX_REVEALS:
                     error = self._reveal_tool()
                     if error:
                         return self._end(False, TaskCode.ROBOT_FAILED, error)
                 continue  # failures are counted; measure again (frames newer than the last move)
+            stalled_since = None
             command = self._fuse(observations)
             self._drop_misfits()
             if isinstance(command, Done):
