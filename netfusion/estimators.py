@@ -2,64 +2,24 @@
 
 Each is a small immutable object holding its configuration; its state is a frozen dataclass of
 arrays batched over leading axes, so the same code drives one servo or a thousand Monte Carlo runs.
+The servo and the Monte Carlo know an estimator only by the `Estimator` protocol, and build it
+from its configuration (`EstimatorConfig.build`); a configuration is found by its `kind` when
+read back (from a scenario or a recording), so a new estimator needs no change to either.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Literal
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from typing import Annotated, Any, ClassVar, Literal, Protocol
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, SerializeAsAny
 
 from netfusion import kalman
 from netfusion.fusion import fusion_equation, goal_residual
 from netfusion.smallmatrix import det3
-from netfusion.views import Views
-
-CHI2_2DOF_999 = 13.815510557964274  # -2 ln(0.001): 0.1 % false alarms per view and step
-
-
-class PaperFilterConfig(BaseModel):
-    """The paper's filter (eq. 8): random walk, diagonal Q, R, P0, xi0 = (1, 1, 1)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    kind: Literal["paper"] = "paper"
-    q: float = Field(0.1, gt=0, description="random-walk variance of xi (paper: sigma_Q = 0.1)")
-    r: float = Field(0.01, gt=0, description="measurement variance (paper: sigma_R = 0.01)")
-    p0: float = Field(5.0, gt=0, description="initial variance of xi (paper: sigma_P = 5.0)")
-    xi0: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    gain: float = Field(
-        0.5, gt=0, le=1, description="the paper's down-scaling s of each correction (reconstructed)"
-    )
-
-
-class NetfusionFilterConfig(BaseModel):
-    """netfusion's filter: known-motion prediction, measured R, innovation gate, learnt projections."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    kind: Literal["netfusion"] = "netfusion"
-    p0: float = Field(100.0, gt=0, description="prior variance of xi: a start that knows nothing")
-    xi0: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    q: float = Field(1e-6, ge=0, description="random walk left for model error, xi units^2")
-    q_motion: float = Field(0.2, ge=0, description="model error per unit of executed motion")
-    noise_prior_px2: float = Field(5.0, gt=0, description="position variance assumed before measured")
-    noise_prior_weight: float = Field(3.0, ge=0)
-    noise_floor_px2: float = Field(0.01, gt=0)
-    gate: float = Field(
-        CHI2_2DOF_999, gt=0, description="NIS threshold per view (chi-square, 2 dof), of the "
-        "innovation and of the motion test"
-    )
-    misfit_limit: int = Field(
-        3, ge=1, description="consecutive failures of either test that mark a view faulty"
-    )
-    noise_outlier_ratio: float = Field(
-        25.0, gt=1, description="a view this many times noisier (variance) than the median one is "
-        "marked faulty while two others remain (a drifting or failing camera)"
-    )
-    forgetting: float = Field(1.0, gt=0, le=1, description="RLS forgetting of learnt projections")
-    refine: bool = Field(True, description="learn projections from every executed move")
-    gain: float = Field(1.0, gt=0, le=1, description="share of the estimated remaining move commanded")
+from netfusion.views import MotionTrail, Views, ViewsConfig
 
 
 @dataclass(frozen=True)
@@ -74,6 +34,146 @@ class StepReport:
 
     used: np.ndarray  # (..., J) bool
     nis: np.ndarray  # (..., J)
+
+
+class Estimator(Protocol):
+    """What the servo and the Monte Carlo ask of an estimator of xi (see netfusion.iteration)."""
+
+    @property
+    def config(self) -> EstimatorConfig:
+        """The configuration it was built from (recorded, and read for the views' own)."""
+        ...
+
+    @property
+    def gain(self) -> float:
+        """Share of the estimated remaining move commanded (the paper's s)."""
+        ...
+
+    @property
+    def refines(self) -> bool:
+        """Whether the projections learn from corrections too, not only from test moves."""
+        ...
+
+    @property
+    def forgetting(self) -> float:
+        """RLS forgetting factor of the learnt projections (1: none)."""
+        ...
+
+    def initial(self, batch: tuple[int, ...]) -> FilterState:
+        """The state before the first update, for every entry of the batch."""
+        ...
+
+    def check_motion(
+        self, views: Views, *, moved_xi: np.ndarray, image_motion: np.ndarray, seen: np.ndarray
+    ) -> tuple[Views, np.ndarray]:
+        """After an executed move: the views, and which of them (..., J) may learn from it."""
+        ...
+
+    def step(
+        self,
+        state: FilterState,
+        views: Views,
+        *,
+        tool_px: np.ndarray,
+        target_px: np.ndarray,
+        usable: np.ndarray,
+        moved_xi: np.ndarray | None,
+        goal_offset_xi: np.ndarray,
+        goal_offset_px: np.ndarray | None = None,
+    ) -> tuple[FilterState, Views, StepReport]:
+        """One update from the views' residuals (eq. 4): `moved_xi` is the move executed since
+        the last update (None before the first), `goal_offset_px` the pinhole images of the goal
+        offset where known (nan: project it with the test moves)."""
+        ...
+
+
+class EstimatorConfig(BaseModel):
+    """The configuration of an estimator: a subclass fixes `kind` (a Literal with a default),
+    which registers it, and builds its estimator."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    kind: str
+    views: ViewsConfig = Field(
+        default_factory=ViewsConfig, description="how each view's projections and noise are learnt"
+    )
+    _kinds: ClassVar[dict[str, type[EstimatorConfig]]] = {}
+
+    @classmethod
+    def __pydantic_init_subclass__(cls, **kwargs: Any) -> None:
+        super().__pydantic_init_subclass__(**kwargs)
+        kind = cls.model_fields["kind"].default
+        if not isinstance(kind, str):
+            raise TypeError(f"{cls.__name__} must give `kind` a default (its registered name)")
+        known = EstimatorConfig._kinds.setdefault(kind, cls)
+        if known.__qualname__ != cls.__qualname__ or known.__module__ != cls.__module__:
+            raise TypeError(f"estimator kind {kind!r} is taken by {known.__qualname__}")
+        EstimatorConfig._kinds[kind] = cls
+
+    @classmethod
+    def of_kind(cls, data: object) -> object:
+        """A mapping read back (scenario, recording) as the configuration of its `kind`."""
+        if not isinstance(data, Mapping):
+            return data
+        kind = data.get("kind")
+        known = cls._kinds.get(kind) if isinstance(kind, str) else None
+        if known is None:
+            raise ValueError(f"unknown estimator kind {kind!r}; known: {', '.join(sorted(cls._kinds))}")
+        return known.model_validate(data)
+
+    def build(self) -> Estimator:
+        raise NotImplementedError(f"{type(self).__name__} does not build an estimator")
+
+
+AnyEstimatorConfig = Annotated[SerializeAsAny[EstimatorConfig], BeforeValidator(EstimatorConfig.of_kind)]
+"""A field holding any registered estimator's configuration, dumped with all of its fields."""
+
+
+class PaperFilterConfig(EstimatorConfig):
+    """The paper's filter (eq. 8): random walk, diagonal Q, R, P0, xi0 = (1, 1, 1)."""
+
+    kind: Literal["paper"] = "paper"
+    q: float = Field(0.1, gt=0, description="random-walk variance of xi (paper: sigma_Q = 0.1)")
+    r: float = Field(0.01, gt=0, description="measurement variance (paper: sigma_R = 0.01)")
+    p0: float = Field(5.0, gt=0, description="initial variance of xi (paper: sigma_P = 5.0)")
+    xi0: tuple[float, float, float] = Field(
+        (1.0, 1.0, 1.0), description="initial xi, in test-move coefficients (paper: (1, 1, 1))"
+    )
+    gain: float = Field(
+        0.5, gt=0, le=1, description="the paper's down-scaling s of each correction (reconstructed)"
+    )
+
+    def build(self) -> PaperEstimator:
+        return PaperEstimator(self)
+
+
+class NetfusionFilterConfig(EstimatorConfig):
+    """netfusion's filter: known-motion prediction, measured R, innovation gate, learnt projections."""
+
+    kind: Literal["netfusion"] = "netfusion"
+    p0: float = Field(100.0, gt=0, description="prior variance of xi: a start that knows nothing")
+    xi0: tuple[float, float, float] = Field(
+        (1.0, 1.0, 1.0), description="initial xi, in test-move coefficients"
+    )
+    q: float = Field(1e-6, ge=0, description="random walk left for model error, xi units^2")
+    q_motion: float = Field(0.2, ge=0, description="model error per unit of executed motion")
+    gate: float = Field(
+        13.815510557964274, gt=0, description="NIS threshold per view, of the innovation and of "
+        "the motion test: -2 ln(0.001), the chi-square (2 dof) quantile of 0.1 % false alarms per "
+        "view and step"
+    )
+    misfit_limit: int = Field(
+        3, ge=1, description="consecutive failures of either test that mark a view faulty"
+    )
+    noise_outlier_ratio: float = Field(
+        25.0, gt=1, description="a view this many times noisier (variance) than the median one is "
+        "marked faulty while two others remain (a drifting or failing camera)"
+    )
+    forgetting: float = Field(1.0, gt=0, le=1, description="RLS forgetting of learnt projections")
+    refine: bool = Field(True, description="learn projections from every executed move")
+    gain: float = Field(1.0, gt=0, le=1, description="share of the estimated remaining move commanded")
+
+    def build(self) -> NetfusionEstimator:
+        return NetfusionEstimator(self)
 
 
 def _initial(config: PaperFilterConfig | NetfusionFilterConfig, batch: tuple[int, ...]) -> FilterState:
@@ -122,7 +222,7 @@ class PaperEstimator:
         goal_offset_px: np.ndarray | None = None,
     ) -> tuple[FilterState, Views, StepReport]:
         del moved_xi  # the paper lumps the executed motion into the random walk
-        F = views.projections()
+        F = views.fit.projections
         z = goal_residual(tool_px, target_px, F, goal_offset_xi, goal_offset_px)
         H, z = fusion_equation(F, z, usable)
         xi, P = kalman.predict(state.xi, state.P, self.config.q * np.eye(3))
@@ -178,9 +278,7 @@ class NetfusionEstimator:
         """2 var_j (1 + v_j^T info_j^-1 v_j + tr(info_j^-1 P_j)) (..., J), the variance per image
         axis of a difference of two image positions against F_j v_j, with v_j (..., J, 3) known
         with covariance P_j (or exactly)."""
-        c = self.config
-        var = views.position_variance(c.noise_prior_px2, c.noise_prior_weight, c.noise_floor_px2)
-        A = views.info_inverse()
+        var, A = views.noise.variance_px2, views.fit.info_inverse
         v = np.broadcast_to(v, np.broadcast_shapes(v.shape, A.shape[:-1]))
         spread = np.einsum("...i,...ij,...j->...", v, A, v)
         if P is not None:
@@ -214,10 +312,11 @@ class NetfusionEstimator:
         a frozen tool's moves would otherwise teach its projection that the tool does not move.
         """
         c = self.config
-        C_last, m_last = views.lag_xi + moved_xi[..., None, :], views.lag_px + image_motion
-        C_before, m_before = C_last + views.agreed_xi, m_last + views.agreed_px
+        t = views.trail
+        C_last, m_last = t.lag_xi + moved_xi[..., None, :], t.lag_px + image_motion
+        C_before, m_before = C_last + t.agreed_xi, m_last + t.agreed_px
         C, m = np.stack([C_last, C_before]), np.stack([m_last, m_before])  # both stretches at once
-        F = views.projections()
+        F = views.fit.projections
         nu = m - (F @ C[..., None])[..., 0]
         # S = r I + q F F^T with scalar r and q: only the Gram matrix of F's two rows is needed.
         r, q = self._view_noise(views, C, None), self.motion_error(C)
@@ -235,20 +334,16 @@ class NetfusionEstimator:
             hold, kept = fails[..., None], checked[..., None]
             return np.where(hold, last, 0.0), np.where(hold, agreed, np.where(kept, stretch, 0.0))
 
-        lag_xi, agreed_xi = follow(C_last, C_before, views.agreed_xi)
-        lag_px, agreed_px = follow(m_last, m_before, views.agreed_px)
-        misfits = np.where(checked, np.where(fails, views.motion_misfits + 1, 0), views.motion_misfits)
+        lag_xi, agreed_xi = follow(C_last, C_before, t.agreed_xi)
+        lag_px, agreed_px = follow(m_last, m_before, t.agreed_px)
+        misfits = np.where(checked, np.where(fails, t.misfits + 1, 0), t.misfits)
         # Something carried means the last move failed: the position it ended at is suspect.
-        carried = np.any(views.lag_xi != 0.0, axis=-1) | np.any(views.lag_px != 0.0, axis=-1)
+        carried = np.any(t.lag_xi != 0.0, axis=-1) | np.any(t.lag_px != 0.0, axis=-1)
         trusted = ~checked | (last_agrees & ~carried)
-        return views.update(
-            lag_xi=lag_xi,
-            lag_px=lag_px,
-            agreed_xi=agreed_xi,
-            agreed_px=agreed_px,
-            motion_misfits=misfits,
-            faulty=views.faulty | (misfits >= c.misfit_limit),
-        ), trusted
+        trail = MotionTrail(
+            lag_xi=lag_xi, lag_px=lag_px, agreed_xi=agreed_xi, agreed_px=agreed_px, misfits=misfits
+        )
+        return replace(views, trail=trail, faulty=views.faulty | (misfits >= c.misfit_limit)), trusted
 
     def step(
         self,
@@ -267,7 +362,7 @@ class NetfusionEstimator:
         if moved_xi is not None:
             Q = self.motion_error(moved_xi)[..., None, None] * np.eye(3)
             xi, P = kalman.predict(xi, P, Q, shift=-moved_xi)
-        F = views.projections()
+        F = views.fit.projections
         z = goal_residual(tool_px, target_px, F, goal_offset_xi, goal_offset_px)
         # A learnt projection's error reaches the residual through what it projects: the
         # remaining move and, where it also projects the goal offset, less that offset.
@@ -289,14 +384,13 @@ class NetfusionEstimator:
             usable & ~fits, np.where(determined, views.misfits + 1, views.misfits),
             np.where(usable, 0, views.misfits),
         )
-        var = views.position_variance(c.noise_prior_px2, c.noise_prior_weight, c.noise_floor_px2)
-        outliers = _noise_outliers(var, usable, c.noise_outlier_ratio)
+        outliers = _noise_outliers(views.noise.variance_px2, usable, c.noise_outlier_ratio)
         faulty = views.faulty | (misfits >= c.misfit_limit) | outliers
         w = used[..., None]
         xi, P = kalman.information_update(
             xi, P, np.sum(I_j * w[..., None], axis=-3), np.sum(i_j * w, axis=-2)
         )
-        views = views.update(misfits=misfits, faulty=faulty)
+        views = replace(views, misfits=misfits, faulty=faulty)
         return FilterState(xi, P), views, StepReport(used=used, nis=nis)
 
 
@@ -328,10 +422,3 @@ def _determined(info: np.ndarray, use: np.ndarray) -> np.ndarray:
     return det3(total) > 1e-9 * np.maximum(scale, 1e-300) ** 3
 
 
-Estimator = PaperEstimator | NetfusionEstimator
-
-
-def make_estimator(config: PaperFilterConfig | NetfusionFilterConfig) -> Estimator:
-    if isinstance(config, PaperFilterConfig):
-        return PaperEstimator(config)
-    return NetfusionEstimator(config)

@@ -8,7 +8,7 @@ off the same history; a run is simulated only until the last of those criteria h
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from functools import partial
 from typing import Literal
 
@@ -202,7 +202,7 @@ def simulate(
     eyes = _Eyes(config, cams, defect, rng, goal)
     seen = np.broadcast_to(eyes.seen, (N, cameras))
 
-    views = Views.empty((N,), cameras)
+    views = Views.empty((N,), cameras, estimator.config.views)
     tool, target = eyes(m, test_move=True)
     views = views.observe_target(target, seen)
     for i in range(3):
@@ -254,7 +254,7 @@ def simulate(
             # only those from here (finished runs kept a little longer cost a little work).
             stops.keep(going)
             m, goal, tool, command = m[going], goal[going], tool[going], it.command_mm[going]
-            state, views, seen = _take(state, going), _take(views, going), seen[going]
+            state, views, seen = _take(state, going), views.take(going), seen[going]
         else:
             command = it.command_mm
         # The robot stops at its workspace (which keeps the tool in front of every camera) and
@@ -313,9 +313,9 @@ class _Stops:
         self.done = self.done[:, going]
 
 
-def _take(arrays: FilterState | Views, keep: np.ndarray) -> FilterState | Views:
-    """The same dataclass of per-run arrays, for the runs `keep` only."""
-    return type(arrays)(**{f.name: getattr(arrays, f.name)[keep] for f in fields(arrays)})
+def _take(state: FilterState, keep: np.ndarray) -> FilterState:
+    """The filter state of the runs `keep` only."""
+    return FilterState(xi=state.xi[keep], P=state.P[keep])
 
 
 def evaluate(trajectories: Trajectories, criterion: Criterion) -> Outcome:

@@ -15,8 +15,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-MIN_SAMPLES = 8
-"""Points a fit needs: 6 determine the 11 parameters; more make the perspective row trustworthy."""
+DLT_MIN_POINTS = 6
+"""Points that determine a 3x4 projection's 11 parameters (two equations each): the fewest a fit
+takes whatever it is asked for."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,18 +86,19 @@ def _normaliser(points: np.ndarray) -> np.ndarray:
 
 
 def fit_projective(
-    points_mm: np.ndarray, pixels: np.ndarray, *, min_spread_mm: float = 5.0
+    points_mm: np.ndarray, pixels: np.ndarray, *, min_samples: int, min_spread_mm: float
 ) -> ProjectiveModel | None:
-    """Normalised DLT of a 3x4 projection from N >= MIN_SAMPLES point/pixel pairs.
+    """Normalised DLT of a 3x4 projection from N >= `min_samples` point/pixel pairs (and at least
+    DLT_MIN_POINTS).
 
-    None when the data are not finite or the points' RMS spread in their thinnest direction is
-    below `min_spread_mm` (nearly coplanar points leave the projection undetermined). The
-    parameters' covariance is the algebraic residual's variance through the pseudo-inverse of
-    the design matrix, on the unit sphere the solution is constrained to.
+    None when there are fewer, the data are not finite, or the points' RMS spread in their
+    thinnest direction is below `min_spread_mm` (nearly coplanar points leave the projection
+    undetermined). The parameters' covariance is the algebraic residual's variance through the
+    pseudo-inverse of the design matrix, on the unit sphere the solution is constrained to.
     """
     X = np.asarray(points_mm, dtype=float)
     u = np.asarray(pixels, dtype=float)
-    if X.ndim != 2 or X.shape[1] != 3 or u.shape != (len(X), 2) or len(X) < MIN_SAMPLES:
+    if X.ndim != 2 or X.shape[1] != 3 or u.shape != (len(X), 2) or len(X) < max(min_samples, DLT_MIN_POINTS):
         return None
     if not (np.all(np.isfinite(X)) and np.all(np.isfinite(u))):
         return None

@@ -19,20 +19,15 @@ model of the test moves, as in the paper.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from netfusion.errors import ObservationError
-from netfusion.estimators import (
-    FilterState,
-    NetfusionFilterConfig,
-    PaperFilterConfig,
-    make_estimator,
-)
+from netfusion.estimators import AnyEstimatorConfig, FilterState, NetfusionFilterConfig
 from netfusion.fusion import (
     PAPER_TEST_MOVES_MM,
     fusion_condition,
@@ -41,7 +36,7 @@ from netfusion.fusion import (
     test_move_matrix,
 )
 from netfusion.iteration import iterate, learn
-from netfusion.projective import Located, ProjectiveModel, fit_projective, locate
+from netfusion.projective import DLT_MIN_POINTS, Located, ProjectiveModel, fit_projective, locate
 from netfusion.stats import chi2_quantile
 from netfusion.termination import Criterion, fired, parse_criterion
 from netfusion.views import Views
@@ -51,22 +46,20 @@ Vec3 = tuple[float, float, float]
 SERVO_VERSION = 2
 """The decisions' version: a recording is re-run (`replay --check`) only by the same one.
 2: the goal offset's pinhole images from the target placed by weighted least squares."""
-MIN_CHECKING_VIEWS = 3
-"""Views that leave redundancy to catch a biased one (2J - 3 > 1 degrees of freedom)."""
 
 class ServoConfig(BaseModel):
     """Everything the servo needs; defaults follow the paper, with netfusion's estimator."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
-    estimator: PaperFilterConfig | NetfusionFilterConfig = Field(
-        default_factory=NetfusionFilterConfig, discriminator="kind"
+    estimator: AnyEstimatorConfig = Field(
+        default_factory=NetfusionFilterConfig, description="the estimator of xi, by its `kind`"
     )
     test_moves_mm: tuple[Vec3, Vec3, Vec3] = tuple(map(tuple, PAPER_TEST_MOVES_MM.tolist()))
     goal_offset_mm: Vec3 = (0.0, 0.0, 0.0)
     criterion: Criterion = Field(default_factory=lambda: parse_criterion("est1.5mm"))
-    max_step_mm: float = Field(200.0, gt=0)
-    min_cameras: int = Field(2, ge=2)
-    max_retests: int = Field(3, ge=0)
+    max_step_mm: float = Field(200.0, gt=0, description="longest correction commanded")
+    min_cameras: int = Field(2, ge=2, description="usable views below which the test moves are made again")
+    max_retests: int = Field(3, ge=0, description="times the test moves may be made again in a task")
     local_retest_mm: float | None = Field(
         30.0,
         gt=0,
@@ -81,7 +74,17 @@ class ServoConfig(BaseModel):
         description="how the goal offset is projected: 'parallel' with the test moves (the paper), "
         "'pinhole' with each camera's projection fitted to the executed moves where it fits",
     )
-    fit_samples: int = Field(64, ge=8, description="tool positions kept per camera for its pinhole fit")
+    fit_samples: int = Field(
+        64, ge=DLT_MIN_POINTS, description="tool positions kept per camera for its pinhole fit"
+    )
+    fit_min_samples: int = Field(
+        8, ge=DLT_MIN_POINTS, description="tool positions a pinhole fit needs: 6 determine its 11 "
+        "parameters; more make its perspective row trustworthy"
+    )
+    fit_min_spread_mm: float = Field(
+        5.0, gt=0, description="RMS spread of the tool positions in their thinnest direction below "
+        "which a pinhole fit is not tried (nearly coplanar points leave the projection undetermined)"
+    )
     goal_share_limit: float = Field(
         0.8, gt=0, le=1, description="share of the estimate criterion's bound from which the goal's "
         "own error ends the servo where the filter alone meets the criterion (unverified): below "
@@ -91,6 +94,17 @@ class ServoConfig(BaseModel):
         1e-3, gt=0, lt=1, description="chance that views whose fits agree on the target's place "
         "are taken to disagree (the chi-square test that drops a fit)"
     )
+    verify_min_views: int = Field(
+        3, ge=3, description="views that must pass the innovation test for a claim to be verified: "
+        "three leave the redundancy to catch a biased one (2J - 3 > 1 degrees of freedom)"
+    )
+
+    @model_validator(mode="after")
+    def _fit_keeps_enough(self) -> ServoConfig:
+        if self.fit_samples < self.fit_min_samples:
+            raise ValueError(f"fit_samples ({self.fit_samples}) must be at least fit_min_samples "
+                             f"({self.fit_min_samples})")
+        return self
 
 
 @dataclass(frozen=True)
@@ -167,11 +181,11 @@ class FusionServo:
 
     def __init__(self, config: ServoConfig | None = None) -> None:
         self.config = config or ServoConfig()
-        self._estimator = make_estimator(self.config.estimator)
+        self._estimator = self.config.estimator.build()
         self._D = test_move_matrix(np.asarray(self.config.test_moves_mm).T)
         self._goal_xi = np.linalg.solve(self._D, np.asarray(self.config.goal_offset_mm))
         self._ids: list[str] = []
-        self._views = Views.empty((), 0)
+        self._views = Views.empty((), 0, self.config.estimator.views)
         self._filter: FilterState | None = None
         self._last_tool: dict[str, np.ndarray] = {}
         self._pending: Move | None = None
@@ -251,10 +265,10 @@ class FusionServo:
         if self._test_index < 3:
             return self._test_move()
         usable = self._views.usable(seen)
-        condition = fusion_condition(self._views.projections(), usable)
+        condition = fusion_condition(self._views.fit.projections, usable)
         if usable.sum() < self.config.min_cameras or not np.isfinite(condition):
             return self._retest(f"{int(usable.sum())} usable camera(s) left, fusion needs 2 with rank 3")
-        waiting = seen & ~self._views.learnt() & ~self._views.faulty
+        waiting = seen & ~self._views.fit.learnt & ~self._views.faulty
         if (
             condition > self.config.retest_condition
             and waiting.any()
@@ -293,10 +307,7 @@ class FusionServo:
         new = [cam for cam in seen_now if cam not in self._ids]
         if new:
             self._ids.extend(new)
-            grown = Views.empty((), len(new))
-            self._views = Views(
-                *(np.concatenate([a, b]) for a, b in zip(_fields(self._views), _fields(grown), strict=True))
-            )
+            self._views = self._views.grow(len(new))
 
     def _stack(
         self,
@@ -348,9 +359,7 @@ class FusionServo:
         self._test_index = 0
         # Fixed pinhole images stay: they depend on the cameras and the target, not on where
         # the test moves are made.
-        self._views = replace(
-            self._views, info=np.zeros_like(self._views.info), moments=np.zeros_like(self._views.moments)
-        )
+        self._views = self._views.forget_projections()
         return self._test_move()
 
     def _record(self, it, was_correction: bool) -> None:
@@ -427,7 +436,10 @@ class FusionServo:
             samples = self._samples.get(cam)
             if usable[j] and samples:
                 points, pixels = zip(*samples, strict=True)
-                model = fit_projective(np.array(points), np.array(pixels))
+                model = fit_projective(
+                    np.array(points), np.array(pixels),
+                    min_samples=c.fit_min_samples, min_spread_mm=c.fit_min_spread_mm,
+                )
                 if model is not None:
                     fits[j] = model
         placed = _place_target(fits, self._views, self._target_mean_cov(), c.fit_false_alarm)
@@ -436,9 +448,9 @@ class FusionServo:
         kept, where = placed
         offset_mm = np.asarray(c.goal_offset_mm)
         goal_mm = where.point_mm + offset_mm
-        F = self._views.projections()
+        F = self._views.fit.projections
         parallel = parallel_offset(F, self._goal_xi)
-        target = self._views.noise_mean  # the static target's mean image, not one frame's
+        target = self._views.noise.mean  # the static target's mean image, not one frame's
         change = np.zeros_like(parallel)
         pinhole = {j: fits[j].project(goal_mm) - target[j] for j in kept}
         for j, image in pinhole.items():
@@ -462,12 +474,7 @@ class FusionServo:
         not the mean's. A static target's frames differ by the sensor's noise only; what the
         unit's figure adds is its tracker's bias (a rim's centroid is not its centre's image seen
         obliquely), which no averaging removes."""
-        e = self.config.estimator
-        noise = e if isinstance(e, NetfusionFilterConfig) else NetfusionFilterConfig()
-        var = self._views.position_variance(
-            noise.noise_prior_px2, noise.noise_prior_weight, noise.noise_floor_px2
-        )
-        return var[:, None, None] * np.eye(2)
+        return self._views.noise.variance_px2[:, None, None] * np.eye(2)
 
     def _test_moves_too_far(self) -> bool:
         limit = self.config.local_retest_mm
@@ -493,7 +500,7 @@ class FusionServo:
                                 unverified="the goal offset's perspective error is not known")
         sigma = self._history.total_sigma_mm[-1]
         why = ""
-        if len(self.used) < MIN_CHECKING_VIEWS:
+        if len(self.used) < self.config.verify_min_views:
             why = f"{len(self.used)} views cannot check each other"
         elif bound is not None and sigma >= bound:
             why = f"the goal is known to {sigma:.2f} mm (1-sigma), not below {bound:g} mm"
@@ -507,7 +514,7 @@ def _place_target(
     """The views whose fits agree on the target's place, and that place; None where fewer than
     two fits agree. The fit with the largest weighted residual goes while the test fails."""
     kept = sorted(fits)
-    target = views.noise_mean
+    target = views.noise.mean
     while len(kept) >= 2:
         where = locate([fits[j] for j in kept], target[kept], pixel_cov[kept])
         if where.chi2 <= chi2_quantile(where.dof, 1.0 - false_alarm):
@@ -522,7 +529,3 @@ def _place_target(
 def _misfit(model: ProjectiveModel, pixel: np.ndarray, cov: np.ndarray, x_mm: np.ndarray) -> float:
     r = pixel - model.project(x_mm)
     return float(r @ np.linalg.solve(model.point_cov(x_mm) + cov, r))
-
-
-def _fields(v: Views) -> tuple[np.ndarray, ...]:
-    return tuple(getattr(v, f.name) for f in fields(v))

@@ -23,7 +23,7 @@ class Criterion(BaseModel):
     estimate_mm: float | None = Field(
         None, gt=0, description="estimated remaining distance and its 1-sigma both below this"
     )
-    max_iterations: int = Field(200, ge=1)
+    max_iterations: int = Field(200, ge=1, description="corrections after which the task ends unconverged")
 
     @property
     def name(self) -> str:
@@ -35,9 +35,10 @@ class Criterion(BaseModel):
 _PART = re.compile(r"^(est)?(\d+(?:\.\d+)?)(px|mm)$")
 
 
-def parse_criterion(text: str, *, max_iterations: int = 200) -> Criterion:
-    """'2px', '5mm', '5px|5mm', 'est1mm' (the filter's estimate) -> Criterion."""
-    fields: dict[str, float] = {}
+def parse_criterion(text: str, *, max_iterations: int | None = None) -> Criterion:
+    """'2px', '5mm', '5px|5mm', 'est1mm' (the filter's estimate) -> Criterion (with the
+    criterion's own iteration limit unless `max_iterations` is given)."""
+    fields: dict[str, float] = {} if max_iterations is None else {"max_iterations": max_iterations}
     for part in text.replace(" ", "").split("|"):
         m = _PART.match(part)
         if not m:
@@ -48,7 +49,7 @@ def parse_criterion(text: str, *, max_iterations: int = 200) -> Criterion:
         key = "estimate_mm" if est else ("d2_px" if unit == "px" else "d3_mm")
         fields[key] = float(value)
     try:
-        return Criterion(max_iterations=max_iterations, **fields)
+        return Criterion(**fields)
     except ValidationError as e:
         problems = "; ".join(f"{'.'.join(map(str, err['loc']))}: {err['msg']}" for err in e.errors())
         raise ConfigError(f"termination criterion {text!r}: {problems}") from None

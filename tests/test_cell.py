@@ -23,7 +23,6 @@ from mcap.writer import Writer
 from agents.cell_runner import CellOutcome, Watcher, _await_result, _crashed, run_cell
 from agents.launcher import Cell, Processes, free_tcp_port, netfusion_command
 from agents.replay_check import check_recording
-from netfusion.estimators import make_estimator
 from netfusion.montecarlo import FixedTask, MonteCarloConfig, evaluate, simulate
 from netfusion.scenario import Scenario, load_scenario, parse_scenario
 from protocol import RefuseCode
@@ -193,7 +192,7 @@ def test_up_default_agrees_with_montecarlo(up_runs: list[dict]) -> None:
         max_step_mm=s.servo.max_step_mm,
         max_iterations=60,  # every run ends by about 30; 60 keeps the simulation quick
     )
-    simulated = simulate(make_estimator(s.servo.estimator), config, cameras=3, task=task)
+    simulated = simulate(s.servo.estimator.build(), config, cameras=3, task=task)
     mc = evaluate(simulated, s.servo.criterion)
     assert mc.terminated.all(), f"{np.sum(~mc.terminated)} Monte Carlo runs did not end"
     for run in up_runs:

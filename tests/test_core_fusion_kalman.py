@@ -10,7 +10,7 @@ from netfusion.errors import ConfigError
 from netfusion.estimators import NetfusionEstimator
 from netfusion.fusion import correction, fusion_equation, fusion_rank, goal_residual
 from netfusion.smallmatrix import inv
-from netfusion.views import Views
+from netfusion.views import Views, ViewsConfig
 
 rng = np.random.default_rng(7)
 
@@ -131,7 +131,7 @@ def test_closed_form_inverse_matches_lapack() -> None:
 
 
 def test_netfusion_noise_counts_the_projection_error_at_the_uncertain_state() -> None:
-    views = Views.empty((), 2)
+    views = Views.empty((), 2, ViewsConfig())
     for k in range(3):
         views = views.learn_motion(np.eye(3)[k], np.ones((2, 2)), np.ones(2, dtype=bool), 1.0)
     views = views.report_noise(np.array([4.0, 1.0]))

@@ -14,7 +14,7 @@ from netfusion.estimators import NetfusionEstimator, PaperEstimator
 from netfusion.iteration import learn
 from netfusion.montecarlo import MonteCarloConfig, paper_cameras
 from netfusion.servo import ServoConfig
-from netfusion.views import Views
+from netfusion.views import Views, ViewsConfig
 
 VAR_PX2 = 5.0
 TEST_MOVE_MM = 50.0
@@ -37,7 +37,8 @@ class Cell:
         self.rng, self.estimator = rng, estimator
         self.p = np.zeros((runs, 3))
         self.tool = images(self.p, rng)
-        self.views = Views.empty((runs,), len(CAMS)).report_noise(np.full((runs, len(CAMS)), VAR_PX2))
+        views = Views.empty((runs,), len(CAMS), ViewsConfig())
+        self.views = views.report_noise(np.full((runs, len(CAMS)), VAR_PX2))
         self.seen = np.ones((runs, len(CAMS)), dtype=bool)
 
     def move(self, d_mm: np.ndarray, *, test_move: bool = False, tool: np.ndarray | None = None) -> None:
@@ -74,8 +75,8 @@ def test_test_moves_teach_without_testing_and_a_view_frozen_from_the_start_learn
     fusion, where it contributes nothing (the Monte Carlo's defect 'same')."""
     cell = Cell(50, np.random.default_rng(1))
     cell.test_moves(tool=cell.frozen(0, np.array([320.0, 240.0])))
-    assert cell.views.learnt().all()
-    assert not cell.views.motion_misfits.any() and not cell.views.faulty.any()
+    assert cell.views.fit.learnt.all()
+    assert not cell.views.trail.misfits.any() and not cell.views.faulty.any()
     for k in range(20):
         d = 2 * TEST_MOVE_MM * np.eye(3)[k % 3] * (-1) ** k
         cell.move(d, tool=cell.frozen(0, np.array([320.0, 240.0])))
@@ -124,7 +125,7 @@ def test_one_wild_position_does_not_condemn_a_view() -> None:
         for k in range(10):
             tool = cell.frozen(0, images(cell.p + np.array([1.0, 0, 0]), None)[:, 0] + wild.get(k, 0.0))
             cell.move(np.array([1.0, 0.0, 0.0]), tool=tool)
-            worst = max(worst, int(cell.views.motion_misfits[0, 0]))
+            worst = max(worst, int(cell.views.trail.misfits[0, 0]))
         assert worst <= 1 and not cell.views.faulty.any(), (wild, worst)
 
 
@@ -135,7 +136,7 @@ def test_a_move_that_was_not_seen_before_and_after_is_not_tested() -> None:
     stuck = cell.tool[:, 0].copy()
     for k in range(6):
         cell.move(100.0 * np.eye(3)[k % 3], tool=cell.frozen(0, stuck))
-    assert not cell.views.motion_misfits.any() and not cell.views.faulty.any()
+    assert not cell.views.trail.misfits.any() and not cell.views.faulty.any()
 
 
 def test_the_papers_estimator_has_no_motion_test() -> None:

@@ -8,12 +8,14 @@ from core_world import drive
 
 from netfusion import FusionServo
 from netfusion.cameras import PinholeCamera
-from netfusion.projective import MIN_SAMPLES, fit_projective, triangulate
+from netfusion.projective import fit_projective, triangulate
 from netfusion.servo import ServoConfig
 from netfusion.termination import parse_criterion
 
 HOLE = np.array([550.0, 100.0, 60.0])
 OFFSET = np.array([0.0, 0.0, 87.5])
+SERVO = ServoConfig()
+FIT = {"min_samples": SERVO.fit_min_samples, "min_spread_mm": SERVO.fit_min_spread_mm}  # the servo's
 
 
 def _views_from_above(distance_mm: float = 1500.0) -> dict[str, PinholeCamera]:
@@ -42,7 +44,7 @@ def _trajectory(rng: np.random.Generator, n: int = 12) -> np.ndarray:
 def test_a_noise_free_fit_reproduces_the_camera() -> None:
     cam = _views_from_above()["a"]
     X = _trajectory(np.random.default_rng(0))
-    model = fit_projective(X, cam.project(X))
+    model = fit_projective(X, cam.project(X), **FIT)
     assert model is not None and model.rms_px < 1e-6 and model.samples == len(X)
     probe = HOLE + np.array([[0.0, 0.0, 0.0], [30.0, -20.0, 10.0]])
     np.testing.assert_allclose(model.project(probe), cam.project(probe), atol=1e-5)
@@ -51,20 +53,21 @@ def test_a_noise_free_fit_reproduces_the_camera() -> None:
 def test_too_few_flat_or_non_finite_samples_give_no_model() -> None:
     cam = _views_from_above()["b"]
     X = _trajectory(np.random.default_rng(1))
-    assert fit_projective(X[: MIN_SAMPLES - 1], cam.project(X[: MIN_SAMPLES - 1])) is None
+    few = X[: SERVO.fit_min_samples - 1]
+    assert fit_projective(few, cam.project(few), **FIT) is None
     flat = X.copy()
     flat[:, 2] = 100.0  # every point in one plane: the projection is not determined
-    assert fit_projective(flat, cam.project(flat)) is None
+    assert fit_projective(flat, cam.project(flat), **FIT) is None
     bad = cam.project(X)
     bad[3, 0] = np.nan
-    assert fit_projective(X, bad) is None
-    assert fit_projective(X, bad[:, :1]) is None
+    assert fit_projective(X, bad, **FIT) is None
+    assert fit_projective(X, bad[:, :1], **FIT) is None
 
 
 def test_triangulation_finds_the_point_seen_by_the_fitted_views() -> None:
     cams = _views_from_above()
     X = _trajectory(np.random.default_rng(2))
-    models = [fit_projective(X, c.project(X)) for c in cams.values()]
+    models = [fit_projective(X, c.project(X), **FIT) for c in cams.values()]
     seen = np.array([c.project(HOLE) for c in cams.values()])
     np.testing.assert_allclose(triangulate(models, seen), HOLE, atol=1e-4)
     with pytest.raises(ValueError, match="two views"):
@@ -81,7 +84,7 @@ def test_noisy_fits_project_the_goal_offset_better_than_the_test_moves() -> None
         X = _trajectory(rng)
         for cam in cams.values():
             u = cam.project(X) + rng.normal(0.0, 0.15, (len(X), 2))
-            model = fit_projective(X, u)
+            model = fit_projective(X, u, **FIT)
             assert model is not None and model.rms_px < 0.3
             true = cam.project(HOLE + OFFSET) - cam.project(HOLE)
             pinhole_err.append(np.linalg.norm(model.project(HOLE + OFFSET) - model.project(HOLE) - true))
@@ -101,7 +104,8 @@ def test_the_fit_knows_how_well_it_projects_the_offset() -> None:
         for _ in range(60):
             X = _trajectory(rng, n=n)
             for cam in cams.values():
-                model = fit_projective(X, cam.project(X) + rng.normal(0.0, 0.15, (len(X), 2)))
+                u = cam.project(X) + rng.normal(0.0, 0.15, (len(X), 2))
+                model = fit_projective(X, u, **FIT)
                 error = (model.project(HOLE + OFFSET) - model.project(HOLE)
                          - (cam.project(HOLE + OFFSET) - cam.project(HOLE)))
                 C = model.difference_cov(HOLE, HOLE + OFFSET)

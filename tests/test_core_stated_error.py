@@ -12,6 +12,7 @@ from math import comb
 
 import numpy as np
 import pytest
+from test_core_projective import FIT
 
 from netfusion.projective import fit_projective, locate
 from netfusion.rigs import draw_views
@@ -120,7 +121,9 @@ def test_a_located_point_is_as_far_off_as_its_covariance_says() -> None:
     nees = []
     for _ in range(150):
         points = above + rng.uniform(-50.0, 50.0, (30, 3))
-        fits = [fit_projective(points, c.project(points) + rng.normal(0.0, 0.3, (30, 2))) for c in cams]
+        fits = [
+            fit_projective(points, c.project(points) + rng.normal(0.0, 0.3, (30, 2)), **FIT) for c in cams
+        ]
         pixels = np.array([c.project(target) + rng.normal(0.0, 0.1, 2) for c in cams])
         where = locate(fits, pixels, np.array([0.01 * np.eye(2)] * 3))
         e = where.point_mm - target

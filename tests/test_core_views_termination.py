@@ -7,47 +7,47 @@ import pytest
 
 from netfusion.errors import ConfigError
 from netfusion.termination import Criterion, fired, parse_criterion
-from netfusion.views import Views
+from netfusion.views import Views, ViewsConfig
 
 rng = np.random.default_rng(3)
 
 
 def test_rls_recovers_a_known_projection_and_needs_three_directions() -> None:
     F = rng.standard_normal((2, 2, 3)) * 30  # two cameras, (2 x 3) each
-    views = Views.empty((), 2)
+    views = Views.empty((), 2, ViewsConfig())
     seen = np.ones(2, dtype=bool)
     for k in range(3):
         c = np.eye(3)[k]
-        assert not views.learnt().any()  # fewer than three independent moves
+        assert not views.fit.learnt.any()  # fewer than three independent moves
         views = views.learn_motion(c, F @ c, seen, forgetting=1.0)
-    assert views.learnt().all()
-    np.testing.assert_allclose(views.projections(), F, atol=1e-9)
+    assert views.fit.learnt.all()
+    np.testing.assert_allclose(views.fit.projections, F, atol=1e-9)
     # later moves with noise keep the fit close and the noise averages out
     for _ in range(400):
         c = rng.standard_normal(3) * 0.5
         views = views.learn_motion(c, F @ c + rng.standard_normal((2, 2)), seen, forgetting=1.0)
-    np.testing.assert_allclose(views.projections(), F, atol=0.2)
+    np.testing.assert_allclose(views.fit.projections, F, atol=0.2)
 
 
 def test_a_view_that_was_not_seen_learns_nothing() -> None:
-    views = Views.empty((), 2)
+    views = Views.empty((), 2, ViewsConfig())
     for k in range(3):
         views = views.learn_motion(np.eye(3)[k], np.ones((2, 2)), np.array([True, False]), 1.0)
-    assert views.learnt().tolist() == [True, False]
-    np.testing.assert_array_equal(views.projections()[1], 0.0)
+    assert views.fit.learnt.tolist() == [True, False]
+    np.testing.assert_array_equal(views.fit.projections[1], 0.0)
     assert views.usable(np.array([True, True])).tolist() == [True, False]
 
 
 def test_noise_is_the_targets_spread_shrunk_towards_the_prior() -> None:
-    views = Views.empty((), 1)
+    views = Views.empty((), 1, ViewsConfig(noise_prior_px2=5.0, noise_prior_dof=3.0, noise_floor_px2=0.01))
     seen = np.ones(1, dtype=bool)
-    assert views.position_variance(5.0, 3.0, 0.01)[0] == pytest.approx(5.0)
+    assert views.noise.variance_px2[0] == pytest.approx(5.0)
     for _ in range(5000):
         views = views.observe_target(np.array([[100.0, 50.0]]) + 3.0 * rng.standard_normal((1, 2)), seen)
-    assert views.position_variance(5.0, 3.0, 0.01)[0] == pytest.approx(9.0, rel=0.05)
+    assert views.noise.variance_px2[0] == pytest.approx(9.0, rel=0.05)
     reported = views.report_noise(np.array([2.0]))
-    assert reported.position_variance(5.0, 3.0, 0.01)[0] == 2.0
-    assert reported.report_noise(np.array([np.nan])).position_variance(5.0, 3.0, 0.01)[0] == 2.0
+    assert reported.noise.variance_px2[0] == 2.0
+    assert reported.report_noise(np.array([np.nan])).noise.variance_px2[0] == 2.0
 
 
 def _fire(c: Criterion, motion: list[float], moves: list[float], est=None, sigma=None) -> list[bool]:

@@ -29,7 +29,6 @@ from netfusion.estimators import (
     Estimator,
     NetfusionFilterConfig,
     PaperFilterConfig,
-    make_estimator,
 )
 from netfusion.montecarlo import (
     DEFECTS,
@@ -148,7 +147,7 @@ def _estimators(args: argparse.Namespace) -> dict[str, Estimator]:
         "paper": lambda: _model(PaperFilterConfig, args),
         "netfusion": lambda: _model(NetfusionFilterConfig, args, refine=not args.nf_no_refine),
     }
-    return {n: make_estimator(configs[n]()) for n in ESTIMATORS if n in names}
+    return {n: configs[n]().build() for n in ESTIMATORS if n in names}
 
 
 def _cameras(text: str) -> list[int]:
