@@ -302,6 +302,7 @@ class ManagerAgent:
             pinhole_offset=self.servo.pinhole_offset,
             command_id=self.last_command,
             world_id=self.world_id or "",
+            **done_record(command),
         )
         self.steps += 1
         return command
@@ -533,6 +534,14 @@ class ManagerAgent:
                     return
         finally:
             publisher.undeclare()
+
+
+def done_record(command: Move | Done) -> dict[str, object]:
+    """A FusionStep's record of how the servo ended: its code, stated error and verdict."""
+    if not isinstance(command, Done):
+        return {}
+    code, sigma, verified, why = command.stated()
+    return {"done_code": code, "done_sigma_mm": sigma, "done_verified": verified, "done_unverified": why}
 
 
 def run_manager(

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from netfusion.servo import SERVO_VERSION, Done, FusionServo, Observation, ServoConfig
+from netfusion.servo import SERVO_VERSION, Done, FusionServo, Move, Observation, ServoConfig
 from protocol import FusionStep, ProtocolError, TaskStart
 from protocol.codec import decode
 from recordings import RecordingError, read_records
@@ -33,10 +33,17 @@ class CheckReport:
         return self.tasks > 0 and self.steps > 0 and not self.mismatches
 
 
-def _decision(command) -> tuple[str, tuple[float, ...] | None, str]:
+def _decision(command: Move | Done) -> tuple[object, ...]:
     if isinstance(command, Done):
-        return "done", None, command.reason
+        return ("done", None, command.reason, *command.stated())
     return command.kind, command.displacement_mm, ""
+
+
+def _recorded(msg: FusionStep) -> tuple[object, ...]:
+    if msg.decision == "done":
+        return ("done", None, msg.reason, msg.done_code, msg.done_sigma_mm, msg.done_verified,
+                msg.done_unverified)
+    return msg.decision, msg.command_mm, msg.reason
 
 
 def check_recording(path: Path) -> CheckReport:
@@ -84,7 +91,7 @@ def check_recording(path: Path) -> CheckReport:
                     f"step {msg.step}: {o.camera_id}'s observation is not in any recorded Inform"
                 )
         got = _decision(servo.step(obs, executed_mm=msg.executed_mm))
-        want = (msg.decision, msg.command_mm, msg.reason)
+        want = _recorded(msg)
         est = servo.estimate
         xi = None if est is None else tuple(map(float, est.xi))
         if got != want or xi != msg.xi or servo.pinhole_offset != msg.pinhole_offset:

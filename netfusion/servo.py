@@ -151,6 +151,11 @@ class Done:
     unverified: str = ""
     """Why not, where not."""
 
+    def stated(self) -> tuple[str, float | None, bool, str]:
+        """(code, stated 1-sigma or None, verified, why not): what a recording keeps of the end."""
+        sigma = float(self.sigma_mm) if np.isfinite(self.sigma_mm) else None
+        return self.code.value, sigma, self.verified, self.unverified
+
 
 Command = Move | Done
 

@@ -49,3 +49,10 @@ class FusionStep(Message):
     """The robot command executed last before this step's observations ('' before any move)."""
     world_id: Label = ""
     """The sim (robot) that executed it: with `command_id`, the key of this step's ground truth."""
+    done_code: Label = ""
+    """Where the decision is done: how the servo ended (netfusion.servo.DoneCode), '' otherwise."""
+    done_sigma_mm: NonNegFloat | None = None
+    """Where done: the 1-sigma it stated for the final error (None: none stated)."""
+    done_verified: bool = False
+    done_unverified: Reason = ""
+    """Where done and not verified: why not."""

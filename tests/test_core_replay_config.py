@@ -9,6 +9,7 @@ import pytest
 from core_world import observe
 from test_core_projective import HOLE, OFFSET, _views_from_above
 
+from agents.manager_agent import done_record
 from agents.replay_check import check_recording
 from netfusion.servo import SERVO_VERSION, Command, Done, FusionServo, ServoConfig
 from protocol import FusionStep, Inform, QueryLog, Stamper, TaskStart
@@ -36,6 +37,8 @@ CHANGED = {
     "noise floor": (_with("netfusion"), _with("netfusion", noise_floor_px2=1.0)),
     "pinhole fit samples": (_with("netfusion"), {"fit_min_samples": 30}),
     "pinhole fit spread": (_with("netfusion"), {"fit_min_spread_mm": 20.0}),
+    # decides only the verdict the servo records where it ends, not a move
+    "views that verify": (_with("netfusion"), {"verify_min_views": 4}),
 }
 
 
@@ -53,7 +56,7 @@ def _task(servo: FusionServo, rng: np.random.Generator) -> list[tuple[dict, Comm
 
 def _decision(command: Command) -> tuple:
     if isinstance(command, Done):
-        return command.code, command.reason
+        return command.reason, *command.stated()
     return command.kind, command.displacement_mm
 
 
@@ -88,6 +91,7 @@ def _record(path: Path, stated: ServoConfig, steps: list[tuple[dict, Command]], 
                 executed_mm=None, decision="done" if done else command.kind,
                 command_mm=None if done else command.displacement_mm, reason=command.reason if done else "",
                 xi=None if est is None else tuple(map(float, est.xi)), pinhole_offset=replayed.pinhole_offset,
+                **done_record(command),
             ))
 
 

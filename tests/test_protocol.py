@@ -505,7 +505,7 @@ def test_model_for_key() -> None:
 
 BOUNDED_PATTERN = "{1,64}$"  # the id pattern's bound
 UNBOUNDED_PENDING: set[tuple[str, str]] = set()
-CLIPPED = {"reason", "detail", "key", "unverified"}
+CLIPPED = {"reason", "detail", "key", "unverified", "done_unverified"}
 """Fields cut with a marker (prose, keys in logs); every other text field refuses long text."""
 MEGABYTE_TEXT = "x" * 1_000_000
 
