@@ -78,7 +78,8 @@ def _field_flag(parser: argparse._ArgumentGroup, model: type[BaseModel], name: s
         choices=choices,
         metavar=None if choices else kind.__name__.upper(),
         default=info.default,
-        help=f"{info.description or name} [default: {info.default}]",
+        # argparse expands %-formats in help: a description's "0.1 %" must stay text
+        help=f"{info.description or name} [default: {info.default}]".replace("%", "%%"),
     )
 
 
