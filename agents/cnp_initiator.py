@@ -11,7 +11,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
-from agents.cnp_common import BOTH, Needs, Outbox, derive_id, ms_to_ns
+from agents.cnp_common import BOTH, Needs, Outbox, derive_id, ms_to_ns, retender_wait_ms
 from agents.cnp_evaluator import QUALITY_FIRST, Evaluator, Ranking
 from protocol.base import Message, ProtocolError
 from protocol.contract_net import (
@@ -40,6 +40,10 @@ class TenderTerms:
     max_contractors: int = 3
     agree_ms: float = 500.0
     max_failures: int = 3
+    rest_ms: float = 500.0
+    """How long a unit whose contract failed waits before it may be awarded again, doubled for
+    each failed contract in a row (up to MAX_BACKOFF times): a unit that keeps offering what it
+    cannot do is not awarded, failed and cancelled in a tight loop."""
 
     def __post_init__(self) -> None:
         check_id(self.manager_id, "manager_id")
@@ -49,6 +53,7 @@ class TenderTerms:
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
         ms_to_ns(self.agree_ms, "agree_ms")
+        ms_to_ns(self.rest_ms, "rest_ms")
 
 
 class ContractStatus(StrEnum):
@@ -123,6 +128,9 @@ class ContractBook:
     spares: tuple[Propose, ...] = ()
     absent: frozenset[str] = frozenset()
     barred: frozenset[str] = frozenset()
+    resting: Mapping[str, tuple[int, int]] = field(default_factory=dict)
+    """Units whose contracts failed: (not awarded before this steady time, failed contracts in a
+    row)."""
     awards: int = 0
     seq: int = 0
     late_replies: int = 0
@@ -207,10 +215,11 @@ class ContractBook:
         out = self._outbox(now_ns)
         bids = [b for u, b in sorted(rnd.bids.items()) if u not in self.contracts]
         barred = [(b, MISFIT_REASON) for b in bids if b.unit_id in self.barred]
-        ranking = _sanitised(
-            self.evaluator.rank([b for b in bids if b.unit_id not in self.barred], rnd.needs),
-            bids,
-        )
+        barred += [(b, self._rest_reason(b.unit_id)) for b in bids
+                   if b.unit_id not in self.barred and self._rests(b.unit_id, now_ns)]
+        out_of_play = {b.unit_id for b, _ in barred}
+        in_play = [b for b in bids if b.unit_id not in out_of_play]
+        ranking = _sanitised(self.evaluator.rank(in_play, rnd.needs), in_play)
         places = max(self.open_places, 0)
         winners, spares = ranking.fit[:places], ranking.fit[places:]
         unfit = sorted((*ranking.unfit, *barred), key=lambda pair: pair[0].unit_id)
@@ -234,7 +243,7 @@ class ContractBook:
         remaining = list(self.spares)
         while remaining and book.open_places > 0:
             bid = remaining.pop(0)
-            if bid.unit_id not in book.contracts:
+            if bid.unit_id not in book.contracts and not book._rests(bid.unit_id, now_ns):
                 book = book._award(bid, out, "spare from " + bid.conversation_id)
         return book._step(out, spares=tuple(remaining))
 
@@ -300,9 +309,11 @@ class ContractBook:
     def on_measure_ok(self, unit_id: str) -> Step:
         """A good measurement: the unit's run of failures starts again from zero."""
         held = self.contracts.get(unit_id)
-        if held is None or held.failures == 0:
+        resting = {u: r for u, r in self.resting.items() if u != unit_id}
+        if held is None or (held.failures == 0 and len(resting) == len(self.resting)):
             return Step(self)
-        return Step(replace(self, contracts={**self.contracts, unit_id: replace(held, failures=0)}))
+        contracts = {**self.contracts, unit_id: replace(held, failures=0)}
+        return Step(replace(self, contracts=contracts, resting=resting))
 
     def on_measure_failure(
         self, unit_id: str, reason: str, now_ns: int, code: FailureCode | None = None
@@ -322,7 +333,10 @@ class ContractBook:
             counted = replace(held, failures=failures)
             return self._step(out, contracts={**self.contracts, unit_id: counted})
         why = f"{limit} failures in a row: {reason}"
-        return self._end(held, out, EventKind.CANCEL, why, code=code)
+        failed = self.resting.get(unit_id, (0, 0))[1] + 1
+        rest_ns = ms_to_ns(retender_wait_ms(self.terms.rest_ms, failed - 1), "rest")
+        book = replace(self, resting={**self.resting, unit_id: (now_ns + rest_ns, failed)})
+        return book._end(held, out, EventKind.CANCEL, why, code=code)
 
     def on_failure(self, failure: Failure, now_ns: int) -> Step:
         """The contractor says it cannot go on: its contract ends (it needs no cancel)."""
@@ -357,6 +371,13 @@ class ContractBook:
         return self._end(held, self._outbox(now_ns), EventKind.CANCEL, reason)
 
     # --- internals -----------------------------------------------------------------------
+
+    def _rests(self, unit_id: str, now_ns: int) -> bool:
+        rest = self.resting.get(unit_id)
+        return rest is not None and now_ns < rest[0]
+
+    def _rest_reason(self, unit_id: str) -> str:
+        return f"resting after {self.resting[unit_id][1]} failed contract(s) in a row"
 
     def _outbox(self, now_ns: int) -> Outbox:
         return Outbox(self.terms.manager_id, self.seq, now_ns, self.iteration)

@@ -83,6 +83,7 @@ class ManagerAgent:
                 max_contractors=c.max_contractors,
                 agree_ms=float(c.award_timeout_ms),
                 max_failures=c.max_measure_failures,
+                rest_ms=float(c.retender_interval_ms),
             )
         )
         self.task_id = task_id
@@ -437,7 +438,9 @@ class ManagerAgent:
                     why = (f"fewer than two usable cameras: no two measurements for "
                            f"{self.terms.staffing_timeout_s:g} s; {self._staffing()}")
                     return self._end(False, TaskCode.TOO_FEW_VIEWS, why)
-                if FailureCode.TOOL_UNKNOWN in failures and self.steps == 0 and self.reveals < MAX_REVEALS:
+                # Also mid-task: a spare that joins when a contractor lost the tool must see it
+                # move, and the servo makes no move while it is short of two views.
+                if FailureCode.TOOL_UNKNOWN in failures and self.reveals < MAX_REVEALS:
                     error = self._reveal_tool()
                     if error:
                         return self._end(False, TaskCode.ROBOT_FAILED, error)

@@ -625,3 +625,38 @@ def test_random_interleavings_are_deterministic(actions: list[tuple]) -> None:
         for action in actions:
             world.run(action)
     assert worlds[0].books == worlds[1].books and worlds[0].sides == worlds[1].sides
+
+
+def test_a_unit_whose_contract_failed_rests_before_it_is_awarded_again() -> None:
+    """Cancelled after its failures, a unit that bids again is turned down until its rest is
+    over, and each failed contract in a row doubles the rest: no award-fail-cancel loop."""
+    terms = TenderTerms(manager_id="mgr", task_id="t", max_contractors=1, max_failures=1,
+                        rest_ms=100.0)
+    book, t = ContractBook(terms), 0
+
+    def award(book: ContractBook, t: int) -> tuple[ContractBook, list[str]]:
+        book = book.open_round(t, 10).book
+        bid = Propose(
+            sender="unit-a", seq=1, stamp_ns=t, conversation_id=book.round.conversation_id,
+            unit_id="unit-a", camera_id="a", quality=1.0, noise_px=0.3, sees_tool=True,
+            sees_target=True,
+        )  # fmt: skip
+        book = book.on_reply(bid, t).book.close_round(t).book
+        return book, list(book.contracts)
+
+    rests = []
+    for _ in range(3):
+        book, held = award(book, t)
+        assert held == ["unit-a"]
+        contract = book.contracts["unit-a"].contract_id
+        agree = Agree(sender="unit-a", seq=2, stamp_ns=t, contract_id=contract, unit_id="unit-a",
+                      accepted=True)
+        book = book.on_agree(agree, t).book
+        book = book.on_measure_failure("unit-a", "lost track of the tool", t, FailureCode.NO_TOOL).book
+        assert "unit-a" not in book.contracts
+        until = book.resting["unit-a"][0]
+        rests.append((until - t) // MS)
+        book, held = award(book, until - 1)  # still resting: turned down
+        assert held == []
+        t = until
+    assert rests == [100, 200, 400]
