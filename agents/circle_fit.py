@@ -26,9 +26,22 @@ MIN_SPAN_RAD = math.radians(100.0)
 MAX_RMS_PX = 0.8
 POINT_SIGMA_PX = 0.35
 """Least 1-sigma of one outline point about the true edge: the pixel grid's quantisation."""
-CORRELATED_POINTS = 3.0
-"""Neighbouring outline points share their quantisation error over about this many pixels, so
-the fit's covariance from N points is that of N / CORRELATED_POINTS independent ones."""
+FRAME_NOISE_SCALE = 1.6
+"""A still ball's centre varies from frame to frame (pixel noise moves its outline) by this
+times the least-squares 1-sigma of independent rim points (`CircleFit.fit_sigma_px`): the RMS
+ratio over the views of the fitted set below. Neighbouring outline points share their error."""
+EDGE_BIAS_PER_PX = (0.12, 0.14)
+"""(b0, b1) of the centre's repeating error, per axis: edge_px^2 (b0 + b1 h^2) px, h the hidden
+over the seen share of the rim. Blur moves where the outline crosses the colour threshold by an
+amount that depends on what lies beyond it (background, occluder, shading), unevenly round the
+rim; a short arc turns more of that into a shift of its centre. Fitted (maximum likelihood of
+the mean of each view's frames) once, over 14 rigs of 4 views drawn by `netfusion.rigs` (seeds
+0-13, blur 0-2 px, pixel noise 0-6 grey levels) with the ball at 3 poses, 4 frames each: 412
+tracked frames in 103 views (`bench/bench_tracking_robust.py --calibrate`): 2D NEES 1.48 per
+frame (99.7th percentile of error / sigma per axis 2.99), 2.08 for a view's mean of 4 frames;
+on 6 rigs held out, 1.37 and 1.84."""
+DEFAULT_EDGE_PX = 2.0
+"""The blur assumed where the ball is too small to read it: above every width measured there."""
 ARC_BIN_PX = 2.0
 """The visible share counts arcs of this length that hold a rim point (an outline pixel steps
 by 1 to 1.4 px along the arc)."""
@@ -38,14 +51,18 @@ ITERATIONS = 12
 @dataclass(frozen=True)
 class CircleFit:
     """A circle (px) and what supports it: the share of its circumference seen as rim, the
-    rim points' RMS distance from it, and the 1-sigma of its centre per axis (px)."""
+    rim points' RMS distance from it, and what the centre's error follows."""
 
     centre: tuple[float, float]
     radius: float
     visible_share: float
     rms_px: float
-    sigma_px: float
     rim_points: int
+    fit_sigma_px: float = 0.0
+    """The centre's 1-sigma per axis were the rim points' errors independent (least squares)."""
+    dilution: float = 0.0
+    """The centre's 1-sigma per axis for an error of 1 px shared by every rim point in a way the
+    radius cannot take up: sqrt(2) for a whole rim, growing fast as the seen arc shrinks."""
 
 
 def outline_points(mask: np.ndarray, near: float = 1.5) -> np.ndarray:
@@ -82,6 +99,26 @@ def _span(angles: np.ndarray) -> float:
     a = np.sort(angles)
     gaps = np.diff(np.r_[a, a[0] + 2 * np.pi])
     return float(2 * np.pi - gaps.max())
+
+
+def edge_width_px(bgr: np.ndarray, mask: np.ndarray) -> float | None:
+    """The 1-sigma (px) of the blur across the ball's outline, read from the pixels: a step of
+    contrast C blurred by a Gaussian of sigma s has its steepest slope C / (s sqrt(2 pi)). The
+    ball's colour is measured along Lab a* (red against the greys around it); None where the
+    blob is too small to have an inside and an outside."""
+    a = cv2.cvtColor(bgr, cv2.COLOR_BGR2Lab)[:, :, 1].astype(np.float32)
+    kernel = np.ones((3, 3), np.uint8)
+    inside = cv2.erode(mask, kernel, iterations=2) > 0
+    outside = (cv2.dilate(mask, kernel, iterations=4) > 0) & ~(cv2.dilate(mask, kernel, iterations=2) > 0)
+    if inside.sum() < 4 or outside.sum() < 4:
+        return None
+    contrast = float(np.median(a[inside]) - np.median(a[outside]))
+    gx, gy = cv2.Sobel(a, cv2.CV_32F, 1, 0) / 8.0, cv2.Sobel(a, cv2.CV_32F, 0, 1) / 8.0
+    edge = mask.astype(bool) & ~(cv2.erode(mask, kernel) > 0)
+    slope = float(np.percentile(np.hypot(gx, gy)[edge], 90))
+    if contrast <= 0 or slope <= 0:
+        return None
+    return contrast / (slope * math.sqrt(2 * math.pi))
 
 
 def fit_visible_circle(mask: np.ndarray, radius_hint: float | None = None) -> CircleFit | None:
@@ -133,12 +170,34 @@ def fit_visible_circle(mask: np.ndarray, radius_hint: float | None = None) -> Ci
     info = J.T @ J
     if np.linalg.cond(info) > 1e8:
         return None
-    cov = np.linalg.inv(info) * max(rms, POINT_SIGMA_PX) ** 2 * CORRELATED_POINTS
+    unit = np.linalg.inv(info)
+    independent = unit * max(rms, POINT_SIGMA_PX) ** 2
     return CircleFit(
         centre=(float(a), float(b)),
         radius=float(r),
         visible_share=len(bins) / n_bins,
         rms_px=rms,
-        sigma_px=float(np.sqrt((cov[0, 0] + cov[1, 1]) / 2.0)),
         rim_points=int(rim.sum()),
+        fit_sigma_px=float(np.sqrt((independent[0, 0] + independent[1, 1]) / 2.0)),
+        dilution=float(np.sqrt(rim.sum() * (unit[0, 0] + unit[1, 1]) / 2.0)),
     )
+
+
+@dataclass(frozen=True)
+class StatedError:
+    """A centre's stated 1-sigma per axis in one frame (px) and the part of it that repeats in
+    every frame while the ball stands still."""
+
+    sigma_px: float
+    bias_px: float
+
+
+def stated_error(fit: CircleFit, edge_px: float | None) -> StatedError:
+    """The centre's error in one frame: its repeating part from the blur and the share of the rim
+    hidden (EDGE_BIAS_PER_PX), its frame noise from the fit (FRAME_NOISE_SCALE)."""
+    edge = DEFAULT_EDGE_PX if edge_px is None else edge_px
+    hidden = (1.0 - fit.visible_share) / max(fit.visible_share, 1e-3)
+    b0, b1 = EDGE_BIAS_PER_PX
+    bias = edge * edge * (b0 + b1 * hidden * hidden)
+    noise = FRAME_NOISE_SCALE * fit.fit_sigma_px
+    return StatedError(math.hypot(bias, noise), bias)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import threading
 from collections import deque
 from dataclasses import dataclass
@@ -26,6 +27,12 @@ class Seen:
     """The tool track's quality (the visible share of a ball's rim); 0 where it was lost."""
     tool_noise_px: float | None = None
     """The tool position's own 1-sigma where the tracker can tell it (it grows with occlusion)."""
+    tool_bias_px: float | None = None
+    """The part of `tool_noise_px` that repeats from frame to frame while the tool stands still."""
+    target_noise_px: float | None = None
+    """The target position's own 1-sigma where the tracker can tell it."""
+    target_bias_px: float | None = None
+    """The part of `target_noise_px` that repeats from frame to frame."""
 
 
 @dataclass(frozen=True)
@@ -35,9 +42,55 @@ class Measurement:
     tool_px: tuple[float, float]
     target_px: tuple[float, float] | None
     frames_used: int
-    tool_noise_px: float | None = None
-    """The mean of the frames' own tool noise: a still tool's fit error repeats from frame to
-    frame, so it does not shrink with the number of frames."""
+    tool_sigma: Sigma | None = None
+    """The frames' own figures for the tool, where its tracker gave them."""
+    target_sigma: Sigma | None = None
+    """The frames' own figures for the target, where its tracker gave them."""
+
+
+@dataclass(frozen=True)
+class Sigma:
+    """One object's 1-sigma per axis over the frames of a measurement (px): the part that
+    repeats from frame to frame for a still object (a tracker's bias) and the part that does
+    not (each frame's own noise), each the RMS over the frames."""
+
+    bias_px: float
+    frame_px: float
+
+    def of_mean(self, frames: int, frame_floor_px: float = 0.0) -> float:
+        """The 1-sigma of the mean of `frames` frames: the bias stays, the frame noise (at least
+        `frame_floor_px`) shrinks by the square root of the number of frames."""
+        frame = max(self.frame_px, frame_floor_px)
+        return math.sqrt(self.bias_px**2 + frame**2 / frames)
+
+
+def sigma_of(frames: list[tuple[float | None, float | None]]) -> Sigma | None:
+    """Sigma from frames' (total 1-sigma, repeating part) pairs; None where none has a figure.
+    A frame without a repeating part counts all of its figure as its own noise."""
+    known = [(t, b or 0.0) for t, b in frames if t is not None]
+    if not known:
+        return None
+    total2 = np.array([t * t for t, _ in known])
+    bias2 = np.minimum(np.array([b * b for _, b in known]), total2)
+    return Sigma(float(np.sqrt(bias2.mean())), float(np.sqrt((total2 - bias2).mean())))
+
+
+def stated_noise_px(m: Measurement, target_spread_px: float | None, floor_px: float = 0.0) -> float | None:
+    """The 1-sigma per axis a unit states for one image position of its measurement (the mean
+    of its frames). The manager takes one figure for both: twice its variance for the tool less
+    the target, its variance for the target's mean; so the larger of the two objects' figures,
+    each its bias plus its frame noise over the frames averaged. The target's frame noise is at
+    least its spread seen over frames (`target_spread_px`). Without a tracker's figures (feature
+    frames) the spread alone, over the frames averaged. None where nothing is known."""
+    n = m.frames_used
+    if m.tool_sigma is None and m.target_sigma is None:
+        return None if target_spread_px is None else target_spread_px / math.sqrt(n)
+    figures = [m.tool_sigma.of_mean(n)] if m.tool_sigma is not None else []
+    if m.target_sigma is not None:
+        figures.append(m.target_sigma.of_mean(n, target_spread_px or 0.0))
+    elif target_spread_px is not None:
+        figures.append(target_spread_px / math.sqrt(n))
+    return max(max(figures), floor_px)
 
 
 @dataclass(frozen=True)
@@ -77,13 +130,10 @@ def measure(frames: list[Seen], *, want: int, needs_target: bool) -> Measurement
         tool_px=_mean(tools),
         target_px=_mean(targets) if targets else None,
         frames_used=len(use),
-        tool_noise_px=_mean_noise([f.tool_noise_px for f in use if f.tool_px is not None]),
+        tool_sigma=sigma_of([(f.tool_noise_px, f.tool_bias_px) for f in use if f.tool_px is not None]),
+        target_sigma=sigma_of([(f.target_noise_px, f.target_bias_px) for f in use
+                               if f.target_px is not None]),
     )
-
-
-def _mean_noise(values: list[float | None]) -> float | None:
-    known = [v for v in values if v is not None]
-    return float(np.mean(known)) if known else None
 
 
 def frozen(frames: list[Seen]) -> bool:

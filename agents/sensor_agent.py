@@ -28,6 +28,7 @@ from agents.frames import (
     Unmeasured,
     frozen,
     measure,
+    stated_noise_px,
 )
 from agents.runtime import AgentIO, Request
 from agents.tracking import ImageInputError, PositionNoise, Track
@@ -157,9 +158,12 @@ class SensorAgent:
         digest = hashlib.blake2b(pixels, digest_size=8).digest()
         # The tool is lost only where its tracker lost it; a partly hidden ball is still seen,
         # with a lower quality and a larger noise.
-        self.frames.add(Seen(header.frame_seq, header.capture_ns, tool, tracks.target.position_px, digest,
+        target = tracks.target
+        self.frames.add(Seen(header.frame_seq, header.capture_ns, tool, target.position_px, digest,
                              tool_quality=tracks.tool.quality if seen_tool else 0.0,
-                             tool_noise_px=tracks.tool.noise_px if seen_tool else None))
+                             tool_noise_px=tracks.tool.noise_px if seen_tool else None,
+                             tool_bias_px=tracks.tool.bias_px if seen_tool else None,
+                             target_noise_px=target.noise_px, target_bias_px=target.bias_px))
         self.noise.add(tracks.target)
         self._judge()
 
@@ -298,11 +302,9 @@ class SensorAgent:
         if tool is None:
             self._fail(query, request, TOOL_LOST)
             return
-        sigma = self._noise_px()
-        if sigma is not None:
-            sigma /= result.frames_used**0.5
-            if result.tool_noise_px is not None:
-                sigma = max(sigma, result.tool_noise_px)
+        # A still object's tracker bias repeats in every frame: only the frame noise averages.
+        floor = 0.0 if self.tracking is None else self.tracking.min_noise_px
+        sigma = stated_noise_px(result, self._noise_px(), floor)
         self.io.reply(
             query,
             Inform,

@@ -11,12 +11,13 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import Literal
 
 import cv2
 import numpy as np
 
-from agents.circle_fit import fit_visible_circle
+from agents.circle_fit import CircleFit, edge_width_px, fit_visible_circle, stated_error
 
 TrackStatus = Literal["ok", "lost"]
 
@@ -52,20 +53,45 @@ def _validate_point(point: tuple[float, float] | None, name: str) -> tuple[float
     return x, y
 
 
+class TrackCode(StrEnum):
+    """What a track came to: OK, or why it is LOST. Decisions read this, never the reason."""
+
+    OK = "ok"
+    NO_WINDOW = "no_window"
+    NO_BLOB = "no_blob"
+    AT_IMAGE_BORDER = "at_image_border"
+    CROSSES_WINDOW = "crosses_window"
+    TOO_LITTLE_RIM = "too_little_rim"
+    WINDOW_TOO_SMALL = "window_too_small"
+    LOW_SCORE = "low_score"
+    NO_CONTRAST = "no_contrast"
+    NO_COLOUR = "no_colour"
+    QUALITY_DROP = "quality_drop"
+    """Found, but far less of it than at first (occlusion): LOST rather than trusted."""
+
+
 @dataclass(frozen=True)
 class Track:
-    """One tracking result: a sub-pixel position and a quality in [0, 1], or LOST with a reason;
-    `noise_px` is the position's own 1-sigma per axis where the tracker can tell it."""
+    """One tracking result: a sub-pixel position and a quality in [0, 1], or LOST with a code and
+    a reason; `noise_px` is the position's 1-sigma per axis where the tracker can tell it."""
 
     position_px: tuple[float, float] | None
     quality: float
     status: TrackStatus
     reason: str = ""
     noise_px: float | None = None
+    bias_px: float | None = None
+    """The part of `noise_px` that repeats from frame to frame while the object stands still:
+    averaging frames shrinks only the rest."""
+    code: TrackCode = TrackCode.OK
+
+    def __post_init__(self) -> None:
+        if (self.status == "ok") != (self.code is TrackCode.OK):
+            raise ValueError(f"a track with status {self.status} cannot have code {self.code}")
 
     @classmethod
-    def lost(cls, reason: str) -> Track:
-        return cls(position_px=None, quality=0.0, status="lost", reason=reason)
+    def lost(cls, code: TrackCode, reason: str) -> Track:
+        return cls(position_px=None, quality=0.0, status="lost", reason=reason, code=code)
 
     @property
     def ok(self) -> bool:
@@ -227,7 +253,7 @@ class _Hit:
     retry: bool = False
 
 
-def _edge_flags(
+def edge_flags(
     bbox: tuple[int, int, int, int], window: tuple[int, int, int, int], shape: tuple[int, ...]
 ) -> tuple[bool, bool]:
     """(touches the image border, touches only the window border) for a bbox in window coords."""
@@ -253,7 +279,7 @@ class _WindowedTracker:
         """Track in `image` (BGR uint8), searching around `predicted` (px) or the whole frame."""
         image = validate_image(image)
         point = _validate_point(predicted, "predicted position")
-        result = Track.lost("no search window")
+        result = Track.lost(TrackCode.NO_WINDOW, "no search window")
         for win in search_windows(image.shape, point, self._min_window()):
             hit = self._locate(image, win)
             result = hit.track
@@ -276,74 +302,13 @@ class _WindowedTracker:
 NO_BLOB = "no blob of the colour"
 
 
-class BlobTracker(_WindowedTracker):
-    """Colour threshold + centroid of the largest blob in a window around the prediction.
-
-    quality is the area ratio against a reference area (the expected area if given, else the
-    first successful track), which follows slow changes (perspective) but not sudden drops
-    (occlusion): those are LOST below `min_quality`.
-    """
-
-    def __init__(
-        self,
-        spec: ColourSpec,
-        window: int = 96,
-        expected_area_px: float | None = None,
-        min_quality: float = 0.5,
-        min_area_px: int = 6,
-        area_follow: float = 0.1,
-    ) -> None:
-        super().__init__(window)
-        if expected_area_px is not None and not (
-            math.isfinite(expected_area_px) and expected_area_px > 0
-        ):
-            raise ValueError(f"expected area must be positive, got {expected_area_px}")
-        if not 0.0 <= min_quality <= 1.0:
-            raise ValueError(f"min_quality must be in [0, 1], got {min_quality}")
-        self.spec = spec
-        self.reference_area_px = expected_area_px
-        self.min_quality = min_quality
-        self.min_area_px = min_area_px
-        self.area_follow = area_follow
-        self._last_area = 0.0
-
-    def _locate(self, image: np.ndarray, window: tuple[int, int, int, int]) -> _Hit:
-        x0, y0, x1, y1 = window
-        mask = self.spec.mask_bgr(image[y0:y1, x0:x1])
-        count, _, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        if count <= 1:
-            return _Hit(Track.lost(NO_BLOB), retry=True)
-        best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-        area = float(stats[best, cv2.CC_STAT_AREA])
-        if area < self.min_area_px:
-            return _Hit(Track.lost(NO_BLOB), retry=True)
-        left, top, w, h = (int(v) for v in stats[best, :4])
-        at_image, at_window = _edge_flags((left, top, left + w, top + h), window, image.shape)
-        if at_image:
-            return _Hit(Track.lost("blob touches the image border"))
-        reference = self.reference_area_px or area
-        quality = min(area, reference) / max(area, reference)
-        if quality < self.min_quality:
-            return _Hit(Track.lost(f"blob area ratio {quality:.2f} below {self.min_quality}"),
-                        at_window)
-        # The component centroid is the binary-moment centroid (m10/m00, m01/m00).
-        cx, cy = centroids[best]
-        self._last_area = area
-        return _Hit(Track((float(cx) + x0, float(cy) + y0), quality, "ok"), at_window)
-
-    def _accept(self, track: Track) -> None:
-        if self.reference_area_px is None:
-            self.reference_area_px = self._last_area
-        else:
-            self.reference_area_px += self.area_follow * (self._last_area - self.reference_area_px)
-
-
 class BallTracker(_WindowedTracker):
     """A ball's image centre from the circle through the part of its outline that borders the
     background (`agents.circle_fit`), so that whatever hides part of it does not move the point.
 
-    quality is the share of the circle's circumference seen as rim and `noise_px` the fit's
-    1-sigma; both follow the occlusion. LOST only when no circle is left to fit: no blob of the
+    quality is the share of the circle's circumference seen as rim; `noise_px` and `bias_px`
+    are the centre's stated error (`agents.circle_fit.stated_error`), which grows with the blur
+    and the occlusion. LOST only when no circle is left to fit: no blob of the
     colour, too short a rim, or a blob that is not round.
     """
 
@@ -355,6 +320,10 @@ class BallTracker(_WindowedTracker):
         self.min_area_px = min_area_px
         self.radius_follow = radius_follow
         self._last_radius = 0.0
+        self.last_fit: CircleFit | None = None
+        """The circle behind the last track (None where none was fitted)."""
+        self.last_edge_px: float | None = None
+        """The blur across the ball's outline in the last track (`edge_width_px`)."""
 
     def _min_window(self) -> int:
         return max(self.window, round(6 * (self.radius_px or 0.0)))
@@ -364,20 +333,24 @@ class BallTracker(_WindowedTracker):
         mask = self.spec.mask_bgr(image[y0:y1, x0:x1])
         count, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
         if count <= 1 or stats[1:, cv2.CC_STAT_AREA].max() < self.min_area_px:
-            return _Hit(Track.lost(NO_BLOB), retry=True)
+            return _Hit(Track.lost(TrackCode.NO_BLOB, NO_BLOB), retry=True)
         best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
         left, top, w, h = (int(v) for v in stats[best, :4])
-        at_image, at_window = _edge_flags((left, top, left + w, top + h), window, image.shape)
+        at_image, at_window = edge_flags((left, top, left + w, top + h), window, image.shape)
         if at_image:
-            return _Hit(Track.lost("blob touches the image border"))
+            return _Hit(Track.lost(TrackCode.AT_IMAGE_BORDER, "blob touches the image border"))
         if at_window:
-            return _Hit(Track.lost("blob crosses the search window"), retry=True)
+            return _Hit(Track.lost(TrackCode.CROSSES_WINDOW, "blob crosses the search window"), retry=True)
         fit = fit_visible_circle(mask, self.radius_px)
+        self.last_fit = fit
         if fit is None:
-            return _Hit(Track.lost("too little of the ball's rim is visible"))
+            return _Hit(Track.lost(TrackCode.TOO_LITTLE_RIM, "too little of the ball's rim is visible"))
         self._last_radius = fit.radius
+        self.last_edge_px = edge_width_px(image[y0:y1, x0:x1], mask)
         cx, cy = fit.centre
-        return _Hit(Track((cx + x0, cy + y0), fit.visible_share, "ok", noise_px=fit.sigma_px))
+        error = stated_error(fit, self.last_edge_px)
+        return _Hit(Track((cx + x0, cy + y0), fit.visible_share, "ok", noise_px=error.sigma_px,
+                          bias_px=error.bias_px))
 
     def _accept(self, track: Track) -> None:
         # The radius seeds the next fit; a well-seen rim teaches it, a sliver does not.
@@ -404,17 +377,19 @@ class TemplateTracker(_WindowedTracker):
         x0, y0, x1, y1 = window
         tw, th = self.template.size
         if x1 - x0 < tw + 2 or y1 - y0 < th + 2:
-            return _Hit(Track.lost("window smaller than the template"), retry=True)
+            too_small = Track.lost(TrackCode.WINDOW_TOO_SMALL, "window smaller than the template")
+            return _Hit(too_small, retry=True)
         planes = colour_difference_planes(image[y0:y1, x0:x1])
         scores = np.nan_to_num(
             cv2.matchTemplate(planes, self.template.planes, cv2.TM_CCOEFF_NORMED), nan=-1.0
         )
         _, best, _, (px, py) = cv2.minMaxLoc(scores)
         if best < self.min_score:
-            return _Hit(Track.lost(f"match score {best:.2f} below {self.min_score}"), retry=True)
-        at_image, at_window = _edge_flags((px, py, px + tw, py + th), window, image.shape)
+            low = Track.lost(TrackCode.LOW_SCORE, f"match score {best:.2f} below {self.min_score}")
+            return _Hit(low, retry=True)
+        at_image, at_window = edge_flags((px, py, px + tw, py + th), window, image.shape)
         if at_image:
-            return _Hit(Track.lost("match touches the image border"))
+            return _Hit(Track.lost(TrackCode.AT_IMAGE_BORDER, "match touches the image border"))
         dx = _parabola_offset(scores[py, px - 1: px + 2]) if 0 < px < scores.shape[1] - 1 else 0.0
         dy = _parabola_offset(scores[py - 1: py + 2, px]) if 0 < py < scores.shape[0] - 1 else 0.0
         ax, ay = self.template.anchor

@@ -5,68 +5,28 @@ tracked. Nothing here knows true positions or camera matrices: only pixels.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from agents.motion_detect import MotionDetectionError, detect_moving_object
-from agents.tracking import BallTracker, ColourSpec, Track, search_windows, validate_image
+from agents.tracking import (
+    BallTracker,
+    ColourSpec,
+    Track,
+    TrackCode,
+    edge_flags,
+    search_windows,
+    validate_image,
+)
 from netfusion.scenario import HsvRange
 
 
 def colour_spec(colour: HsvRange) -> ColourSpec:
     return ColourSpec(hue_lo=colour.hue_lo, hue_hi=colour.hue_hi, sat_lo=colour.sat_lo,
                       val_lo=colour.val_lo)
-
-
-def visible_circle(mask: np.ndarray, max_rms_px: float = 0.7) -> tuple[float, float, float] | None:
-    """Centre and radius (px) of the biggest blob of a mask read as a disc that something in
-    front may cut: the occluder's edge bites into the disc, so only outline points on the blob's
-    convex hull are the disc's own rim. None when those points are no circle (a blob that is not
-    round, or too little of its rim visible)."""
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    if not contours:
-        return None
-    outline = max(contours, key=cv2.contourArea).reshape(-1, 2).astype(np.float64)
-    if len(outline) < MIN_RIM_POINTS:
-        return None
-    hull = cv2.convexHull(outline.astype(np.float32))
-    inside = np.array([cv2.pointPolygonTest(hull, (float(x), float(y)), True) for x, y in outline])
-    on_hull = outline[inside < HULL_TOLERANCE_PX]
-    rim = on_hull
-    for _ in range(3):  # drop the occluder's corners, which the hull still touches
-        if len(rim) < MIN_RIM_POINTS:
-            return None
-        cx, cy, r = _fit_circle(rim)
-        residual = np.hypot(rim[:, 0] - cx, rim[:, 1] - cy) - r
-        rim = rim[np.abs(residual) < 1.0]
-    if len(rim) < max(MIN_RIM_POINTS, ROUND_SHARE * len(on_hull)) or _arc_span(rim, cx, cy) < np.pi:
-        return None  # a corner-cut blob: too few of its hull points lie on one circle
-    residual = np.hypot(rim[:, 0] - cx, rim[:, 1] - cy) - r
-    if float(np.sqrt(np.mean(residual**2))) > max_rms_px:
-        return None
-    return float(cx), float(cy), float(r)
-
-
-MIN_RIM_POINTS = 12
-HULL_TOLERANCE_PX = 0.75  # a pixelated arc lies within about half a pixel of its hull
-ROUND_SHARE = 0.55  # of the hull's outline points, the share a round blob keeps on its circle
-
-
-def _fit_circle(points: np.ndarray) -> tuple[float, float, float]:
-    """Algebraic least-squares circle (x - a)^2 + (y - b)^2 = r^2 through N x 2 points."""
-    x, y = points[:, 0], points[:, 1]
-    design = np.c_[2 * x, 2 * y, np.ones(len(x))]
-    (a, b, c), *_ = np.linalg.lstsq(design, x**2 + y**2, rcond=None)
-    return float(a), float(b), float(np.sqrt(max(c + a * a + b * b, 0.0)))
-
-
-def _arc_span(points: np.ndarray, cx: float, cy: float) -> float:
-    """The angle (rad) the points cover around a centre: 2 pi less the widest gap."""
-    angles = np.sort(np.arctan2(points[:, 1] - cy, points[:, 0] - cx))
-    gaps = np.diff(np.r_[angles, angles[0] + 2 * np.pi])
-    return float(2 * np.pi - gaps.max())
 
 
 def filled_outline(mask: np.ndarray) -> np.ndarray:
@@ -78,6 +38,27 @@ def filled_outline(mask: np.ndarray) -> np.ndarray:
     filled = np.zeros_like(mask)
     cv2.drawContours(filled, contours, -1, 255, cv2.FILLED)
     return filled
+
+
+MARKER_BIAS = (0.27, 1.40)
+"""(t0, t1) of the marker centre's repeating error, per axis: t0 + t1 (1 - quality) r px, r the
+radius of a disc of the marker's area and quality its contrast mass against the first: what
+hides part of the rim (the arm passing over it) moves the centroid by up to its size. Fitted
+(maximum likelihood of the mean of each view's frames) once, over the set that fitted the ball's
+(`agents.circle_fit.EDGE_BIAS_PER_PX`): 644 tracked frames in 161 views; 2D NEES 2.09 per frame
+(99.7th percentile of error / sigma per axis 3.97: heavier tails than a Gaussian's, from views
+that see the rim obliquely through blur), 1.99 for a view's mean; on 6 rigs held out 2.92 and
+2.40 (99.7th percentile 5.8 per frame)."""
+MARKER_FRAME_NOISE_PX = 0.15
+"""The marker centre's frame-to-frame 1-sigma per axis: measured 0.06 RMS, 0.16 at the 99th
+percentile of views, over that set; the sensor unit takes its own spread where it is larger."""
+
+
+def marker_track(centre: tuple[float, float], quality: float, area_px: float) -> Track:
+    """A marker's track with its stated error (MARKER_BIAS, MARKER_FRAME_NOISE_PX)."""
+    t0, t1 = MARKER_BIAS
+    bias = t0 + t1 * (1.0 - quality) * math.sqrt(area_px / math.pi)
+    return Track(centre, quality, "ok", noise_px=math.hypot(bias, MARKER_FRAME_NOISE_PX), bias_px=bias)
 
 
 class ColourCentroid:
@@ -97,37 +78,48 @@ class ColourCentroid:
         self.reference_px: float | None = None
         self.reference_contrast: float | None = None
         self._direction = hue_direction(spec)
+        self.last_marker: Marker | None = None
+        """The marker behind the last track by contrast."""
 
     def update(self, image: np.ndarray, predicted: tuple[float, float] | None) -> Track:
         image = validate_image(image)
         predicted = predicted or self._locate(image)
         by_contrast = self._by_contrast(image, predicted)
-        if by_contrast.ok or "ratio" in by_contrast.reason:
+        if by_contrast.code in (TrackCode.OK, TrackCode.QUALITY_DROP):
             return by_contrast
         for x0, y0, x1, y1 in search_windows(image.shape, predicted, self.window_px):
             m = cv2.moments(filled_outline(self.spec.mask_bgr(image[y0:y1, x0:x1])), binaryImage=True)
             if m["m00"] >= self.min_pixels:
                 break
         else:
-            return Track.lost("no pixel of the target's colour")
+            return Track.lost(TrackCode.NO_COLOUR, "no pixel of the target's colour")
         count = m["m00"]
         quality = self._against_first("reference_px", count)
         if quality < self.min_quality:
-            return Track.lost(f"target colour area ratio {quality:.2f} below {self.min_quality}")
-        return Track((x0 + m["m10"] / count, y0 + m["m01"] / count), quality, "ok")
+            return Track.lost(TrackCode.QUALITY_DROP,
+                              f"target colour area ratio {quality:.2f} below {self.min_quality}")
+        return marker_track((x0 + m["m10"] / count, y0 + m["m01"] / count), quality, count)
 
     def _by_contrast(self, image: np.ndarray, predicted: tuple[float, float] | None) -> Track:
+        self.last_marker = None
         for x0, y0, x1, y1 in search_windows(image.shape, predicted, self.window_px):
             found = marker_contrast(image[y0:y1, x0:x1], self._direction)
-            if found is not None:
+            if found is None:
+                continue
+            at_image, at_window = edge_flags(found.bbox, (x0, y0, x1, y1), image.shape)
+            if at_image:  # part of it is cut off, or it is the frame's own edge: no centre
+                return Track.lost(TrackCode.AT_IMAGE_BORDER, "the target's marker touches the image border")
+            if not at_window:
                 break
         else:
-            return Track.lost("no contrast of the target's colour")
-        (cx, cy), mass = found
+            return Track.lost(TrackCode.NO_CONTRAST, "no contrast of the target's colour")
+        self.last_marker = found
+        (cx, cy), mass = found.centre, found.mass
         quality = self._against_first("reference_contrast", mass)
         if quality < self.min_quality:
-            return Track.lost(f"target contrast ratio {quality:.2f} below {self.min_quality}")
-        return Track((x0 + cx, y0 + cy), quality, "ok")
+            return Track.lost(TrackCode.QUALITY_DROP,
+                              f"target contrast ratio {quality:.2f} below {self.min_quality}")
+        return marker_track((x0 + cx, y0 + cy), quality, found.area_px)
 
     def _against_first(self, name: str, amount: float) -> float:
         """amount against the first one kept under `name`, as a ratio in (0, 1]; the first
@@ -153,6 +145,9 @@ CONTRAST_SE_PX = 25
 """The top-hat's square (separable, so cheap): wider than the blurred marker (the rim with its
 hole, 8 to 24 px in the views a rig draws), narrower than the big regions around it (the cube's
 top, the table)."""
+PIECE_PEAK = 0.6
+"""A piece of the marker's half-peak blob counts where its own peak is at least this of the
+marker's: a rim broken by blur has pieces of about its brightness; the cube's edges are dimmer."""
 MIN_CONTRAST = 25.0
 """Least top-hat peak (grey levels along the marker's hue) that is a marker, not sensor noise."""
 
@@ -166,7 +161,19 @@ def hue_direction(spec: ColourSpec) -> np.ndarray:
     return chroma / np.linalg.norm(chroma)
 
 
-def marker_contrast(window: np.ndarray, direction: np.ndarray) -> tuple[tuple[float, float], float] | None:
+@dataclass(frozen=True)
+class Marker:
+    """A marker found by its contrast: centre (px in its window), top-hat mass, and the pixels
+    of its half-peak blob."""
+
+    centre: tuple[float, float]
+    mass: float
+    area_px: int
+    bbox: tuple[int, int, int, int]
+    """x0, y0, x1, y1 (x1 and y1 exclusive) of the blob in its window."""
+
+
+def marker_contrast(window: np.ndarray, direction: np.ndarray) -> Marker | None:
     """Centre (px in the window) and mass of a small marker of the hue `direction` that blur has
     mixed with its surroundings, or None.
 
@@ -186,12 +193,24 @@ def marker_contrast(window: np.ndarray, direction: np.ndarray) -> tuple[tuple[fl
         return None
     strong = (top > 0.5 * peak).astype(np.uint8)
     _, labels = cv2.connectedComponents(strong, connectivity=8)
-    blob = labels == labels[np.unravel_index(int(np.argmax(top)), top.shape)]
+    # Blur and shading break the rim into pieces: keep every bright piece (its own peak at least
+    # PIECE_PEAK of the marker's) that reaches into the marker-sized square around the peak, not
+    # only the brightest (one piece alone was off by up to 3.7 px, half the rim, in drawn rigs).
+    py, px = np.unravel_index(int(np.argmax(top)), top.shape)
+    half = CONTRAST_SE_PX // 2
+    near = np.unique(labels[max(0, py - half): py + half + 1, max(0, px - half): px + half + 1])
+    bright = [k for k in near[near > 0] if float(top[labels == k].max()) >= PIECE_PEAK * peak]
+    reach = 2 * half
+    around = (slice(max(0, py - reach), py + reach + 1), slice(max(0, px - reach), px + reach + 1))
+    blob = np.zeros_like(strong, dtype=bool)
+    blob[around] = np.isin(labels[around], bright)  # no farther than a marker's width
     weights = np.where(blob, top, 0.0).astype(np.float32)
     m = cv2.moments(weights)
     if m["m00"] <= 0:
         return None
-    return (m["m10"] / m["m00"], m["m01"] / m["m00"]), float(m["m00"])
+    ys, xs = np.nonzero(blob)
+    bbox = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+    return Marker((m["m10"] / m["m00"], m["m01"] / m["m00"]), float(m["m00"]), int(blob.sum()), bbox)
 
 
 @dataclass(frozen=True)
@@ -208,8 +227,8 @@ class ViewTracker:
     def __init__(self, target_colour: ColourSpec, window_px: int = 96) -> None:
         self.target_colour = target_colour
         self.window_px = window_px
-        self._target = ColourCentroid(target_colour, window_px)
-        self._tool: BallTracker | None = None
+        self.target_tracker = ColourCentroid(target_colour, window_px)
+        self.tool_tracker: BallTracker | None = None
         self._reference: np.ndarray | None = None
         self._target_at: tuple[float, float] | None = None
         self._tool_at: tuple[float, float] | None = None
@@ -217,15 +236,15 @@ class ViewTracker:
 
     @property
     def tool_known(self) -> bool:
-        return self._tool is not None
+        return self.tool_tracker is not None
 
     def update(self, image: np.ndarray) -> ViewTracks:
         """Track in one BGR frame (raises ImageInputError for an unusable image)."""
-        target = self._target.update(image, self._target_at)
+        target = self.target_tracker.update(image, self._target_at)
         self._target_at = target.position_px if target.ok else None
-        if self._tool is None:
+        if self.tool_tracker is None:
             return ViewTracks(self._discover(image), target)
-        tool = self._tool.update(image, self._tool_at)
+        tool = self.tool_tracker.update(image, self._tool_at)
         if tool.ok:
             self._tool_at = tool.position_px
         return ViewTracks(tool, target)
@@ -241,8 +260,8 @@ class ViewTracker:
         except MotionDetectionError as e:
             self.search_reason = str(e)
             return None
-        self._tool = BallTracker(learnt.spec, window=self.window_px)
+        self.tool_tracker = BallTracker(learnt.spec, window=self.window_px)
         self._reference = None
-        found = self._tool.update(image, learnt.position_px)
+        found = self.tool_tracker.update(image, learnt.position_px)
         self._tool_at = found.position_px if found.ok else learnt.position_px
         return found

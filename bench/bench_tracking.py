@@ -15,7 +15,7 @@ import numpy as np
 
 from agents.motion_detect import detect_moving_object
 from agents.tracking import (
-    BlobTracker,
+    BallTracker,
     ColourSpec,
     FrozenInputDetector,
     TemplateTracker,
@@ -56,7 +56,7 @@ def main() -> None:
 
     before, after = scene((400, 220)), scene((436, 208), seed=2)
     learnt = detect_moving_object(before, after, exclude=ColourSpec.from_bgr(TARGET_BGR))
-    blob = BlobTracker(learnt.spec, expected_area_px=learnt.area_px)
+    ball = BallTracker(learnt.spec)
     template = TemplateTracker(learnt.template)
     near = learnt.position_px
     frozen = FrozenInputDetector()
@@ -65,9 +65,9 @@ def main() -> None:
     rows = [
         ("cv2.cvtColor BGR2HSV, full frame (floor)",
          lambda: cv2.cvtColor(after, cv2.COLOR_BGR2HSV)),
-        ("BlobTracker, 96 px window", lambda: blob.update(after, near)),
-        ("BlobTracker, full frame (no prediction)", lambda: blob.update(after)),
-        ("BlobTracker, object gone (grows to full frame)", lambda: blob.update(empty, near)),
+        ("BallTracker, 96 px window", lambda: ball.update(after, near)),
+        ("BallTracker, full frame (no prediction)", lambda: ball.update(after)),
+        ("BallTracker, object gone (grows to full frame)", lambda: ball.update(empty, near)),
         ("TemplateTracker, 96 px window", lambda: template.update(after, near)),
         ("TemplateTracker, full frame (no prediction)", lambda: template.update(after)),
         ("FrozenInputDetector.update", lambda: frozen.update(after)),

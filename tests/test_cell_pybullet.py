@@ -17,9 +17,10 @@ from conftest import wait_until
 from mcap.reader import make_reader
 
 from agents.cell_runner import run_cell
+from agents.circle_fit import fit_visible_circle
 from agents.launcher import Cell, free_tcp_port
 from agents.tracking import ColourSpec
-from agents.view_tracker import ViewTracker, colour_spec, visible_circle
+from agents.view_tracker import ViewTracker, colour_spec
 from agents.zenoh_session import open_session, wait_connected
 from netfusion.scenario import ScriptedFault, load_scenario
 from protocol import FailureCode, TaskCode
@@ -123,24 +124,29 @@ def _disc(centre: tuple[float, float], radius: float, bite: bool) -> np.ndarray:
 @pytest.mark.parametrize("bite", [False, True])
 def test_visible_circle_finds_a_partly_hidden_disc_centre(bite: bool) -> None:
     mask = _disc((40.3, 50.7), 9.0, bite)
-    circle = visible_circle(mask)
+    circle = fit_visible_circle(mask)
     assert circle is not None
-    assert np.hypot(circle[0] - 40.3, circle[1] - 50.7) < 0.3, circle
-    assert abs(circle[2] - 9.0) < 0.8
+    assert np.hypot(circle.centre[0] - 40.3, circle.centre[1] - 50.7) < 0.3, circle
+    assert abs(circle.radius - 9.0) < 0.8
     if bite:  # the centroid of what is left is pulled away from the bite
         ys, _ = np.nonzero(mask)
         assert ys.mean() - 50.7 > 1.5
 
 
-def test_visible_circle_refuses_blobs_that_are_not_round() -> None:
+def test_visible_circle_refuses_too_short_a_rim_and_sees_little_rim_in_corners() -> None:
+    sliver = _disc((50.0, 50.0), 12.0, False)
+    sliver[:59] = 0  # about 90 degrees of the rim left
+    for mask in (sliver, np.zeros((100, 100), np.uint8)):
+        assert fit_visible_circle(mask) is None
+    # The one-sided fit reads a square or an ellipse as a disc mostly hidden (its corners or
+    # ends on the circle, its sides inside): little of the rim is seen, so the quality is low.
     square = np.zeros((100, 100), np.uint8)
     cv2.rectangle(square, (30, 30), (50, 50), 255, -1)
     ellipse = np.zeros((100, 100), np.uint8)
     cv2.ellipse(ellipse, ((50, 50), (30, 14), 20), 255, -1)
-    half = _disc((50.0, 50.0), 12.0, False)
-    half[:50] = 0  # less than half the rim left
-    for mask in (square, ellipse, half, np.zeros((100, 100), np.uint8)):
-        assert visible_circle(mask) is None
+    for mask in (square, ellipse):
+        fit = fit_visible_circle(mask)
+        assert fit is None or fit.visible_share < 0.3, fit
 
 
 def _sphere_mm(backend: PybulletBackend) -> np.ndarray:

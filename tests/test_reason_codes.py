@@ -137,10 +137,7 @@ def test_a_pose_without_a_view_names_its_field(eye, at, up, field: str) -> None:
 
 
 PROSE_NAMES = {"reason", "why", "detail"}
-KNOWN_PROSE_DECISIONS = {
-    # A tracker's Track has no code yet: a follow-up of the tracking code, not of these messages.
-    ("agents/view_tracker.py", "'ratio' in by_contrast.reason"),
-}
+KNOWN_PROSE_DECISIONS: set[tuple[str, str]] = set()
 
 
 def _prose(node: ast.AST) -> bool:
@@ -148,8 +145,9 @@ def _prose(node: ast.AST) -> bool:
     return name in PROSE_NAMES
 
 
-def prose_decisions(root: Path) -> set[tuple[str, str]]:
-    """Comparisons (==, !=, in, not in) and startswith/endswith on a reason's text, by file."""
+def prose_decisions(root: Path, base: Path = ROOT) -> set[tuple[str, str]]:
+    """Comparisons (==, !=, in, not in) and startswith/endswith on a reason's text, by file
+    (relative to `base`)."""
     found = set()
     for path in sorted(root.rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text())):
@@ -159,15 +157,16 @@ def prose_decisions(root: Path) -> set[tuple[str, str]]:
             affix = (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
                      and node.func.attr in ("startswith", "endswith") and _prose(node.func.value))
             if compares or affix:
-                found.add((str(path.relative_to(ROOT)), ast.unparse(node)))
+                found.add((str(path.relative_to(base)), ast.unparse(node)))
     return found
 
 
-def test_no_control_decision_compares_prose() -> None:
+def test_no_control_decision_compares_prose(tmp_path: Path) -> None:
     """The agents, the core, the protocol and the recordings decide on codes, never on text.
     (The simulator is checked by its own change.)"""
     found = set().union(*(prose_decisions(ROOT / d) for d in ("agents", "netfusion", "protocol",
                                                              "recordings")))
     assert found == KNOWN_PROSE_DECISIONS
     # the scan does see one: it is not a test that cannot fail
-    assert prose_decisions(ROOT / "agents") >= KNOWN_PROSE_DECISIONS
+    (tmp_path / "decides.py").write_text("if track.ok or 'ratio' in track.reason:\n    pass\n")
+    assert prose_decisions(tmp_path, tmp_path) == {("decides.py", "'ratio' in track.reason")}

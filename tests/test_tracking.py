@@ -9,9 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
+from agents.frames import Seen, Sigma, measure, sigma_of, stated_noise_px
 from agents.motion_detect import MotionDetectionError, detect_moving_object
 from agents.tracking import (
-    BlobTracker,
+    BallTracker,
     ColourSpec,
     FrozenInputDetector,
     ImageInputError,
@@ -19,6 +20,7 @@ from agents.tracking import (
     Template,
     TemplateTracker,
     Track,
+    TrackCode,
     search_windows,
 )
 
@@ -92,7 +94,7 @@ Maker = Callable[[tuple[float, float], int], np.ndarray]
 
 
 def track_errors(
-    tracker_for: Callable[[], BlobTracker | TemplateTracker],
+    tracker_for: Callable[[], BallTracker | TemplateTracker],
     frames: int = 40,
     seed: int = 1,
     make: Maker | None = None,
@@ -112,23 +114,23 @@ def track_errors(
 TOOL_SPEC = ColourSpec.from_bgr(TOOL_BGR)
 
 
-def test_blob_subpixel_accuracy_on_clean_frames() -> None:
-    errors = track_errors(lambda: BlobTracker(TOOL_SPEC))
+def test_ball_subpixel_accuracy_on_clean_frames() -> None:
+    errors = track_errors(lambda: BallTracker(TOOL_SPEC))
     assert rms(errors) < 0.2
 
 
-def test_blob_accuracy_with_clutter_noise_and_blur() -> None:
+def test_ball_accuracy_with_clutter_noise_and_blur() -> None:
     def make(centre: tuple[float, float], i: int) -> np.ndarray:
         image = draw_disc(cluttered(i), centre, 11.0, TOOL_BGR)
         return noisy(cv2.GaussianBlur(image, (0, 0), 1.2), 8.0, i)
 
-    errors = track_errors(lambda: BlobTracker(TOOL_SPEC), make=make)
+    errors = track_errors(lambda: BallTracker(TOOL_SPEC), make=make)
     assert rms(errors) < 0.3
 
 
-def test_blob_accuracy_with_directional_shading() -> None:
+def test_ball_accuracy_with_directional_shading() -> None:
     errors = track_errors(
-        lambda: BlobTracker(TOOL_SPEC),
+        lambda: BallTracker(TOOL_SPEC),
         make=lambda centre, i: draw_disc(blank(), centre, 11.0, TOOL_BGR, shading="x"),
     )
     assert rms(errors) < 0.2
@@ -158,49 +160,55 @@ def barrel(
     return distorted, forward
 
 
-def test_blob_tracks_through_lens_distortion() -> None:
+def test_ball_tracks_through_lens_distortion() -> None:
     centre = (520.3, 390.7)
     image, forward = barrel(draw_disc(blank(), centre, 12.0, TOOL_BGR))
     expected = forward(centre)
     assert math.dist(expected, centre) > 5  # the distortion is strong there
-    track = BlobTracker(TOOL_SPEC).update(image, predicted=expected)
+    track = BallTracker(TOOL_SPEC).update(image, predicted=expected)
     assert track.ok, track.reason
     assert math.dist(track.position_px, expected) < 0.6
 
 
 def test_lost_when_the_object_leaves() -> None:
-    tracker = BlobTracker(TOOL_SPEC)
+    tracker = BallTracker(TOOL_SPEC)
     assert tracker.update(draw_disc(blank(), (300.0, 200.0), 11.0, TOOL_BGR)).ok
     track = tracker.update(blank(), predicted=(300.0, 200.0))
-    assert track.status == "lost"
+    assert track.status == "lost" and track.code is TrackCode.NO_BLOB
     assert track.position_px is None and track.quality == 0.0
-    assert "no blob" in track.reason
 
 
-def test_lost_when_occluded() -> None:
-    tracker = BlobTracker(TOOL_SPEC)
+def test_partly_hidden_ball_keeps_its_centre_and_a_sliver_is_lost() -> None:
+    tracker = BallTracker(TOOL_SPEC)
     first = tracker.update(draw_disc(blank(), (300.0, 200.0), 11.0, TOOL_BGR))
-    assert first.ok and first.quality == pytest.approx(1.0)
-    occluded = draw_disc(blank(), (300.4, 200.0), 11.0, TOOL_BGR)
-    cv2.rectangle(occluded, (280, 180), (305, 230), (60, 60, 60), -1)
-    track = tracker.update(occluded, predicted=first.position_px)
-    assert track.status == "lost" and "area ratio" in track.reason
+    assert first.ok and first.quality > 0.9
+    hidden = draw_disc(blank(), (300.4, 200.0), 11.0, TOOL_BGR)
+    cv2.rectangle(hidden, (280, 180), (297, 230), (60, 60, 60), -1)  # about a third hidden
+    track = tracker.update(hidden, predicted=first.position_px)
+    assert track.ok and math.dist(track.position_px, (300.4, 200.0)) < 1.0, track
+    assert math.dist(track.position_px, (300.4, 200.0)) < 3 * track.noise_px, track
+    assert track.quality < first.quality - 0.2 and track.noise_px > first.noise_px
+    assert 0 < track.bias_px < track.noise_px
+    sliver = draw_disc(blank(), (300.4, 200.0), 11.0, TOOL_BGR)
+    cv2.rectangle(sliver, (280, 180), (307, 230), (60, 60, 60), -1)
+    lost = tracker.update(sliver, predicted=first.position_px)
+    assert lost.status == "lost" and lost.code is TrackCode.TOO_LITTLE_RIM, lost
     again = tracker.update(draw_disc(blank(), (301.0, 200.0), 11.0, TOOL_BGR), first.position_px)
     assert again.ok and again.quality > 0.9
 
 
 def test_lost_when_touching_the_image_border() -> None:
     image = draw_disc(blank(), (5.0, 240.0), 11.0, TOOL_BGR)
-    track = BlobTracker(TOOL_SPEC).update(image, predicted=(8.0, 240.0))
-    assert track.status == "lost" and "border" in track.reason
+    track = BallTracker(TOOL_SPEC).update(image, predicted=(8.0, 240.0))
+    assert track.status == "lost" and track.code is TrackCode.AT_IMAGE_BORDER
 
 
 def test_window_grows_on_miss_and_across_window_edge() -> None:
     image = draw_disc(blank(), (400.25, 300.5), 11.0, TOOL_BGR)
-    far = BlobTracker(TOOL_SPEC).update(image, predicted=(150.0, 100.0))
+    far = BallTracker(TOOL_SPEC).update(image, predicted=(150.0, 100.0))
     assert far.ok and math.dist(far.position_px, (400.25, 300.5)) < 0.2
     # A prediction that puts the blob across the window edge still gives the full blob.
-    edge = BlobTracker(TOOL_SPEC, window=32).update(image, predicted=(400.25 + 18, 300.5))
+    edge = BallTracker(TOOL_SPEC, window=32).update(image, predicted=(400.25 + 18, 300.5))
     assert edge.ok and math.dist(edge.position_px, (400.25, 300.5)) < 0.2
 
 
@@ -216,7 +224,7 @@ def test_red_spec_wraps_through_hue_zero() -> None:
     spec = ColourSpec.from_bgr((30, 30, 230))
     assert spec.hue_lo > spec.hue_hi
     for bgr in ((30, 30, 230), (60, 20, 230)):  # hue just below and just above zero
-        track = BlobTracker(spec).update(draw_disc(blank(), (200.3, 150.6), 10.0, bgr))
+        track = BallTracker(spec).update(draw_disc(blank(), (200.3, 150.6), 10.0, bgr))
         assert track.ok and math.dist(track.position_px, (200.3, 150.6)) < 0.2
 
 
@@ -226,7 +234,7 @@ def test_template_tracker_subpixel_and_lost() -> None:
     errors = track_errors(lambda: TemplateTracker(template))
     assert rms(errors) < 0.15
     track = TemplateTracker(template).update(blank(), predicted=(300.0, 200.0))
-    assert track.status == "lost" and "score" in track.reason
+    assert track.status == "lost" and track.code is TrackCode.LOW_SCORE
 
 
 def test_template_tracker_in_clutter_and_noise() -> None:
@@ -267,7 +275,7 @@ def test_motion_detection_finds_the_moved_tool(shift: tuple[float, float]) -> No
     # What was learnt tracks the tool from then on, with both trackers.
     later = (moved[0] - 60.3, moved[1] + 40.2)
     frame = moving_scene(later, seed=3, arm_x=later[0])
-    blob = BlobTracker(learnt.spec, expected_area_px=learnt.area_px).update(frame, later)
+    blob = BallTracker(learnt.spec).update(frame, later)
     assert blob.ok and math.dist(blob.position_px, later) < 0.6 and blob.quality > 0.7
     match = TemplateTracker(learnt.template).update(frame, later)
     assert match.ok and math.dist(match.position_px, later) < 1.0
@@ -311,7 +319,7 @@ def test_motion_detection_ignores_the_static_target_without_exclusion() -> None:
     after = moving_scene((450.0, 200.0), seed=2, arm_x=450.0)
     learnt = detect_moving_object(before, after)
     assert math.dist(learnt.position_px, (450.0, 200.0)) < 1.0
-    assert BlobTracker(learnt.spec).update(after, predicted=(150.0, 330.0)).position_px != \
+    assert BallTracker(learnt.spec).update(after, predicted=(150.0, 330.0)).position_px != \
         pytest.approx((150.0, 330.0), abs=3.0)
 
 
@@ -346,7 +354,7 @@ def test_garbage_images_raise_clear_errors(bad: object) -> None:
     good = blank()
     template = Template.from_bgr(draw_disc(blank(), (20.0, 20.0), 8.0, TOOL_BGR)[8:33, 8:33])
     calls = [
-        lambda: BlobTracker(TOOL_SPEC).update(bad),
+        lambda: BallTracker(TOOL_SPEC).update(bad),
         lambda: TemplateTracker(template).update(bad),
         lambda: detect_moving_object(good, bad),
         lambda: FrozenInputDetector().update(bad),
@@ -361,7 +369,7 @@ def test_bad_predictions_specs_and_shapes_raise_clear_errors() -> None:
     image = blank()
     for predicted in ((math.nan, 3.0), (1.0, math.inf), ("a", "b"), (1.0,)):
         with pytest.raises(ImageInputError, match="predicted"):
-            BlobTracker(TOOL_SPEC).update(image, predicted=predicted)
+            BallTracker(TOOL_SPEC).update(image, predicted=predicted)
     with pytest.raises(ValueError, match="hue_lo"):
         ColourSpec(hue_lo=200, hue_hi=10, sat_lo=0, val_lo=0)
     with pytest.raises(ValueError, match="reference colour"):
@@ -378,12 +386,12 @@ def test_position_noise_estimates_the_jitter_of_a_static_target() -> None:
     rng = np.random.default_rng(3)
     noise = PositionNoise()
     assert noise.noise_px is None and noise.mean_px is None
-    tracker = BlobTracker(ColourSpec.from_bgr(TARGET_BGR))
+    tracker = BallTracker(ColourSpec.from_bgr(TARGET_BGR))
     sigma = 0.8
     for _ in range(200):
         centre = (250.0 + rng.normal(0, sigma), 180.0 + rng.normal(0, sigma))
         noise.add(tracker.update(draw_disc(blank(), centre, 12.0, TARGET_BGR), (250.0, 180.0)))
-    noise.add(Track.lost("occluded"))
+    noise.add(Track.lost(TrackCode.NO_BLOB, "occluded"))
     assert noise.count == 200
     assert noise.noise_px == pytest.approx(sigma, rel=0.2)
     assert noise.mean_px == pytest.approx((250.0, 180.0), abs=0.2)
@@ -435,7 +443,7 @@ def test_partly_hidden_ball_keeps_its_point_in_rendered_views() -> None:
 
 def test_target_found_through_blur_and_in_drawn_rigs() -> None:
     """2 m in front with 2 px blur the target is found within 1.0 px at 15 and 50 deg elevation
-    (measured 0.24 and 0.66; before, it was not found at all past 1 px blur), and in three
+    (measured 0.37 and 0.46; before the contrast search it was not found at all past 1 px blur), and in three
     rigs of four views drawn by netfusion.rigs within 1.25 px (measured at most 1.04). The tool, where it is
     tracked in those rigs (some views see the ball hidden by more than 80 %: lost, rightly),
     within 1.0 px (measured at most 0.41)."""
@@ -449,3 +457,39 @@ def test_target_found_through_blur_and_in_drawn_rigs() -> None:
             assert r.tool_error_px is not None and r.tool_error_px < 1.0, r
         if r.tool_error_px is None:
             assert r.occlusion > 0.75, r
+
+
+def test_averaging_frames_shrinks_their_noise_but_not_their_bias() -> None:
+    """A still object's bias repeats in every frame: the mean of 9 frames keeps it whole and
+    shrinks only the frame noise by 3; the unit states the larger of tool's and target's."""
+    assert sigma_of([(0.5, 0.3), (0.5, 0.3)]) == pytest.approx(Sigma(0.3, 0.4))
+    assert sigma_of([(0.5, None)]) == pytest.approx(Sigma(0.0, 0.5))
+    assert sigma_of([(None, None)]) is None
+    frames = [Seen(i, i + 1, (10.0, 20.0), (30.0, 40.0), tool_noise_px=0.5, tool_bias_px=0.3,
+                   target_noise_px=math.hypot(0.2, 0.15), target_bias_px=0.2) for i in range(9)]
+    m = measure(frames, want=9, needs_target=True)
+    tool = math.sqrt(0.3**2 + 0.4**2 / 9)
+    assert m.tool_sigma.of_mean(9) == pytest.approx(tool)
+    assert stated_noise_px(m, None) == pytest.approx(tool)
+    # a target spread larger than its tracker's frame noise takes its place, over the frames
+    assert stated_noise_px(m, 1.5) == pytest.approx(math.sqrt(0.2**2 + 1.5**2 / 9))
+    assert stated_noise_px(m, None, floor_px=0.5) == 0.5
+    # feature frames (no tracker figures): the spread alone, over the frames
+    plain = measure([Seen(i, i + 1, (1.0, 2.0), (3.0, 4.0)) for i in range(4)], want=4, needs_target=True)
+    assert stated_noise_px(plain, 2.0) == pytest.approx(1.0) and stated_noise_px(plain, None) is None
+
+
+def test_stated_error_is_calibrated_on_rigs_it_was_not_fitted_on() -> None:
+    """The tool's and the target's stated 1-sigma against their true errors on rigs drawn apart
+    from those its constants were fitted on (bench HELD_OUT_SEEDS, fixed, so the renders and this
+    test are deterministic): the 2D NEES of single frames and of each view's mean of its frames
+    (with the figure the sensor unit states for that mean) within [0.8, 3.5] of the calibrated 2,
+    and at most 3 % of axes beyond 3 sigma (a Gaussian has 0.27 %). Measured on the fitted set:
+    see the bench's --calibrate output."""
+    bench = _robust_bench()
+    samples = bench.calibration_samples(bench.HELD_OUT_SEEDS[:3], frames=3)
+    for tool in (True, False):
+        c = bench.calibration(samples, tool=tool)
+        assert c.frames >= 50 and c.means >= 20, c
+        assert 0.8 <= c.frame_nees <= 3.5 and 0.8 <= c.mean_nees <= 3.5, (tool, c)
+        assert c.frame_beyond_3 <= 0.03 and c.mean_beyond_3 <= 0.03, (tool, c)
