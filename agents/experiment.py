@@ -16,8 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.cell_runner import CellOutcome, Watcher, run_cell
+from agents.cell_runner import CellOutcome, Watcher, run_cell, run_tasks, write_scenario
 from agents.launcher import Cell, free_tcp_port
+from agents.manager_agent import TaskSetUp
 from agents.truth_ledger import TruthLedger
 from netfusion.errors import ConfigError
 from netfusion.rigs import pose_of, with_drawn_views
@@ -131,13 +132,16 @@ class RecordedTask:
     truth_at_done: Truth | None = None
 
 
-def read_task(recording: str | Path) -> RecordedTask:
-    """The manager's FusionStep observations (every camera's tool and target per step) and the
-    time from TaskStart to TaskResult; RecordingError when the file is unreadable."""
-    task = RecordedTask()
-    start_ns = end_ns = None
+def read_tasks(recording: str | Path) -> dict[str, RecordedTask]:
+    """Every task of a recording by its task id, in the order they started: the manager's
+    FusionStep observations (every camera's tool and target per step), the time from TaskStart
+    to TaskResult, and the truth where the servo said done (joined by world and command, so a
+    recording of many tasks, each in a fresh world, gives each its own); RecordingError when
+    the file is unreadable."""
+    tasks: dict[str, RecordedTask] = {}
+    starts: dict[str, int] = {}
+    done: dict[str, FusionStep] = {}
     truths = TruthLedger()
-    done: FusionStep | None = None
     for rec in read_records(recording):
         if rec.message_encoding != "json" or not rec.topic.endswith(_TASK_TOPICS):
             continue
@@ -147,23 +151,33 @@ def read_task(recording: str | Path) -> RecordedTask:
             continue
         if isinstance(msg, Truth):
             truths.add(msg)
-        elif isinstance(msg, TaskStart):
-            start_ns = rec.log_time_ns
+            continue
+        task = tasks.setdefault(msg.task_id, RecordedTask())
+        if isinstance(msg, TaskStart):
+            starts[msg.task_id] = rec.log_time_ns
         elif isinstance(msg, TaskResult):
-            end_ns = rec.log_time_ns
+            if msg.task_id in starts:
+                task.task_time_s = (rec.log_time_ns - starts[msg.task_id]) / 1e9
         else:
             task.fusion_steps += 1
             if msg.decision == "done":
-                done = msg
+                done[msg.task_id] = msg
             for o in msg.observations:
                 track = task.tracks.setdefault(o.camera_id, CameraTrack())
                 track.tool_px.append(o.tool_px)
                 track.target_px.append(o.target_px)
-    if start_ns is not None and end_ns is not None:
-        task.task_time_s = (end_ns - start_ns) / 1e9
-    if done is not None:
-        task.truth_at_done = truths.of_step(done)
-    return task
+    for task_id, step in done.items():
+        tasks[task_id].truth_at_done = truths.of_step(step)
+    return tasks
+
+
+def read_task(recording: str | Path, task_id: str | None = None) -> RecordedTask:
+    """One task of a recording (`read_tasks`): `task_id`'s, else the first; an empty one where
+    the recording has none."""
+    found = read_tasks(recording)
+    if task_id is None:
+        return next(iter(found.values()), RecordedTask())
+    return found.get(task_id, RecordedTask())
 
 
 @dataclass
@@ -371,6 +385,25 @@ class Experiment:
         }
 
 
+def rig_groups(plans: Sequence[RunPlan]) -> list[list[RunPlan]]:
+    """The runs that can share one cell: consecutive runs with the same cameras. A cell's
+    cameras are fixed (the sim renders them, one unit serves each), so every drawn rig is a
+    cell of its own; runs on the scenario's cameras all share one."""
+    groups: list[list[RunPlan]] = []
+    for plan in plans:
+        if groups and groups[-1][0].cameras == plan.cameras:
+            groups[-1].append(plan)
+        else:
+            groups.append([plan])
+    return groups
+
+
+def task_of(plan: RunPlan) -> TaskSetUp:
+    """The run as a task of a cell: its id, and the set-up the robot is reset to before it."""
+    return TaskSetUp(task_id=f"run{plan.index:03d}", seed=plan.seed, start_mm=plan.start_mm,
+                     target_mm=plan.target_mm)
+
+
 def run_experiment(
     scenario: Scenario,
     out_dir: Path,
@@ -380,48 +413,96 @@ def run_experiment(
     jitter_mm: float = DEFAULT_JITTER_MM,
     found_mm: float = DEFAULT_FOUND_MM,
     timeout_s: float | None = None,
+    fresh_cells: bool = False,
     on_run: Callable[[RunRecord], None] | None = None,
 ) -> Experiment:
-    """Run the planned tasks one after another, each a fresh cell on a fresh port and key root,
-    recorded into its own folder under `out_dir`."""
+    """Run the planned tasks one after another. By default the runs that share a rig share a
+    cell (`rig_groups`): its processes start once, and the robot is reset to each run's start
+    and target before its task (`run_tasks`); the cell's folder holds the recording of all its
+    tasks, and each run's folder its scenario. With `fresh_cells` every run is a fresh cell on
+    a fresh port and key root, recorded into its own folder. `on_run` hears each run as it
+    ends (a shared cell's recording is read once the cell has ended: the records returned are
+    the final ones)."""
     if not np.isfinite(found_mm) or found_mm <= 0:
         raise ConfigError(f"the hole-found distance must be above 0 mm, got {found_mm}")
     plans = plan_runs(scenario, runs, seed, jitter_mm)
     records: list[RunRecord] = []
     tasks: list[RecordedTask] = []
     t0 = time.monotonic()
-    for plan in plans:
-        watchers: list[Watcher] = []
 
-        def keep(_cell: Cell, watcher: Watcher, into: list[Watcher] = watchers) -> None:
-            into.append(watcher)
+    def record_of(plan: RunPlan, out: CellOutcome, truth: Truth | None, task: RecordedTask,
+                  error: str | None, run_dir: Path) -> RunRecord:
+        r = run_record(plan, out, truth, task, insert_peg=scenario.insert_peg, found_mm=found_mm,
+                       recording_error=error)
+        r.run_dir = str(run_dir)
+        return r
 
-        out = run_cell(
-            derive_scenario(scenario, plan),
-            out_dir / f"run{plan.index:03d}",
-            port=free_tcp_port(),
-            root=f"nfx{uuid.uuid4().hex[:8]}",
-            timeout_s=timeout_s,
-            during=keep,
-        )
-        task, error = RecordedTask(), None
-        if out.recording is not None:
-            try:
-                task = read_task(out.recording)
-            except RecordingError as e:
-                error = str(e)
-        truth = watchers[0].truth_at_end if watchers else None
-        record = run_record(
-            plan, out, truth, task, insert_peg=scenario.insert_peg, found_mm=found_mm,
-            recording_error=error,
-        )
-        records.append(record)
-        tasks.append(task)
-        if on_run is not None:
-            on_run(record)
+    if fresh_cells:
+        for plan in plans:
+            run_dir = out_dir / f"run{plan.index:03d}"
+            out, truth = _fresh_cell(derive_scenario(scenario, plan), run_dir, timeout_s)
+            task, error = _recorded(out.recording, None)
+            records.append(record_of(plan, out, truth, task.get(None, RecordedTask()), error, run_dir))
+            tasks.append(task.get(None, RecordedTask()))
+            if on_run is not None:
+                on_run(records[-1])
+    else:
+        for k, group in enumerate(rig_groups(plans)):
+            cell_dir = out_dir / f"cell{k:03d}"
+            for plan in group:  # each run repeats from its own folder, as a fresh cell
+                (out_dir / f"run{plan.index:03d}").mkdir(parents=True, exist_ok=True)
+                write_scenario(derive_scenario(scenario, plan), out_dir / f"run{plan.index:03d}")
+            cell = derive_scenario(scenario, group[0]).model_copy(
+                update={"name": f"{scenario.name}-cell{k:03d}"})
+
+            truths: dict[int, Truth | None] = {}
+
+            def heard(i: int, out: CellOutcome, truth: Truth | None, group=group, truths=truths) -> None:
+                truths[i] = truth
+                if on_run is not None:
+                    plan = group[i]
+                    on_run(record_of(plan, out, truth, RecordedTask(), None,
+                                     out_dir / f"run{plan.index:03d}"))
+
+            outs = run_tasks(cell, cell_dir, [task_of(p) for p in group], port=free_tcp_port(),
+                             root=f"nfx{uuid.uuid4().hex[:8]}", timeout_s=timeout_s, on_task=heard)
+            recorded, error = _recorded(outs[0].recording, "*")
+            for i, (plan, out) in enumerate(zip(group, outs, strict=True)):
+                task = recorded.get(task_of(plan).task_id, RecordedTask())
+                run_dir = out_dir / f"run{plan.index:03d}"
+                records.append(record_of(plan, out, truths.get(i), task, error, run_dir))
+                tasks.append(task)
     summary = summarise(records, found_mm, time.monotonic() - t0)
     rv = None if scenario.random_views is None else scenario.random_views.model_dump(mode="json")
     return Experiment(scenario.name, seed, jitter_mm, records, tasks, summary, rv)
+
+
+def _fresh_cell(
+    scenario: Scenario, run_dir: Path, timeout_s: float | None
+) -> tuple[CellOutcome, Truth | None]:
+    """One run as a cell of its own processes; its outcome and the truth where it ended."""
+    watchers: list[Watcher] = []
+
+    def keep(_cell: Cell, watcher: Watcher) -> None:
+        watchers.append(watcher)
+
+    out = run_cell(scenario, run_dir, port=free_tcp_port(), root=f"nfx{uuid.uuid4().hex[:8]}",
+                   timeout_s=timeout_s, during=keep)
+    return out, watchers[0].truth_at_end if watchers else None
+
+
+def _recorded(recording: str | None, which: str | None) -> tuple[dict[str | None, RecordedTask], str | None]:
+    """The tasks of a recording by task id ("*"), or its one task under None; and the error
+    where it is unreadable."""
+    if recording is None:
+        return {}, None
+    try:
+        found = read_tasks(recording)
+    except RecordingError as e:
+        return {}, str(e)
+    if which is None:
+        return {None: next(iter(found.values()), RecordedTask())}, None
+    return dict(found), None
 
 
 def _vec(v: object) -> Vec3:

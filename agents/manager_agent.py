@@ -10,9 +10,11 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import zenoh
+from pydantic import TypeAdapter, ValidationError
 
 from agents.bounded import DropOldest, LatestByKey, worth_logging
 from agents.clock import steady_ns
@@ -20,6 +22,7 @@ from agents.cnp_common import derive_id, retender_wait_ms
 from agents.cnp_initiator import ContractBook, ContractStatus, Step, TenderTerms
 from agents.runtime import AgentIO
 from agents.zenoh_session import NetworkConfig, open_session
+from netfusion.errors import ConfigError
 from netfusion.scenario import Scenario
 from netfusion.servo import SERVO_VERSION, Done, FusionServo, Move, Observation
 from protocol import (
@@ -42,12 +45,16 @@ from protocol import (
     Propose,
     Refuse,
     RejectProposal,
+    ResetCommand,
+    ResetResult,
     TaskCode,
     TaskResult,
     TaskStart,
     Telemetry,
     ViewObservation,
 )
+from protocol.base import ProtocolError
+from protocol.keys import check_id
 from protocol.telemetry import MAX_RESULT_EVENTS, MAX_TELEMETRY_EVENTS
 
 MIN_CONTRACTORS = 2  # the fusion equation needs two views
@@ -56,6 +63,36 @@ MAX_REVEALS = 3  # moves that show the tool to units that have not found it
 RESULT_WAIT_S = 10.0  # how long the result waits for a subscriber (a router coming back)
 MAX_PRESENCE = 4096  # queued joins and leaves (taken every loop); more is a flood of tokens
 MOVE_ATTEMPT_S = 2.0  # a move query unanswered this long is asked again (same id: never moved twice)
+
+
+@dataclass(frozen=True)
+class TaskSetUp:
+    """One task of a manager's task list: its id, and the set-up the robot is reset to first
+    (None keeps the scenario's start, target or seed)."""
+
+    task_id: str
+    seed: int | None = None
+    start_mm: tuple[float, float, float] | None = None
+    target_mm: tuple[float, float, float] | None = None
+
+
+def load_tasks(path: str | Path) -> list[TaskSetUp]:
+    """A task list file: a JSON list of {task_id, seed, start_mm, target_mm}; ConfigError
+    naming the file and what is wrong."""
+    try:
+        rows = TypeAdapter(list[TaskSetUp]).validate_json(Path(path).read_bytes())
+    except (OSError, ValidationError) as e:
+        raise ConfigError(f"{path}: not a task list ({e})") from e
+    if not rows:
+        raise ConfigError(f"{path}: the task list is empty")
+    for row in rows:
+        try:
+            check_id(row.task_id, "task_id")
+        except ProtocolError as e:
+            raise ConfigError(f"{path}: {e}") from e
+    if len({r.task_id for r in rows}) != len(rows):
+        raise ConfigError(f"{path}: task ids repeat")
+    return rows
 
 
 @dataclass
@@ -73,12 +110,21 @@ class ManagerAgent:
 
     def __init__(self, io: AgentIO, scenario: Scenario, *, task_id: str, stop: threading.Event) -> None:
         self.io, self.scenario, self.stop = io, scenario, stop
-        c = scenario.contracts
-        self.terms = c
-        self.servo = FusionServo(scenario.servo)
+        self.terms = scenario.contracts
+        # Presence is state: the latest word per unit (join or leave), not a queue of events.
+        # It outlives a task: the units of a cell stay while its tasks follow each other.
+        self.presence: LatestByKey[str, bool] = LatestByKey(MAX_PRESENCE)
+        self.alive: set[str] = set()
+        self.begin(task_id)
+
+    def begin(self, task_id: str) -> None:
+        """Everything of one task afresh (servo, contracts, events, the robot's world): the
+        next task of the same manager starts as a new manager's would, with the units alive."""
+        c = self.terms
+        self.servo = FusionServo(self.scenario.servo)
         self.book = ContractBook(
             TenderTerms(
-                manager_id=io.id,
+                manager_id=self.io.id,
                 task_id=task_id,
                 max_contractors=c.max_contractors,
                 agree_ms=float(c.award_timeout_ms),
@@ -86,9 +132,6 @@ class ManagerAgent:
             )
         )
         self.task_id = task_id
-        # Presence is state: the latest word per unit (join or leave), not a queue of events.
-        self.presence: LatestByKey[str, bool] = LatestByKey(MAX_PRESENCE)
-        self.alive: set[str] = set()
         self.world_id: str | None = None  # the sim that answered the first move
         self.last_command = ""  # the last command the robot executed: it keys the ground truth
         # Drawn per run: a restarted manager of the same id must not send a command id the sim
@@ -391,7 +434,8 @@ class ManagerAgent:
         )
         self.unsent_dropped = self.unsent_events.dropped
 
-    def run(self) -> Outcome:
+    def run(self, set_up: TaskSetUp | None = None) -> Outcome:
+        """One task; with `set_up` the robot is first reset to it (a fresh world)."""
         self.io.publish(
             self.io.keys.manager_task(self.io.id),
             TaskStart,
@@ -401,6 +445,8 @@ class ManagerAgent:
             servo_version=SERVO_VERSION,
         )
         deadline = time.monotonic() + self.terms.task_deadline_s
+        if set_up is not None and (error := self._reset(set_up)):
+            return self._end(False, TaskCode.ROBOT_FAILED, error)
         self._await_units()
         short_since: float | None = None
         while not self.stop.is_set():
@@ -441,6 +487,34 @@ class ManagerAgent:
                 return self._end(False, TaskCode.ROBOT_FAILED, result)
             self.settled_ns, self.executed = result.settled_ns, result.executed_mm
         return self._end(False, TaskCode.STOPPED, "stopped")
+
+    def _reset(self, set_up: TaskSetUp) -> str | None:
+        """Reset the robot to the task's set-up; an error, or None with the fresh world's id,
+        its settling time (measurements are of frames after it) and the reset as the command
+        the first views follow. The set-up is passed on, never used: the servo knows nothing
+        of where start and target are."""
+        cmd = self.io.make(
+            ResetCommand,
+            command_id=derive_id(self.io.id, self.run_id, "reset"),
+            manager_id=self.io.id,
+            seed=set_up.seed,
+            start_mm=set_up.start_mm,
+            target_mm=set_up.target_mm,
+        )
+        deadline = time.monotonic() + self.terms.move_timeout_ms / 1000
+        while not (got := self.io.ask(
+            self.io.keys.robot_reset(), cmd, ResetResult,
+            timeout_s=min(MOVE_ATTEMPT_S, max(deadline - time.monotonic(), 0.001)), topic="reset",
+        )):  # asked again with the same id, as a move: the sim answers a repeat without resetting
+            if self.stop.is_set():
+                return "stopped"
+            if time.monotonic() >= deadline:
+                return f"the robot did not answer the reset within {self.terms.move_timeout_ms} ms"
+        result = got[0][1]
+        if not result.accepted:
+            return f"the robot refused the reset ({result.refusal}): {result.reason}"
+        self.world_id, self.settled_ns, self.last_command = result.world_id, result.settled_ns, cmd.command_id
+        return None
 
     def _await_units(self) -> None:
         """Give the units a moment to announce themselves before the first call, so that the
@@ -522,16 +596,31 @@ class ManagerAgent:
 
 
 def run_manager(
-    scenario: Scenario, net: NetworkConfig, stop: threading.Event, *, manager_id: str, task_id: str
+    scenario: Scenario,
+    net: NetworkConfig,
+    stop: threading.Event,
+    *,
+    manager_id: str,
+    task_id: str,
+    tasks: list[TaskSetUp] | None = None,
 ) -> int:
-    """Run one task; exit code 0 on success, 1 on a failed task."""
+    """Run one task (`task_id`, the robot as it is), or each of `tasks` in turn, the robot reset
+    to its set-up first; exit code 0 when every task succeeded, else 1."""
+    failed = 0
     with open_session(net) as session:
         io = AgentIO(session, net.keys, "manager", manager_id)
-        agent = ManagerAgent(io, scenario, task_id=task_id, stop=stop)
+        agent = ManagerAgent(io, scenario, task_id=task_id if tasks is None else tasks[0].task_id, stop=stop)
         agent.start()
         try:
-            outcome = agent.run()
+            for i, set_up in enumerate(tasks or [None]):
+                if i > 0:
+                    agent.begin(set_up.task_id)
+                outcome = agent.run(set_up)
+                failed += not outcome.success
+                io.log.info("task %s: %s (%s)", agent.task_id,
+                            "success" if outcome.success else "failed", outcome.reason)
+                if stop.is_set():
+                    break
         finally:
             io.close()
-    io.log.info("task %s: %s (%s)", task_id, "success" if outcome.success else "failed", outcome.reason)
-    return 0 if outcome.success else 1
+    return 0 if failed == 0 else 1

@@ -79,6 +79,8 @@ class SensorAgent:
             colour_spec(tracking.target_colour), tracking.window_px
         )
         self.bad_frames = 0
+        self.world_id: str | None = None  # of the last frame: a new one means a reset scene
+        self.resets = 0
         self.imager = threading.Thread(target=self._track_images, name="track", daemon=True)
 
     def start(self) -> None:
@@ -121,10 +123,26 @@ class SensorAgent:
         self.io.log.info("manager %s is gone", manager_id)
 
     # --- frames -------------------------------------------------------------------------------
+    def _world(self, world_id: str) -> None:
+        """A frame of another world than the last: the scene was reset, and what the unit
+        tracked (the tool it found, the target's place, the frames and their noise) is of the
+        old one. Called before the frame is tracked, on the thread that tracks."""
+        if world_id == self.world_id:
+            return
+        if self.world_id is not None:
+            self.resets += 1
+            self.frames = FrameBuffer()
+            self.noise = PositionNoise()
+            if self.tracking is not None:
+                self.tracker = ViewTracker(colour_spec(self.tracking.target_colour), self.tracking.window_px)
+            self.io.log.info("world %s: tracking starts afresh", world_id)
+        self.world_id = world_id
+
     def on_features(self, f: FeatureFrame) -> None:
         if f.camera_id != self.spec.id:
             self.io.log.warning("frame of camera %s on %s's key", f.camera_id, self.spec.id)
             return
+        self._world(f.world_id)
         self.frames.add(Seen(f.frame_seq, f.capture_ns, f.tool_px, f.target_px))
         if f.target_px is not None:
             self.noise.add(Track(f.target_px, 1.0, "ok", ""))
@@ -148,6 +166,7 @@ class SensorAgent:
         header, pixels = decode_image_frame(payload)
         if header.camera_id != self.spec.id:
             raise ProtocolError(f"frame of camera {header.camera_id} on {self.spec.id}'s key")
+        self._world(header.world_id)
         image = cv2.imdecode(np.frombuffer(pixels, np.uint8), cv2.IMREAD_COLOR)
         if image is None or image.shape[:2] != (header.height, header.width):
             raise ProtocolError(f"{header.encoding} data does not decode to the header's size")

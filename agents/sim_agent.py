@@ -12,11 +12,13 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 from agents.bounded import DropOldest, worth_logging
 from agents.clock import steady_ns
 from agents.runtime import AgentIO, Request
 from agents.zenoh_session import NetworkConfig, open_session
-from netfusion.scenario import Scenario
+from netfusion.scenario import Scenario, refusals
 from protocol import (
     CameraFault,
     FaultAck,
@@ -27,6 +29,9 @@ from protocol import (
     InsertResult,
     MoveCommand,
     MoveResult,
+    ResetCommand,
+    ResetRefusal,
+    ResetResult,
     Truth,
 )
 from protocol.faults import effective, fault_params
@@ -41,6 +46,26 @@ retries of the same command: a manager retries only within its move deadline, so
 finds its move forgotten and runs it twice. The rate limit bounds how many that can be."""
 MAX_JOBS = 64
 """Queued robot commands; one manager sends one at a time, so more is a flood."""
+_SET_UP_FIELDS = ("robot.start_mm", "target.position_mm", "insert_depth_mm")
+"""The scenario checks that judge a reset's set-up: the others are about cameras and servo."""
+
+
+def reset_refusal(scenario: Scenario, cmd: ResetCommand) -> str:
+    """Why the reset's start and target must not be set up ('' if they may): the checks a
+    scenario with that start and target would fail when it is read (workspace box, the
+    Puma's reach, room for the insertion), so a reset puts the robot only where a fresh cell
+    could have started it."""
+    given = [v for v in (cmd.start_mm, cmd.target_mm) if v is not None]
+    if not all(np.all(np.isfinite(v)) for v in given):
+        return "refused: the start and the target must be finite"
+    robot, target = scenario.robot, scenario.target
+    placed = scenario.model_copy(update={
+        "robot": robot if cmd.start_mm is None else robot.model_copy(update={"start_mm": cmd.start_mm}),
+        "target": target if cmd.target_mm is None else target.model_copy(
+            update={"position_mm": cmd.target_mm}),
+    })
+    why = [f"{where}: {reason}" for where, reason in refusals(placed) if where in _SET_UP_FIELDS]
+    return f"refused: {'; '.join(why)}" if why else ""
 
 
 class SimAgent:
@@ -58,12 +83,14 @@ class SimAgent:
         self.answered: dict[str, tuple[float, dict[str, Any]]] = {}
         self.keep_answers_s = max(ANSWER_MIN_KEEP_S, 2 * world.scenario.contracts.move_timeout_ms / 1000)
         self.last_command = ""  # the last command the robot executed: ground truth names it
+        self.world_id = world.truth().world_id  # stamped on every frame: a new one is a reset
         self._script(0)
 
     def start(self) -> None:
         k = self.io.keys
         self.io.serve(k.robot_move(), MoveCommand, self._later(self.on_move))
         self.io.serve(k.robot_insert(), InsertCommand, self._later(self.on_insert))
+        self.io.serve(k.robot_reset(), ResetCommand, self._later(self.on_reset))
         # A fault put on the key is applied and logged; one asked (`inject`) is answered.
         self.io.subscribe(k.pattern("cam_fault"), CameraFault, self.on_fault)
         for cam in self.world.camera_ids:  # one queryable per camera: nobody answers for another
@@ -160,6 +187,45 @@ class SimAgent:
         self.publish_truth()
         self.publish_frames()
 
+    def on_reset(self, query: Request, cmd: ResetCommand) -> None:
+        """A fresh world at the command's set-up, under a new world id, its cameras' faults
+        cleared and the scenario's scripted ones due from correction 0; answered with the new
+        world id. A set-up a fresh cell would refuse changes nothing (LIMITS)."""
+        kept = self.answered.get(cmd.command_id)
+        if kept is not None:  # a retry whose reply was lost: a second reset would be a new world
+            self.io.reply(query, ResetResult, **kept[1])
+            return
+        reason = reset_refusal(self.world.scenario, cmd)
+        refusal = ResetRefusal.LIMITS if reason else None
+        with self.lock:
+            if refusal is None:
+                try:
+                    self.world.reset(seed=cmd.seed, start_mm=cmd.start_mm, target_mm=cmd.target_mm)
+                except ValueError as e:  # the world is fresh, at its previous set-up
+                    refusal, reason = ResetRefusal.UNREACHABLE, f"refused: {e}"
+                self._fresh_world(cmd.command_id)
+            truth = self.world.truth()
+            settled_ns = steady_ns()
+        self.io.log.info("reset %s: %s", cmd.command_id, reason or f"world {truth.world_id}")
+        answer = dict(command_id=cmd.command_id, accepted=refusal is None, reason=reason,
+                      world_id=truth.world_id, tcp_mm=truth.tool_mm, settled_ns=settled_ns,
+                      refusal=refusal)
+        self.answered[cmd.command_id] = (time.monotonic(), answer)
+        self.io.reply(query, ResetResult, **answer)
+        query.close()
+        self.publish_truth()
+        self.publish_frames()
+
+    def _fresh_world(self, command_id: str) -> None:
+        """The agent's side of a fresh world (under the lock): its id on the frames, the reset
+        as the last command, no faults but the scripted ones from correction 0."""
+        self.world_id = self.world.truth().world_id
+        self.last_command = command_id
+        self.corrections = 0
+        for cam in self.world.camera_ids:
+            self.world.set_fault(cam, "clear", {})
+        self._script(0)
+
     def on_fault(self, fault: CameraFault, request: Request | None = None) -> None:
         """Apply a camera fault, checked against the registry at this world's level; a fault
         asked as a query is answered with a FaultAck (applied, or refused with its code)."""
@@ -192,19 +258,21 @@ class SimAgent:
                 capture_ns = steady_ns()
                 seq = self.frame_seq[cam]
                 self.frame_seq[cam] += 1
-            self._publish(seen, seq, capture_ns)
+                world_id = self.world_id
+            self._publish(seen, seq, capture_ns, world_id)
 
-    def _publish(self, seen: Observation | None, seq: int, capture_ns: int) -> None:
+    def _publish(self, seen: Observation | None, seq: int, capture_ns: int, world_id: str) -> None:
         match seen:
             case Features():
                 self.io.publish(self.io.keys.cam_features(seen.camera_id), FeatureFrame,
                                 camera_id=seen.camera_id, frame_seq=seq, capture_ns=capture_ns,
                                 width=seen.width, height=seen.height, tool_px=seen.tool_px,
-                                target_px=seen.target_px)
+                                target_px=seen.target_px, world_id=world_id)
             case EncodedFrame(data=bytes() as data):
                 header = self.io.make(ImageFrame, camera_id=seen.camera_id, frame_seq=seq,
                                       capture_ns=capture_ns, width=seen.width,
-                                      height=seen.height, encoding=seen.encoding)
+                                      height=seen.height, encoding=seen.encoding,
+                                      world_id=world_id)
                 self.io.session.put(self.io.keys.cam_frame(seen.camera_id),
                                     encode_image_frame(header, data))
             case _:  # the camera delivered no frame

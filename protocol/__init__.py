@@ -59,6 +59,9 @@ from protocol.robot import (
     MoveCommand,
     MoveRefusal,
     MoveResult,
+    ResetCommand,
+    ResetRefusal,
+    ResetResult,
     Truth,
 )
 from protocol.schemas import PUBLISHED, model_for_key, schema_for, schema_name
@@ -122,6 +125,9 @@ __all__ = [
     "Refuse",
     "RefuseCode",
     "RejectProposal",
+    "ResetCommand",
+    "ResetRefusal",
+    "ResetResult",
     "SensorFault",
     "Stamper",
     "TaskCode",

@@ -22,6 +22,7 @@ LAYOUT: dict[str, str] = {
     "sensor_measure": "sensor/{id}/measure",
     "robot_move": "robot/move",
     "robot_insert": "robot/insert",
+    "robot_reset": "robot/reset",
     "sim_truth": "sim/truth",
     "manager_telemetry": "manager/{id}/telemetry",
     "manager_result": "manager/{id}/result",
@@ -129,6 +130,9 @@ class Keys:
 
     def robot_insert(self) -> str:
         return self._fill("robot_insert")
+
+    def robot_reset(self) -> str:
+        return self._fill("robot_reset")
 
     def sim_truth(self) -> str:
         return self._fill("sim_truth")

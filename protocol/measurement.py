@@ -6,7 +6,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field
 
-from protocol.base import Ident, Message, NonNegFloat, NonNegInt, PosInt, Unit, Vec2
+from protocol.base import Ident, Label, Message, NonNegFloat, NonNegInt, PosInt, Unit, Vec2
 from protocol.contract_net import Failure
 
 MAX_FRAMES_PER_MEASUREMENT = 100
@@ -61,6 +61,9 @@ class FrameHeader(Message):
     capture_ns: NonNegInt
     width: PosInt
     height: PosInt
+    world_id: Label = ""
+    """The world the frame shows: a new one tells a unit that the scene was reset and what it
+    tracked is gone (empty from a source that never resets)."""
 
 
 class FeatureFrame(FrameHeader):

@@ -17,7 +17,15 @@ from protocol.faults import CameraFault, FaultAck, SensorFault
 from protocol.fusion_log import FusionStep, TaskStart
 from protocol.measurement import FeatureFrame, ImageFrame, Inform, MeasureRequest
 from protocol.presence import UnitDescription
-from protocol.robot import InsertCommand, InsertResult, MoveCommand, MoveResult, Truth
+from protocol.robot import (
+    InsertCommand,
+    InsertResult,
+    MoveCommand,
+    MoveResult,
+    ResetCommand,
+    ResetResult,
+    Truth,
+)
 from protocol.telemetry import QueryLog, TaskResult, Telemetry
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
@@ -38,6 +46,8 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     MoveResult,
     InsertCommand,
     InsertResult,
+    ResetCommand,
+    ResetResult,
     Truth,
     CameraFault,
     SensorFault,

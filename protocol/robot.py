@@ -33,6 +33,16 @@ class InsertCode(StrEnum):
     """Bad depth or force, or a descent leaving the workspace: nothing moved."""
 
 
+class ResetRefusal(StrEnum):
+    """Why a robot did not reset: the code decides, the reason explains. A refused reset
+    changed nothing: the robot is still in its world, under its world id."""
+
+    LIMITS = "limits"
+    """The start, or the goal the target puts the tool at, lies outside the workspace box."""
+    UNREACHABLE = "unreachable"
+    """The arm cannot be put at the start (out of its reach or past a joint limit)."""
+
+
 class MoveCommand(Message):
     """A Cartesian displacement of the TCP in the robot frame."""
 
@@ -84,6 +94,36 @@ class InsertResult(Message):
     """How it ended; None only in messages recorded before insertions had codes."""
     peak_force_n: NonNegFloat | None = None
     """The largest contact force measured during the insertion (None: the world measures none)."""
+
+
+class ResetCommand(Message):
+    """Make the world fresh, under a new world id: the tool at `start_mm`, the target at
+    `target_mm` (a target standing on a table keeps its height: only x and y are taken), the
+    sim's noise drawn from `seed`, no peg inserted, no faults but the scenario's scripted ones.
+    None keeps the scenario's own start, target or seed. The cameras stay."""
+
+    kind: Literal["reset_command"] = "reset_command"
+    command_id: Ident
+    manager_id: Ident
+    seed: NonNegInt | None = None
+    start_mm: Vec3 | None = None
+    target_mm: Vec3 | None = None
+
+
+class ResetResult(Message):
+    """The fresh world's id and where its tool and target are (the robot's odometry and set-up,
+    not ground truth); a refusal says why nothing changed."""
+
+    kind: Literal["reset_result"] = "reset_result"
+    command_id: Ident
+    accepted: bool
+    reason: Reason
+    world_id: Label
+    """The world the robot is in after this command: new when accepted."""
+    tcp_mm: Vec3
+    settled_ns: NonNegInt
+    """When the fresh world stood still: frames captured after it show the fresh world."""
+    refusal: ResetRefusal | None = None
 
 
 class Truth(Message):

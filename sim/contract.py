@@ -20,9 +20,12 @@ caller serialises the calls (the sim agent runs them all on one thread).
   `fault_level` says at which level `set_fault` applies a camera fault.
 - `truth()`: ground truth (tool, target, goal, peg inserted, world id), for evaluation and
   recording only, never for control.
-- `reset(seed=...)`: a fresh world (start pose, target, no peg inserted) with a new world id;
-  the same cameras, and their faults stay (they belong to the cameras). Its answer is the
-  fresh world's truth.
+- `reset(seed=..., start_mm=..., target_mm=...)`: a fresh world (the tool at start_mm, the
+  target at target_mm, else the scenario's; no peg inserted) with a new world id; the same
+  cameras, and their faults stay (they belong to the cameras). A target standing on a table
+  keeps its height (the rendered world takes x and y). The caller checks the set-up against the
+  scenario's envelope first; a start the arm still cannot be put at raises ValueError, and
+  the world is then fresh at its previous set-up. Its answer is the fresh world's truth.
 - `close()`: release what the world holds; it is not used afterwards.
 """
 
@@ -142,6 +145,7 @@ class World(Protocol):
 
     def truth(self) -> GroundTruth: ...
 
-    def reset(self, *, seed: int | None = None) -> GroundTruth: ...
+    def reset(self, *, seed: int | None = None, start_mm: Vec3 | None = None,
+              target_mm: Vec3 | None = None) -> GroundTruth: ...
 
     def close(self) -> None: ...

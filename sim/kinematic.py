@@ -10,7 +10,7 @@ from netfusion.cameras import PinholeCamera
 from netfusion.scenario import CameraSpec, Scenario
 from protocol.faults import FaultLevel
 from protocol.robot import InsertCode
-from sim.contract import Features, GroundTruth, InsertAnswer, MoveAnswer, new_world_id, t3
+from sim.contract import Features, GroundTruth, InsertAnswer, MoveAnswer, Vec3, new_world_id, t3
 from sim.envelope import SafetyEnvelope, limits_refused, rate_refused
 from sim.feature_faults import FeatureFault, apply_fault
 
@@ -41,7 +41,6 @@ class KinematicWorld:
         self.scenario = scenario
         r = scenario.robot
         self.envelope = SafetyEnvelope(r.max_step_mm, r.workspace_min_mm, r.workspace_max_mm, r.max_rate_hz)
-        self.target = np.array(scenario.target.position_mm, dtype=float)
         self.specs = {c.id: c for c in scenario.cameras}
         self.cameras = {c.id: camera_model(c) for c in scenario.cameras}
         self.faults: dict[str, FeatureFault] = {c.id: FeatureFault() for c in scenario.cameras}
@@ -55,10 +54,14 @@ class KinematicWorld:
     def goal_mm(self) -> np.ndarray:
         return self.target + np.asarray(self.scenario.servo.goal_offset_mm)
 
-    def reset(self, *, seed: int | None = None) -> GroundTruth:
-        """The tool back at the scenario's start, a new noise generator, a new world id."""
+    def reset(self, *, seed: int | None = None, start_mm: Vec3 | None = None,
+              target_mm: Vec3 | None = None) -> GroundTruth:
+        """The tool at the start (the scenario's unless given), the target likewise, a new noise
+        generator, a new world id."""
         self.rng = np.random.default_rng(self.scenario.seed if seed is None else seed)
-        self.tcp = np.array(self.scenario.robot.start_mm, dtype=float)
+        self.tcp = np.array(self.scenario.robot.start_mm if start_mm is None else start_mm, dtype=float)
+        self.target = np.array(self.scenario.target.position_mm if target_mm is None else target_mm,
+                               dtype=float)
         self.peg_inserted = False
         self.world_id = new_world_id()
         self._last_move_s = -np.inf

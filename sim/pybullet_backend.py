@@ -6,13 +6,14 @@ image-level faults, encoded as the scenario says.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import cv2
 import numpy as np
 
 from netfusion.scenario import CameraSpec, Scenario
 from protocol.faults import FaultLevel
-from sim.contract import EncodedFrame, GroundTruth, InsertAnswer, MoveAnswer, new_world_id, t3
+from sim.contract import EncodedFrame, GroundTruth, InsertAnswer, MoveAnswer, Vec3, new_world_id, t3
 from sim.envelope import SafetyEnvelope, rate_refused
 from sim.image_faults import FaultInjector, ImageFault
 from sim.render import CameraConfig, Renderer, projected_box
@@ -80,10 +81,27 @@ class PybulletBackend:
         self.peg_inserted = False
         self._last_move_s = -np.inf
 
-    def reset(self, *, seed: int | None = None) -> GroundTruth:
-        """Target and arm placed anew from the config (jittered from seed when it randomises)."""
-        self.world.reset(self.world.config.seed if seed is None else seed)
-        self._fresh()
+    def reset(self, *, seed: int | None = None, start_mm: Vec3 | None = None,
+              target_mm: Vec3 | None = None) -> GroundTruth:
+        """Target and arm placed anew from the config, with the given start and target (x, y)
+        in it (jittered from seed when it randomises); where the arm cannot be put there, the
+        previous set-up anew and ValueError."""
+        before = self.world.config
+        seed = before.seed if seed is None else seed
+        update: dict[str, object] = {"seed": seed}
+        if start_mm is not None:
+            update["start_tcp_mm"] = t3(start_mm)
+        if target_mm is not None:
+            update["target_xy_mm"] = (float(target_mm[0]), float(target_mm[1]))
+        self.world.config = replace(before, **update)
+        try:
+            self.world.reset(seed)
+        except ValueError:
+            self.world.config = before
+            self.world.reset(before.seed)
+            raise
+        finally:
+            self._fresh()
         return self.truth()
 
     def close(self) -> None:

@@ -69,6 +69,10 @@ SAMPLES: dict[type[p.Message], dict[str, Any]] = {
     p.InsertResult: dict(
         command_id="c2", inserted=True, reason="", depth_mm=19.5, tcp_mm=(-50.0, 340.0, 143.0)
     ),
+    p.ResetCommand: dict(command_id="c3", manager_id="manager", seed=7, start_mm=(1.0, 2.0, 3.0),
+                         target_mm=(-50.0, 340.0, 163.0)),
+    p.ResetResult: dict(command_id="c3", accepted=True, reason="", world_id="w2",
+                        tcp_mm=(1.0, 2.0, 3.0), settled_ns=5),
     p.Truth: dict(
         tcp_mm=(1.0, 2.0, 3.0), target_mm=(-50.0, 340.0, 163.0), goal_mm=(-50.0, 340.0, 213.0),
         peg_inserted=False,
