@@ -225,6 +225,8 @@ def run_tasks(
                        watch=(watchers.sample, watchers.presence, watchers.alive)) as cell:
         task_file = run_dir / "tasks.json"
         task_file.write_text(json.dumps([asdict(t) for t in tasks], indent=2), encoding="utf-8")
+        # The manager's first word is a reset: the robot must be there to take it.
+        _await(cell.watch[2], cell.cell.net.keys.alive("sim", "sim"), cell.limit(timeout_s))
         cell.start_manager(["--scenario", cell.scenario_file, "--tasks", str(task_file)])
         ended: list[bool] = []
         since = cell.t0

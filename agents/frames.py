@@ -116,6 +116,12 @@ class FrameBuffer:
             self._frames.append(seen)
             self._cond.notify_all()
 
+    def clear(self) -> None:
+        """Forget every frame (the scene was reset); a waiter waits for frames from now on."""
+        with self._cond:
+            self._frames.clear()
+            self._cond.notify_all()
+
     def recent(self, count: int) -> list[Seen]:
         with self._cond:
             return list(self._frames)[-count:]

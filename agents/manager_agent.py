@@ -62,6 +62,7 @@ INITIAL_WAIT_S = 3.0  # at most, for max_contractors units to be alive before th
 MAX_REVEALS = 3  # moves that show the tool to units that have not found it
 RESULT_WAIT_S = 10.0  # how long the result waits for a subscriber (a router coming back)
 MAX_PRESENCE = 4096  # queued joins and leaves (taken every loop); more is a flood of tokens
+RESET_RETRY_S = 0.1  # between reset queries nobody answered (a sim still starting)
 MOVE_ATTEMPT_S = 2.0  # a move query unanswered this long is asked again (same id: never moved twice)
 
 
@@ -501,15 +502,17 @@ class ManagerAgent:
             start_mm=set_up.start_mm,
             target_mm=set_up.target_mm,
         )
+        # Asked again with the same id, as a move: the sim answers a repeat without resetting.
+        # Nobody serving the key answers at once: a sim still starting is asked again shortly.
         deadline = time.monotonic() + self.terms.move_timeout_ms / 1000
         while not (got := self.io.ask(
             self.io.keys.robot_reset(), cmd, ResetResult,
             timeout_s=min(MOVE_ATTEMPT_S, max(deadline - time.monotonic(), 0.001)), topic="reset",
-        )):  # asked again with the same id, as a move: the sim answers a repeat without resetting
-            if self.stop.is_set():
-                return "stopped"
+        )):
             if time.monotonic() >= deadline:
                 return f"the robot did not answer the reset within {self.terms.move_timeout_ms} ms"
+            if self.stop.wait(RESET_RETRY_S):
+                return "stopped"
         result = got[0][1]
         if not result.accepted:
             return f"the robot refused the reset ({result.refusal}): {result.reason}"

@@ -131,7 +131,7 @@ class SensorAgent:
             return
         if self.world_id is not None:
             self.resets += 1
-            self.frames = FrameBuffer()
+            self.frames.clear()  # in place: a measurement waiting on it gets the new world's
             self.noise = PositionNoise()
             if self.tracking is not None:
                 self.tracker = ViewTracker(colour_spec(self.tracking.target_colour), self.tracking.window_px)

@@ -1,8 +1,10 @@
 """`netfusion experiment`: the paper's experiment (section 4) repeated N times.
 
-Each run is a whole cell of separate processes (as `netfusion up`), on a fresh port and key
-root, with the robot start and the target drawn from the seed, and with `--views random:N` (or
-the scenario's `random_views`) a camera rig drawn for every run. The table reports holes found
+The runs share one cell of separate processes (as `netfusion up`), the robot reset to each
+run's start and target (drawn from the seed) before its task; with `--fresh-cells` each run is
+a whole cell of its own, on a fresh port and key root. With `--views random:N` (or the
+scenario's `random_views`) a camera rig is drawn for every run, and every rig is a cell of its
+own (a running cell's cameras are fixed). The table reports holes found
 (final distance to the goal below a threshold), pegs inserted (when the scenario inserts),
 distances, iterations, time per iteration and the contractors that served.
 """
@@ -76,6 +78,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="CAMERA:FAULT[@ITERATION]",
         help="inject a camera fault in every run after that many corrections (default 0), for "
         "example cam0:frozen@3; repeat for more (added to the scenario's own faults)",
+    )
+    parser.add_argument(
+        "--fresh-cells",
+        action="store_true",
+        help="start every run as a cell of fresh processes (router, recorder, sim, units, "
+        "manager), each recorded into its own run folder. By default the runs share one cell: "
+        "its processes start once and the manager resets the robot to each run's start and "
+        "target (a fresh world under a new world id; the units drop what they tracked), one "
+        "recording in the cell's folder marking every task by its run's id. Runs with drawn "
+        "rigs (--views) get a cell each either way: a running cell's cameras are fixed",
     )
     parser.add_argument("--timeout", type=float, metavar="S", help="give up a run after S seconds")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -194,6 +206,7 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"netfusion experiment: scenario {scenario.name!r}, {args.runs} runs, seed {args.seed}, "
         f"jitter +-{args.jitter_mm:g} mm, "
+        + ("a fresh cell per run, " if args.fresh_cells else "cells shared by the runs of a rig, ")
         + (f"{scenario.random_views.count} random views per run, " if scenario.random_views else "")
         + f"run folders in {out_dir}"
     )
@@ -212,6 +225,7 @@ def run(args: argparse.Namespace) -> int:
             jitter_mm=args.jitter_mm,
             found_mm=args.found_mm,
             timeout_s=args.timeout,
+            fresh_cells=args.fresh_cells,
             on_run=done,
         )
     finally:
