@@ -187,13 +187,15 @@ def run_cell(
     timeout_s: float | None = None,
     on_telemetry: Callable[[Telemetry], None] | None = None,
     during: Callable[[Cell, Watcher], None] | None = None,
+    task_id: str | None = None,
 ) -> CellOutcome:
-    """Start router, recorder, sim, one sensor unit per camera and the manager; wait for the
-    task's result; end every process (the recorder last, so the recording is complete)."""
+    """Start router, recorder, sim, one sensor unit per camera and the manager (its task
+    `task_id`, else the manager's default); wait for the task's result; end every process (the
+    recorder last, so the recording is complete)."""
     watcher = Watcher(on_telemetry)
     with _StandingCell(scenario, run_dir, port=port, root=root, record=record,
                        watch=(watcher.sample, watcher.presence, watcher.alive)) as cell:
-        cell.start_manager(["--scenario", cell.scenario_file])
+        cell.start_manager(["--scenario", cell.scenario_file, *(["--task", task_id] if task_id else [])])
         if during is not None:
             during(cell.cell, watcher)
         finished = _await_result(watcher, cell.cell, cell.limit(timeout_s))

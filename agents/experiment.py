@@ -216,6 +216,9 @@ class RunRecord:
     """The 1-sigma the servo stated for its final error where its criterion fired."""
     verified: bool = False
     """Whether the views left could check each other when the criterion fired."""
+    task_id: str = ""
+    """The run's task in its recording (`read_task(recording, task_id)`): a shared cell's
+    recording holds the tasks of all its runs."""
 
     @property
     def criterion_fired(self) -> bool:
@@ -434,16 +437,18 @@ def run_experiment(
                   error: str | None, run_dir: Path) -> RunRecord:
         r = run_record(plan, out, truth, task, insert_peg=scenario.insert_peg, found_mm=found_mm,
                        recording_error=error)
-        r.run_dir = str(run_dir)
+        r.run_dir, r.task_id = str(run_dir), task_of(plan).task_id
         return r
 
     if fresh_cells:
         for plan in plans:
             run_dir = out_dir / f"run{plan.index:03d}"
-            out, truth = _fresh_cell(derive_scenario(scenario, plan), run_dir, timeout_s)
-            task, error = _recorded(out.recording, None)
-            records.append(record_of(plan, out, truth, task.get(None, RecordedTask()), error, run_dir))
-            tasks.append(task.get(None, RecordedTask()))
+            out, truth = _fresh_cell(derive_scenario(scenario, plan), run_dir, task_of(plan).task_id,
+                                     timeout_s)
+            found, error = _recorded(out.recording)
+            task = found.get(task_of(plan).task_id, RecordedTask())
+            records.append(record_of(plan, out, truth, task, error, run_dir))
+            tasks.append(task)
             if on_run is not None:
                 on_run(records[-1])
     else:
@@ -466,7 +471,7 @@ def run_experiment(
 
             outs = run_tasks(cell, cell_dir, [task_of(p) for p in group], port=free_tcp_port(),
                              root=f"nfx{uuid.uuid4().hex[:8]}", timeout_s=timeout_s, on_task=heard)
-            recorded, error = _recorded(outs[0].recording, "*")
+            recorded, error = _recorded(outs[0].recording)
             for i, (plan, out) in enumerate(zip(group, outs, strict=True)):
                 task = recorded.get(task_of(plan).task_id, RecordedTask())
                 run_dir = out_dir / f"run{plan.index:03d}"
@@ -478,7 +483,7 @@ def run_experiment(
 
 
 def _fresh_cell(
-    scenario: Scenario, run_dir: Path, timeout_s: float | None
+    scenario: Scenario, run_dir: Path, task_id: str, timeout_s: float | None
 ) -> tuple[CellOutcome, Truth | None]:
     """One run as a cell of its own processes; its outcome and the truth where it ended."""
     watchers: list[Watcher] = []
@@ -487,22 +492,18 @@ def _fresh_cell(
         watchers.append(watcher)
 
     out = run_cell(scenario, run_dir, port=free_tcp_port(), root=f"nfx{uuid.uuid4().hex[:8]}",
-                   timeout_s=timeout_s, during=keep)
+                   timeout_s=timeout_s, during=keep, task_id=task_id)
     return out, watchers[0].truth_at_end if watchers else None
 
 
-def _recorded(recording: str | None, which: str | None) -> tuple[dict[str | None, RecordedTask], str | None]:
-    """The tasks of a recording by task id ("*"), or its one task under None; and the error
-    where it is unreadable."""
+def _recorded(recording: str | None) -> tuple[dict[str, RecordedTask], str | None]:
+    """The tasks of a recording by task id, and the error where it is unreadable."""
     if recording is None:
         return {}, None
     try:
-        found = read_tasks(recording)
+        return read_tasks(recording), None
     except RecordingError as e:
         return {}, str(e)
-    if which is None:
-        return {None: next(iter(found.values()), RecordedTask())}, None
-    return dict(found), None
 
 
 def _vec(v: object) -> Vec3:

@@ -124,9 +124,11 @@ def test_bad_arguments_exit_2_before_any_cell_starts(tmp_path: Path, argv: list[
 
 
 @pytest.mark.cell
-def test_three_runs_of_the_default_give_rows_figures_and_exit_0(tmp_path: Path) -> None:
+@pytest.mark.parametrize("fresh", [False, True], ids=["shared-cell", "fresh-cells"])
+def test_three_runs_of_the_default_give_rows_figures_and_exit_0(tmp_path: Path, fresh: bool) -> None:
     out, plots = tmp_path / "exp.json", tmp_path / "plots"
-    argv = ["experiment", "--runs", "3", "--seed", "5", "--jitter-mm", "20", "--quiet"]
+    argv = ["experiment", "--runs", "3", "--seed", "5", "--jitter-mm", "20", "--quiet",
+            *(["--fresh-cells"] if fresh else [])]
     rc = main([*argv, "--out", str(tmp_path / "runs"), "--json", str(out), "--plot", str(plots)])
     assert rc == EXIT_OK
     data = json.loads(out.read_text())
@@ -143,12 +145,18 @@ def test_three_runs_of_the_default_give_rows_figures_and_exit_0(tmp_path: Path) 
         assert 0 < row["s_per_iteration"] < row["wall_time_s"]
         run_file = yaml.safe_load((Path(row["run_dir"]) / "scenario.yaml").read_text())
         assert tuple(run_file["robot"]["start_mm"]) == tuple(row["start_mm"])
-        task = read_task(row["recording"])
+        task = read_task(row["recording"], row["task_id"])
         assert sorted(task.tracks) == ["cam-xy", "cam-xz", "cam-yz"]
         assert all(len(t.tool_px) == task.fusion_steps > 0 for t in task.tracks.values())
         end = task.truth_at_done
         assert end is not None
         assert np.allclose(np.subtract(end.tcp_mm, end.goal_mm), row["end_offset_mm"])
+    # one cell served the three runs (one recording, a task for each), or one cell each; every
+    # run in a world of its own
+    assert len({r["recording"] for r in rows}) == (3 if fresh else 1)
+    assert len({r["run_dir"] for r in rows}) == 3
+    worlds = {read_task(r["recording"], r["task_id"]).truth_at_done.world_id for r in rows}
+    assert len(worlds) == 3
     summary = data["summary"]
     assert (summary["runs"], summary["succeeded"]) == (3, 3)
     dists = [r["final_distance_mm"] for r in rows]
@@ -197,11 +205,11 @@ def test_random_views_replace_the_cameras_in_each_runs_scenario(default: Scenari
     assert len({r.cameras for r in runs}) == 3
 
 
-def _done_pixels_fit(recording: str, scenario: Scenario) -> None:
+def _done_pixels_fit(recording: str, scenario: Scenario, task_id: str | None = None) -> None:
     """Where the servo said done, every camera's tool point is the drawn camera's projection of
     the true tool position, within its tracking noise: the cell ran with the drawn rig (of
     which the manager contracts at least two; a unit late to bid may not serve)."""
-    task = read_task(recording)
+    task = read_task(recording, task_id)
     served = [c for c in scenario.cameras if c.id in task.tracks]
     assert len(served) >= 2 and len(served) == len(task.tracks)
     end = task.truth_at_done
@@ -218,6 +226,8 @@ def test_random_rig_runs_hold_their_cameras_and_repeat_from_their_folder(tmp_pat
     assert main([*argv, "--out", str(tmp_path / "runs"), "--json", str(out)]) == EXIT_OK
     data = json.loads(out.read_text())
     assert data["random_views"]["count"] == 3
+    # a running cell's cameras are fixed: every drawn rig had a cell (and a recording) of its own
+    assert len({r["recording"] for r in data["runs"]}) == 2
     from netfusion.cli.experiment import with_random_views
 
     plans = plan_runs(with_random_views(shipped_scenario("default"), 3), 2, seed=9, jitter_mm=25.0)
@@ -226,7 +236,7 @@ def test_random_rig_runs_hold_their_cameras_and_repeat_from_their_folder(tmp_pat
         written = load_scenario(folder / "scenario.yaml")
         assert written.random_views is None and written.cameras == plan.cameras
         assert [v["id"] for v in row["views"]] == ["cam0", "cam1", "cam2"]
-        _done_pixels_fit(row["recording"], written)
+        _done_pixels_fit(row["recording"], written, row["task_id"])
     # the first run again, from its folder's scenario alone: the same cameras serve
     first = load_scenario(Path(data["runs"][0]["run_dir"]) / "scenario.yaml")
     again = run_cell(first, tmp_path / "again", port=free_tcp_port(), root=f"nfr{uuid.uuid4().hex[:8]}")
