@@ -12,8 +12,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
-
 from agents.bounded import DropOldest, worth_logging
 from agents.clock import steady_ns
 from agents.runtime import AgentIO, Request
@@ -54,10 +52,7 @@ def reset_refusal(scenario: Scenario, cmd: ResetCommand) -> str:
     """Why the reset's start and target must not be set up ('' if they may): the checks a
     scenario with that start and target would fail when it is read (workspace box, the
     Puma's reach, room for the insertion), so a reset puts the robot only where a fresh cell
-    could have started it."""
-    given = [v for v in (cmd.start_mm, cmd.target_mm) if v is not None]
-    if not all(np.all(np.isfinite(v)) for v in given):
-        return "refused: the start and the target must be finite"
+    could have started it (the message itself holds only finite numbers)."""
     robot, target = scenario.robot, scenario.target
     placed = scenario.model_copy(update={
         "robot": robot if cmd.start_mm is None else robot.model_copy(update={"start_mm": cmd.start_mm}),
