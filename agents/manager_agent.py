@@ -91,6 +91,8 @@ def load_tasks(path: str | Path) -> list[TaskSetUp]:
             check_id(row.task_id, "task_id")
         except ProtocolError as e:
             raise ConfigError(f"{path}: {e}") from e
+        if not all(np.all(np.isfinite(v)) for v in (row.start_mm, row.target_mm) if v is not None):
+            raise ConfigError(f"{path}: task {row.task_id}: start and target must be finite")
     if len({r.task_id for r in rows}) != len(rows):
         raise ConfigError(f"{path}: task ids repeat")
     return rows

@@ -123,7 +123,8 @@ def test_a_task_list_is_read_or_refused_naming_the_file(tmp_path: Path) -> None:
                                 {"task_id": "run001"}]))
     assert load_tasks(good) == [TaskSetUp("run000", 3, (1.0, 2.0, 3.0)), TaskSetUp("run001")]
     for bad in ([], [{"task_id": "a b"}], [{"task_id": "x"}, {"task_id": "x"}],
-                [{"task_id": "x", "start_mm": [1, 2]}], {"task_id": "x"}):
+                [{"task_id": "x", "start_mm": [1, 2]}], {"task_id": "x"},
+                [{"task_id": "x", "target_mm": [1e999, 0, 0]}]):
         path = tmp_path / "bad.json"
         path.write_text(json.dumps(bad))
         with pytest.raises(ConfigError, match=r"bad\.json"):
