@@ -206,10 +206,12 @@ class SimAgent:
                       world_id=truth.world_id, tcp_mm=truth.tool_mm, settled_ns=settled_ns,
                       refusal=refusal)
         self.answered[cmd.command_id] = (time.monotonic(), answer)
-        self.io.reply(query, ResetResult, **answer)
-        query.close()
+        # Frames before the answer: the units hear of the fresh world (and judge anew what they
+        # see) before the manager that asked can call on them.
         self.publish_truth()
         self.publish_frames()
+        self.io.reply(query, ResetResult, **answer)
+        query.close()
 
     def _fresh_world(self, command_id: str) -> None:
         """The agent's side of a fresh world (under the lock): its id on the frames, the reset
