@@ -152,7 +152,8 @@ def test_a_unit_forgets_the_old_world_when_frames_of_a_new_one_come(
     agents: Processes, session, net,
 ) -> None:
     """A unit fed features of world A, then of world B: a measurement of five frames has only
-    B's three (it waits, then averages what B gave), never A's mixed in."""
+    B's three (it waits, then averages what B gave), never A's mixed in. (Without the reset it
+    averages two of A's frames with B's three.)"""
     cam = "cam-xy"
     agents.start("sensor", ["sensor", cam, "--scenario", "default"])
     keys = Keys(net.root)
@@ -193,7 +194,12 @@ def test_a_unit_forgets_the_old_world_when_frames_of_a_new_one_come(
                       frames=5, timeout_ms=1000)
         return io.ask(keys.sensor_measure(unit), req, Inform, timeout_s=3.0, topic="measure")[0][1]
 
-    got = measured()
+    # Publications and queries need not arrive in the order sent: measure until B's last
+    # frame is in the answer, then it holds B's frames alone.
+    answers: list[Inform] = []
+    wait_until(lambda: answers.append(measured()) or answers[-1].frame_seq == stamp[0], 15.0,
+               "a measurement that has world B's last frame")
+    got = answers[-1]
     assert got.frames_used == 3 and abs(got.tool_px[0] - 300.1) < 1e-6, got
 
 
