@@ -20,6 +20,7 @@ from agents.cell_runner import CellOutcome, Watcher, run_cell, run_tasks, write_
 from agents.launcher import Cell, free_tcp_port
 from agents.manager_agent import TaskSetUp
 from agents.truth_ledger import TruthLedger
+from agents.view_health import assess, recorded_steps
 from netfusion.errors import ConfigError
 from netfusion.rigs import pose_of, with_drawn_views
 from netfusion.scenario import CameraSpec, Scenario, Vec3
@@ -216,6 +217,9 @@ class RunRecord:
     """The 1-sigma the servo stated for its final error where its criterion fired."""
     verified: bool = False
     """Whether the views left could check each other when the criterion fired."""
+    healthy_cancelled: list[str] = field(default_factory=list)
+    """Cameras cancelled by the filter's innovation or motion test while ground truth judged
+    them healthy (agents.view_health): false alarms."""
     task_id: str = ""
     """The run's task in its recording (`read_task(recording, task_id)`): a shared cell's
     recording holds the tasks of all its runs."""
@@ -286,6 +290,20 @@ def run_record(
     )
 
 
+def healthy_cancelled(scenario: Scenario, out: CellOutcome, task_id: str) -> list[str]:
+    """The cameras the filter's tests cancelled although ground truth says they were healthy:
+    every tracked point within HEALTHY_PX of its true image over the task (agents.view_health)."""
+    tested = {str(e["unit_id"]).removeprefix("unit-") for e in out.events
+              if e.get("kind") == EventKind.INNOVATION.value and e.get("unit_id")}
+    if not tested or not out.recording:
+        return []
+    try:
+        health = assess(scenario, recorded_steps(out.recording, task_id))
+    except RecordingError:
+        return []
+    return sorted(c for c in tested if c in health and health[c].healthy)
+
+
 def cancellations(events: Sequence[dict[str, object]]) -> list[dict[str, object]]:
     """The cancel events of a task result (the manager's "task ended" cancels come after it)."""
     return [
@@ -326,6 +344,8 @@ class Summary:
     """Runs whose criterion fired with views that could not check each other."""
     beyond_3_sigma: int = 0
     """Runs whose criterion fired while ground truth lay beyond 3 sigma of the stated error."""
+    runs_with_healthy_cancelled: int = 0
+    """Runs in which the filter's tests cancelled a view that ground truth judged healthy."""
     claimed_beyond_3mm: int = 0
     """Runs whose criterion fired verified (claimed) while the tool was more than 3 mm from the
     goal: what the servo must never do."""
@@ -360,6 +380,7 @@ def summarise(records: Sequence[RunRecord], found_mm: float, total_wall_time_s: 
         criterion_fired=sum(r.criterion_fired for r in records),
         unverified=sum(r.criterion_fired and not r.verified for r in records),
         beyond_3_sigma=sum(r.beyond_3_sigma for r in records),
+        runs_with_healthy_cancelled=sum(bool(r.healthy_cancelled) for r in records),
         claimed_beyond_3mm=sum(r.verified and (r.final_distance_mm or 0.0) > 3.0 for r in records),
     )
 
@@ -438,6 +459,7 @@ def run_experiment(
         r = run_record(plan, out, truth, task, insert_peg=scenario.insert_peg, found_mm=found_mm,
                        recording_error=error)
         r.run_dir, r.task_id = str(run_dir), task_of(plan).task_id
+        r.healthy_cancelled = healthy_cancelled(derive_scenario(scenario, plan), out, r.task_id)
         return r
 
     if fresh_cells:

@@ -26,6 +26,10 @@ HEALTHY_PX = 3.0
 """A view is healthy while its tracked points lie within this of their true images (px). The
 trackers' own error on rendered views is at most about 1.3 px (blur, occlusion, oblique rims);
 the camera faults the fault matrix injects move them by 10 px and more."""
+HEALTHY_SIGMAS = 5.0
+"""In the kinematic world each tracked point has the camera's drawn noise (`noise_px`, 1-sigma
+per axis): healthy within this many of it, or HEALTHY_PX where that is more (a 2D Gaussian
+leaves 5 sigma with chance 4e-6 per point)."""
 
 Projector = Callable[[np.ndarray], np.ndarray]
 
@@ -38,10 +42,18 @@ class ViewHealth:
     steps: int
     max_tool_error_px: float
     max_target_error_px: float
+    limit_px: float = HEALTHY_PX
 
     @property
     def healthy(self) -> bool:
-        return max(self.max_tool_error_px, self.max_target_error_px) <= HEALTHY_PX
+        return max(self.max_tool_error_px, self.max_target_error_px) <= self.limit_px
+
+
+def healthy_limit_px(scenario: Scenario, spec: CameraSpec) -> float:
+    """How far a healthy view's tracked points may lie from their true images in this world."""
+    if scenario.backend == "pybullet":
+        return HEALTHY_PX
+    return max(HEALTHY_PX, HEALTHY_SIGMAS * spec.noise_px)
 
 
 def projector(scenario: Scenario, spec: CameraSpec) -> Projector:
@@ -75,12 +87,13 @@ def assess(scenario: Scenario, steps: Iterable[tuple[FusionStep, Truth]]) -> dic
             target_err = float(np.linalg.norm(np.subtract(o.target_px, true_target)))
             w = worst.setdefault(o.camera_id, [0, 0.0, 0.0])
             w[0], w[1], w[2] = w[0] + 1, max(w[1], tool_err), max(w[2], target_err)
-    return {cam: ViewHealth(cam, int(n), t, g) for cam, (n, t, g) in worst.items()}
+    limits = {c.id: healthy_limit_px(scenario, c) for c in scenario.cameras}
+    return {cam: ViewHealth(cam, int(n), t, g, limits[cam]) for cam, (n, t, g) in worst.items()}
 
 
-def recorded_steps(recording: str | Path) -> list[tuple[FusionStep, Truth]]:
-    """A recording's fusion steps, each with the truth of its own step (those without one are
-    left out)."""
+def recorded_steps(recording: str | Path, task_id: str | None = None) -> list[tuple[FusionStep, Truth]]:
+    """A recording's fusion steps (of `task_id` only, where given), each with the truth of its
+    own step (those without one are left out)."""
     truths, steps = TruthLedger(), []
     for rec in read_records(recording):
         if rec.message_encoding != "json" or not rec.topic.endswith(("/truth", "/fusion")):
@@ -91,6 +104,6 @@ def recorded_steps(recording: str | Path) -> list[tuple[FusionStep, Truth]]:
             continue
         if isinstance(msg, Truth):
             truths.add(msg)
-        else:
+        elif task_id is None or msg.task_id == task_id:
             steps.append(msg)
     return [(s, t) for s in steps if (t := truths.of_step(s)) is not None]

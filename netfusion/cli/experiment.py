@@ -133,6 +133,8 @@ def _mm(v: float | None) -> str:
 
 
 def _table(exp) -> str:
+    from agents.view_health import HEALTHY_PX, HEALTHY_SIGMAS
+
     lines = [f"{'run':>4} {'ok':>3} {'it':>4} {'dist mm':>8} {'sigma':>6} {'axis mm':>8} "
              f"{'found':>5} {'peg':>4} {'s/it':>6}  reason"]
     for r in exp.records:
@@ -157,7 +159,10 @@ def _table(exp) -> str:
         f"wall time {s.total_wall_time_s:.1f} s in all, {s.mean_wall_time_s:.1f} s per run; "
         "contractors (runs served): "
         + (", ".join(f"{u} {n}" for u, n in s.contractors.items()) or "none"),
-        f"runs with a contract cancelled during the task: {s.runs_with_cancel} of {s.runs}",
+        f"runs with a contract cancelled during the task: {s.runs_with_cancel} of {s.runs}; "
+        f"with a view the filter's tests cancelled while ground truth held it healthy (every "
+        f"tracked point near its true image: {HEALTHY_PX:g} px rendered, {HEALTHY_SIGMAS:g} sigma "
+        f"of its noise kinematic): {s.runs_with_healthy_cancelled}",
         f"criterion fired in {s.criterion_fired} of {s.runs} runs, {s.unverified} of them "
         f"unverified (each run's reason says why); ground truth beyond 3 sigma of the stated "
         f"error in {s.beyond_3_sigma}; claimed (verified) while more than 3 mm from the goal in "
