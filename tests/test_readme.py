@@ -42,12 +42,18 @@ KINEMATIC = {"cam0": "cam-xz", "image level": "features level"}
 NOISE_RISE = 2.0
 """How many times the clean views' largest figure the faulted view's must reach. Measured: about
 50 in the rendered cell (its unit's noise, 15 px, against the 0.3 px floor every clean view
-reports) and 8 in the kinematic one, whose unit is often dropped before it states a noise, so
-there the sim's faulted features are judged: the target's spread, about 20 px (the fault's 20 px
-on the 2.2 px of its noise of variance 5 px^2) against 2.2 px. Each spread is of at least 10
-frames (18 degrees of freedom over the two axes), so the squared ratio is 81 times an F(18, 18)
-variate (or larger); it falls below 2^2 only where that variate is below 0.05, more than 6 sigma
-down in its logarithm: chance below 1e-9 per clean view."""
+reports), where the unit's own figures are judged."""
+FEATURE_RISE = 1.3
+"""The same for the kinematic cell, whose unit is often dropped before it states a noise, so
+there the sim's faulted features are judged: the faulted camera's target spread after the fault
+(about 20 px: the fault's 20 px on the 2.2 px of the view's noise) against the clean views' over
+the task (2.2 px). The fault of a separately started inject can land near the end of the 4 s
+task (5 frames after it in a CI run with a CPU hog), so as few as MIN_FAULTED_FRAMES count. The
+squared ratio is then (20.1 / 2.236)^2 F(6, 38) or larger (4 frames, 2 axes; 20 clean frames);
+it falls below 1.3^2 with chance 4.6e-5, drawn 2e7 times."""
+MIN_FAULTED_FRAMES = 4
+MIN_CLEAN_FRAMES = 20
+
 
 # --- what runs where, and what does not --------------------------------------------------------
 RUN: dict[str, str] = {
@@ -454,7 +460,9 @@ def assert_recording_shows_the_fault(cell: CellRun, camera: str, level: str) -> 
     [result] = [m for topic, m in records if topic.endswith("/result")]
     assert ack["stamp_ns"] < result["stamp_ns"], "the fault was applied after the task"
     if level == "features":  # the kinematic sim's output itself: the target's points jitter
-        ratio = rise(feature_spread(records, ack["stamp_ns"]), camera, "features' target spread")
+        ratio = rise(feature_spread(records, ack["stamp_ns"], camera), camera, "features' target spread")
+        assert ratio is not None and ratio >= FEATURE_RISE, ratio
+        return ratio
     else:  # what the unit measured and said: bids, measurements, the fusion's inputs
         ratios = [rise({c: [n for s, n in seen if s > ack["stamp_ns"] or c != camera]
                         for c, seen in by_camera.items()}, camera, f"{kind} noise")
@@ -476,16 +484,20 @@ def rise(figures: Mapping[str, Sequence[float]], camera: str, what: str) -> floa
     return ratio
 
 
-def feature_spread(records: Sequence[tuple[str, dict]], after_ns: int) -> dict[str, list[float]]:
+def feature_spread(
+    records: Sequence[tuple[str, dict]], after_ns: int, faulted: str
+) -> dict[str, list[float]]:
     """Per camera, the RMS over both axes of the sample spread of the (static) target's points in
-    the features published after `after_ns`."""
+    its features: the faulted camera's published after `after_ns`, the others' over the task."""
     points: dict[str, list[tuple[float, float]]] = {}
     for topic, m in records:
-        if topic.endswith("/features") and m["stamp_ns"] > after_ns and m.get("target_px"):
+        late = m["stamp_ns"] > after_ns or m.get("camera_id") != faulted
+        if topic.endswith("/features") and late and m.get("target_px"):
             points.setdefault(m["camera_id"], []).append(tuple(m["target_px"]))
     spread = {}
     for camera, seen in points.items():
-        assert len(seen) >= 10, (camera, len(seen))
+        assert len(seen) >= (MIN_FAULTED_FRAMES if camera == faulted else MIN_CLEAN_FRAMES), (
+            camera, len(seen))
         us, vs = zip(*seen, strict=True)
         spread[camera] = [((statistics.variance(us) + statistics.variance(vs)) / 2) ** 0.5]
     return spread
