@@ -445,14 +445,17 @@ def assert_recording_shows_the_fault(cell: CellRun, camera: str, level: str) -> 
     views'); nothing sent for the bad parameter; nobody answering for the unknown camera. Returns
     the ratio of the noises."""
     logs = fault_logs(cell.recording)
+    # inject asks again while no answer came (a loaded sim may answer both asks): every answered
+    # exchange is the same fault, applied, by one target; the first one counts.
     answered = [log for log in logs if log["replies"]]
-    assert len(answered) == 1, answered
-    log = answered[0]
-    assert log["key"] == f"nf/cam/{camera}/fault", log["key"]
-    assert log["request"]["fault"] == "noisy" and log["request"]["params"] == {"sigma_px": 20.0}
-    [reply] = log["replies"]
-    ack = reply["payload"]
-    assert (ack["code"], ack["level"], ack["params"]) == ("applied", level, {"sigma_px": 20.0}), ack
+    assert answered, logs
+    for log in answered:
+        assert log["key"] == f"nf/cam/{camera}/fault", log["key"]
+        assert log["request"]["fault"] == "noisy" and log["request"]["params"] == {"sigma_px": 20.0}
+        [reply] = log["replies"]
+        ack = reply["payload"]
+        assert (ack["code"], ack["level"], ack["params"]) == ("applied", level, {"sigma_px": 20.0}), ack
+    ack = answered[0]["replies"][0]["payload"]
     assert not [g for g in logs if "bogus" in g["request"]["params"]], "a bad parameter was sent"
     untaken = [g for g in logs if g["key"] == "nf/cam/nosuchcam/fault"]
     assert untaken and not any(g["replies"] for g in untaken), untaken
@@ -491,8 +494,9 @@ def feature_spread(
     its features: the faulted camera's published after `after_ns`, the others' over the task."""
     points: dict[str, list[tuple[float, float]]] = {}
     for topic, m in records:
-        late = m["stamp_ns"] > after_ns or m.get("camera_id") != faulted
-        if topic.endswith("/features") and late and m.get("target_px"):
+        if not (topic.endswith("/features") and m.get("target_px")):
+            continue
+        if m["stamp_ns"] > after_ns or m.get("camera_id") != faulted:
             points.setdefault(m["camera_id"], []).append(tuple(m["target_px"]))
     spread = {}
     for camera, seen in points.items():
