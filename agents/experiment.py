@@ -20,7 +20,7 @@ from agents.cell_runner import CellOutcome, Watcher, run_cell, run_tasks, write_
 from agents.launcher import Cell, free_tcp_port
 from agents.manager_agent import TaskSetUp
 from agents.truth_ledger import TruthLedger
-from agents.view_health import assess, recorded_steps
+from agents.view_health import assess, recorded_steps, steps_by_task
 from netfusion.errors import ConfigError
 from netfusion.rigs import pose_of, with_drawn_views
 from netfusion.scenario import CameraSpec, Scenario, Vec3
@@ -290,18 +290,37 @@ def run_record(
     )
 
 
-def healthy_cancelled(scenario: Scenario, out: CellOutcome, task_id: str) -> list[str]:
+StepsOf = Callable[[str, str], list[tuple[FusionStep, Truth]]]
+"""(recording, task id) -> that task's fusion steps with their truths."""
+
+
+def healthy_cancelled(scenario: Scenario, out: CellOutcome, task_id: str,
+                      steps_of: StepsOf | None = None) -> list[str]:
     """The cameras the filter's tests cancelled although ground truth says they were healthy:
-    every tracked point within HEALTHY_PX of its true image over the task (agents.view_health)."""
+    every tracked point within HEALTHY_PX of its true image over the task (agents.view_health).
+    The recording is read only where the filter cancelled someone."""
     tested = {str(e["unit_id"]).removeprefix("unit-") for e in out.events
               if e.get("kind") == EventKind.INNOVATION.value and e.get("unit_id")}
     if not tested or not out.recording:
         return []
     try:
-        health = assess(scenario, recorded_steps(out.recording, task_id))
+        steps = (steps_of or recorded_steps)(out.recording, task_id)
     except RecordingError:
         return []
+    health = assess(scenario, steps)
     return sorted(c for c in tested if c in health and health[c].healthy)
+
+
+def _read_once() -> StepsOf:
+    """`recorded_steps` reading each recording once: a shared cell's holds every run's task."""
+    read: dict[str, dict[str, list[tuple[FusionStep, Truth]]]] = {}
+
+    def steps_of(recording: str, task_id: str) -> list[tuple[FusionStep, Truth]]:
+        if recording not in read:
+            read[recording] = steps_by_task(recording)
+        return read[recording].get(task_id, [])
+
+    return steps_of
 
 
 def cancellations(events: Sequence[dict[str, object]]) -> list[dict[str, object]]:
@@ -454,12 +473,18 @@ def run_experiment(
     tasks: list[RecordedTask] = []
     t0 = time.monotonic()
 
+    steps_of = _read_once()
+
     def record_of(plan: RunPlan, out: CellOutcome, truth: Truth | None, task: RecordedTask,
-                  error: str | None, run_dir: Path) -> RunRecord:
+                  error: str | None, run_dir: Path, *, judged: bool = True) -> RunRecord:
+        """`judged`: with the views' health, from the recording (not while the cell still
+        writes it: progress reports leave it out)."""
         r = run_record(plan, out, truth, task, insert_peg=scenario.insert_peg, found_mm=found_mm,
                        recording_error=error)
         r.run_dir, r.task_id = str(run_dir), task_of(plan).task_id
-        r.healthy_cancelled = healthy_cancelled(derive_scenario(scenario, plan), out, r.task_id)
+        if judged:
+            r.healthy_cancelled = healthy_cancelled(derive_scenario(scenario, plan), out, r.task_id,
+                                                    steps_of)
         return r
 
     if fresh_cells:
@@ -489,7 +514,7 @@ def run_experiment(
                 if on_run is not None:
                     plan = group[i]
                     on_run(record_of(plan, out, truth, RecordedTask(), None,
-                                     out_dir / f"run{plan.index:03d}"))
+                                     out_dir / f"run{plan.index:03d}", judged=False))
 
             outs = run_tasks(cell, cell_dir, [task_of(p) for p in group], port=free_tcp_port(),
                              root=f"nfx{uuid.uuid4().hex[:8]}", timeout_s=timeout_s, on_task=heard)

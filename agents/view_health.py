@@ -91,9 +91,9 @@ def assess(scenario: Scenario, steps: Iterable[tuple[FusionStep, Truth]]) -> dic
     return {cam: ViewHealth(cam, int(n), t, g, limits[cam]) for cam, (n, t, g) in worst.items()}
 
 
-def recorded_steps(recording: str | Path, task_id: str | None = None) -> list[tuple[FusionStep, Truth]]:
-    """A recording's fusion steps (of `task_id` only, where given), each with the truth of its
-    own step (those without one are left out)."""
+def steps_by_task(recording: str | Path) -> dict[str, list[tuple[FusionStep, Truth]]]:
+    """A recording's fusion steps by task id, each with the truth of its own step (those without
+    one are left out): one read, however many tasks a shared cell's recording holds."""
     truths, steps = TruthLedger(), []
     for rec in read_records(recording):
         if rec.message_encoding != "json" or not rec.topic.endswith(("/truth", "/fusion")):
@@ -104,6 +104,18 @@ def recorded_steps(recording: str | Path, task_id: str | None = None) -> list[tu
             continue
         if isinstance(msg, Truth):
             truths.add(msg)
-        elif task_id is None or msg.task_id == task_id:
+        else:
             steps.append(msg)
-    return [(s, t) for s in steps if (t := truths.of_step(s)) is not None]
+    out: dict[str, list[tuple[FusionStep, Truth]]] = {}
+    for s in steps:
+        if (t := truths.of_step(s)) is not None:
+            out.setdefault(s.task_id, []).append((s, t))
+    return out
+
+
+def recorded_steps(recording: str | Path, task_id: str | None = None) -> list[tuple[FusionStep, Truth]]:
+    """The steps of `steps_by_task`, of one task where given, else of all in recorded order."""
+    by_task = steps_by_task(recording)
+    if task_id is not None:
+        return by_task.get(task_id, [])
+    return sorted((p for ps in by_task.values() for p in ps), key=lambda p: p[0].stamp_ns)
