@@ -313,9 +313,8 @@ class _StandingCell:
         if "manager" in cell.names:
             with contextlib.suppress(subprocess.TimeoutExpired):
                 cell.process("manager").wait(5.0)  # let it cancel its contracts
-        for name in cell.names:
-            if name not in ("recorder", Cell.ROUTER):
-                self.exit_codes[name] = cell.stop(name)
+        self.exit_codes.update(cell.stop_together(
+            [n for n in cell.names if n not in ("recorder", Cell.ROUTER)]))
         if "recorder" in cell.names:
             self.exit_codes["recorder"] = cell.stop("recorder")
 

@@ -223,6 +223,12 @@ class Processes:
         """SIGTERM `name`, SIGKILL it after the grace period; its exit code."""
         return terminate(self._processes[name], self._grace_s)
 
+    def stop_together(self, names: Sequence[str]) -> dict[str, int]:
+        """SIGTERM every one of `names` at once (they wind down in parallel, not one grace after
+        another), SIGKILL those left after the grace period; their exit codes."""
+        _end_together([self._processes[n] for n in names], self._grace_s)
+        return {n: self._processes[n].wait() for n in names}
+
     def kill(self, name: str) -> int:
         """SIGKILL `name` by its PID; its exit code."""
         process = self._processes[name]

@@ -13,7 +13,6 @@ from test_cell import (
     assert_recording_sound,
     cell,
     records,
-    run_netfusion,
     scenario_file,
     telemetry,
     wait_iteration,
@@ -22,7 +21,9 @@ from test_cell import (
 from agents.cell_runner import Watcher
 from agents.launcher import Cell
 from agents.zenoh_session import open_session, wait_connected
-from protocol import TaskCode
+from netfusion.cli.inject import confirmed, fault_message
+from protocol import Stamper, TaskCode
+from tests.conftest import wait_until
 
 pytestmark = pytest.mark.cell  # every test here starts processes of a cell
 
@@ -118,10 +119,16 @@ def test_sigkilled_contractor_is_replaced_and_a_late_unit_is_contracted(tmp_path
         previous = watcher.on_telemetry
         watcher.on_telemetry = lambda t: (previous and previous(t), note(t))
         assert wait_iteration(watcher, 3)
-        kill(cell_, first_contractor(watcher))
-        assert wait_iteration(watcher, 6)
-        with watcher.lock:
-            contractors = list(watcher.contractors[-1]["ids"])
+        first = first_contractor(watcher)
+        kill(cell_, first)
+
+        def replaced() -> list[str]:  # three contractors again, the spare among them
+            with watcher.lock:
+                ids = list(watcher.contractors[-1]["ids"])
+            return ids if len(ids) == 3 and first not in ids else []
+
+        wait_until(replaced, 30.0, "the spare to be awarded the killed contractor's place")
+        contractors = replaced()
         for unit in contractors[1:]:
             kill(cell_, unit)
         camera = contractors[1].removeprefix("unit-")
@@ -143,18 +150,22 @@ def test_sigkilled_contractor_is_replaced_and_a_late_unit_is_contracted(tmp_path
     assert_recording_sound(Path(out.recording))
 
 
-def fault_run(tmp_path: Path, target_of, argv_of) -> tuple[object, str, int]:
-    """A 4-camera cell; once the task is under way `netfusion inject` hits the first contractor
-    (the inject process takes about half a second to start, so the fault lands some iterations
-    later, with about 4 s of the task left)."""
+def fault_run(tmp_path: Path, level: str, fault: str, params: list[str]) -> tuple[object, str, int]:
+    """A 4-camera cell; at the third iteration the first contractor is hit through inject's own
+    confirmed exchange (what `netfusion inject` does, asked from this process so the fault lands
+    at a known iteration, not after a process start; the verb itself is run by test_readme)."""
     scenario = scenario_file(FOUR)
     hit: dict[str, object] = {}
 
     def during(cell_: Cell, watcher: Watcher) -> None:
-        assert wait_iteration(watcher, 0)  # the first telemetry: the task is under way
-        unit = first_contractor(watcher)
-        hit["unit"], hit["ns"] = unit, time.time_ns()
-        hit["rc"] = run_netfusion(cell_, "inject", ["inject", *argv_of(target_of(unit))])
+        with open_session(cell_.net) as s:
+            assert wait_connected(s, 10.0)
+            assert wait_iteration(watcher, 2)  # the task is under way, its test moves made
+            unit = first_contractor(watcher)
+            target = unit if level == "sensor" else unit.removeprefix("unit-")
+            key, msg = fault_message(cell_.net.keys, Stamper("inject"), target, fault, params, level)
+            hit["unit"], hit["ns"] = unit, time.time_ns()
+            hit["rc"] = confirmed(s, cell_.net.keys, "inject", key, msg, wait_s=5.0)
 
     out = cell(scenario, tmp_path / "run", during=during)
     assert hit.get("rc") == 0, hit
@@ -169,9 +180,7 @@ def assert_ended_well(out, deadline_s: float) -> None:
 
 @pytest.mark.parametrize("fault", sorted(CAMERA_FAULTS))
 def test_camera_fault_injected_mid_task(tmp_path: Path, fault: str) -> None:
-    out, unit, _ = fault_run(
-        tmp_path, lambda u: u.removeprefix("unit-"), lambda cam: [cam, fault, *CAMERA_FAULTS[fault]]
-    )
+    out, unit, _ = fault_run(tmp_path, "camera", fault, CAMERA_FAULTS[fault])
     assert_ended_well(out, scenario_file(FOUR).contracts.task_deadline_s)
     rec = Path(out.recording)
     camera = unit.removeprefix("unit-")
@@ -186,9 +195,7 @@ def test_camera_fault_injected_mid_task(tmp_path: Path, fault: str) -> None:
 
 @pytest.mark.parametrize("fault", sorted(SENSOR_FAULTS))
 def test_sensor_fault_injected_mid_task(tmp_path: Path, fault: str) -> None:
-    out, unit, _ = fault_run(
-        tmp_path, lambda u: u, lambda u: [u, fault, *SENSOR_FAULTS[fault], "--level", "sensor"]
-    )
+    out, unit, _ = fault_run(tmp_path, "sensor", fault, SENSOR_FAULTS[fault])
     assert_ended_well(out, scenario_file(FOUR).contracts.task_deadline_s)
     rec = Path(out.recording)
     faults = injected(rec, f"/sensor/{unit}/fault")

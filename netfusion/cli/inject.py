@@ -87,6 +87,21 @@ def checked_params(fault: str, items: list[str], level: str) -> dict[str, float]
     return params
 
 
+def fault_message(keys: Keys, stamper: Stamper, target: str, fault: str, items: list[str],
+                  level: str) -> tuple[str, CameraFault | SensorFault]:
+    """The key and the checked fault message for a camera (level "camera") or a unit ("sensor");
+    ConfigError says what is wrong before anything is sent."""
+    params = checked_params(fault, items, level)
+    try:
+        if level == "camera":
+            return keys.cam_fault(target), stamper.make(
+                CameraFault, camera_id=target, fault=fault, params=params)
+        return keys.sensor_fault(target), stamper.make(
+            SensorFault, unit_id=target, fault=fault, params=params)
+    except ProtocolError as e:
+        raise ConfigError(f"bad fault: {e.reason} (faults: {KINDS})") from None
+
+
 def confirmed(session: zenoh.Session, keys: Keys, sender: str, key: str,
               msg: CameraFault | SensorFault, wait_s: float) -> int:
     """Ask the target to apply the fault and print its answer (the exchange is published as a
@@ -123,18 +138,7 @@ def run(args: argparse.Namespace) -> int:
 
     net = network_from_args(args)
     keys = net.keys
-    stamper = Stamper(args.id)
-    params = checked_params(args.fault, args.params, args.level)
-    msg: CameraFault | SensorFault
-    try:
-        if args.level == "camera":
-            key = keys.cam_fault(args.target)
-            msg = stamper.make(CameraFault, camera_id=args.target, fault=args.fault, params=params)
-        else:
-            key = keys.sensor_fault(args.target)
-            msg = stamper.make(SensorFault, unit_id=args.target, fault=args.fault, params=params)
-    except ProtocolError as e:
-        raise ConfigError(f"bad fault: {e.reason} (faults: {KINDS})") from None
+    key, msg = fault_message(keys, Stamper(args.id), args.target, args.fault, args.params, args.level)
     stop = install_signal_handlers()
     # The opening gives up after --wait (NoRouterError: exit 3), also when the router refuses
     # our credentials, and at once on SIGTERM/SIGINT.

@@ -15,6 +15,6 @@ contracts:
   max_contractors: 3
   task_deadline_s: 60
   staffing_timeout_s: 15
-  min_move_interval_ms: 150  # slow enough that a fault injected mid-task lands mid-task
+  min_move_interval_ms: 40  # a fault injected at the third iteration has the task's rest to act
 servo:
   criterion: {estimate_mm: 1.5}
