@@ -16,14 +16,13 @@ import numpy as np
 import zenoh
 from pydantic import TypeAdapter, ValidationError
 
-from agents.bounded import DropOldest, LatestByKey, worth_logging
-from agents.clock import steady_ns
-from agents.cnp_common import derive_id, retender_wait_ms
-from agents.cnp_initiator import ContractBook, ContractStatus, Step, TenderTerms
-from agents.runtime import AgentIO
-from agents.zenoh_session import NetworkConfig, open_session
+from agents.contract_net.common import derive_id, retender_wait_ms
+from agents.contract_net.initiator import ContractBook, ContractStatus, Step, TenderTerms
+from agents.io.bounded import DropOldest, LatestByKey, worth_logging
+from agents.io.clock import steady_ns
+from agents.io.runtime import AgentIO
+from agents.io.zenoh_session import NetworkConfig, open_session
 from netfusion.errors import ConfigError
-from netfusion.scenario import Scenario
 from netfusion.servo import SERVO_VERSION, Done, FusionServo, Move, Observation
 from protocol import (
     AcceptProposal,
@@ -56,6 +55,7 @@ from protocol import (
 from protocol.base import ProtocolError
 from protocol.keys import check_id
 from protocol.telemetry import MAX_RESULT_EVENTS, MAX_TELEMETRY_EVENTS
+from sim.scenario import Scenario
 
 MIN_CONTRACTORS = 2  # the fusion equation needs two views
 INITIAL_WAIT_S = 3.0  # at most, for max_contractors units to be alive before the first call

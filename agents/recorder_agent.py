@@ -21,7 +21,7 @@ from typing import Any
 
 import zenoh
 
-from agents.zenoh_session import NetworkConfig, open_session
+from agents.io.zenoh_session import NetworkConfig, open_session
 from protocol import Event, EventKind, Keys, ProtocolError
 from recordings import Recorder, RecordingError
 from recordings.errors import ChannelLimitError, WriteFailedError

@@ -15,9 +15,11 @@ import cv2
 import numpy as np
 import zenoh
 
-from agents.bounded import DropOldest, worth_logging
-from agents.cnp_responder import Ability, ContractSide
-from agents.frames import (
+from agents.contract_net.responder import Ability, ContractSide
+from agents.io.bounded import DropOldest, worth_logging
+from agents.io.runtime import AgentIO, Request
+from agents.io.zenoh_session import NetworkConfig, open_session
+from agents.vision.frames import (
     FROZEN_INPUT,
     TOOL_LOST,
     TOOL_UNKNOWN,
@@ -30,11 +32,8 @@ from agents.frames import (
     measure,
     stated_noise_px,
 )
-from agents.runtime import AgentIO, Request
-from agents.tracking import ImageInputError, PositionNoise, Track
-from agents.view_tracker import ViewTracker, colour_spec
-from agents.zenoh_session import NetworkConfig, open_session
-from netfusion.scenario import CameraSpec, TrackingSpec
+from agents.vision.tracking import ImageInputError, PositionNoise, Track
+from agents.vision.view_tracker import ViewTracker, colour_spec
 from protocol import (
     AcceptProposal,
     CallForProposals,
@@ -55,6 +54,7 @@ from protocol.contract_net import Failure, FailureCode
 from protocol.faults import effective
 from protocol.image_codec import decode_image_frame
 from sim.feature_faults import FeatureFault, apply_fault
+from sim.scenario import CameraSpec, TrackingSpec
 
 MIN_NOISE_SAMPLES = 10  # frames before the unit reports its noise (the fusion's R follows it)
 RECENT = 10  # frames that judge whether the unit sees tool and target now

@@ -12,11 +12,10 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from agents.bounded import DropOldest, worth_logging
-from agents.clock import steady_ns
-from agents.runtime import AgentIO, Request
-from agents.zenoh_session import NetworkConfig, open_session
-from netfusion.scenario import Scenario, refusals
+from agents.io.bounded import DropOldest, worth_logging
+from agents.io.clock import steady_ns
+from agents.io.runtime import AgentIO, Request
+from agents.io.zenoh_session import NetworkConfig, open_session
 from protocol import (
     CameraFault,
     FaultAck,
@@ -37,6 +36,7 @@ from protocol.image_codec import encode_image_frame
 from protocol.measurement import ImageFrame
 from sim.contract import EncodedFrame, Features, Observation, World
 from sim.kinematic import KinematicWorld
+from sim.scenario import Scenario, refusals
 
 ANSWER_MIN_KEEP_S = 30.0
 """Executed moves' replies are kept at least this long (and twice the move deadline) for

@@ -24,12 +24,12 @@ from pathlib import Path
 
 import bench_zenoh
 
-from agents.cell_runner import CellOutcome, Watcher, run_cell
-from agents.launcher import Cell
-from agents.zenoh_session import open_session, wait_connected
-from netfusion.scenario import Scenario, load_scenario, parse_scenario
+from agents.cell.launcher import Cell
+from agents.cell.runner import CellOutcome, Watcher, run_cell
+from agents.io.zenoh_session import open_session, wait_connected
 from protocol import Keys
 from recordings import read_json
+from sim.scenario import Scenario, load_scenario, parse_scenario
 
 MANAGER_ID = "manager"  # the id `netfusion manager` takes by default, as run_cell starts it
 

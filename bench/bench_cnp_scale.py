@@ -24,11 +24,11 @@ from pathlib import Path
 import zenoh
 from bench_scale64 import Listener, raw_get_ms, ring_scenario, rss_mb, summary, wait_for_keys
 
-from agents.cell_runner import write_scenario
-from agents.launcher import Cell
+from agents.cell.launcher import Cell
+from agents.cell.runner import write_scenario
+from agents.io.runtime import AgentIO
+from agents.io.zenoh_session import open_session, wait_connected
 from agents.manager_agent import ManagerAgent
-from agents.runtime import AgentIO
-from agents.zenoh_session import open_session, wait_connected
 from protocol import Keys
 
 MANAGER_ID = "cnp-bench"

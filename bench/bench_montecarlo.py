@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from agents.cli import montecarlo as cli
 from netfusion import Done, FusionServo, Observation
-from netfusion.cli import montecarlo as cli
 from netfusion.estimators import NetfusionEstimator, NetfusionFilterConfig, PaperEstimator, PaperFilterConfig
 from netfusion.montecarlo import (
     MonteCarloConfig,
@@ -54,7 +54,7 @@ def command(workers: int | None) -> tuple[float, float, list[dict]]:
     """Wall and CPU seconds (its worker processes included) of the default command, and its rows."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "mc.json"
-        argv = [sys.executable, "-m", "netfusion.cli", "montecarlo", "--no-progress", "--json", str(out)]
+        argv = [sys.executable, "-m", "agents.cli", "montecarlo", "--no-progress", "--json", str(out)]
         argv += [] if workers is None else ["--workers", str(workers)]
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         started = time.perf_counter()

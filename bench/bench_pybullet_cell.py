@@ -17,11 +17,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from agents.cell_runner import run_cell
-from netfusion.scenario import load_scenario
+from agents.cell.runner import run_cell
 from protocol import FusionStep, ProtocolError
 from protocol.codec import decode
 from recordings import read_records
+from sim.scenario import load_scenario
 
 
 def step_intervals_ms(recording: Path) -> list[float]:

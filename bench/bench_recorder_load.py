@@ -18,8 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from agents.launcher import Cell, netfusion_command
-from agents.zenoh_session import network_from_args, open_session, wait_connected
+from agents.cell.launcher import Cell, netfusion_command
+from agents.io.zenoh_session import network_from_args, open_session, wait_connected
 from protocol import FeatureFrame, ImageFrame, Keys, Stamper, Truth, encode, encode_image_frame
 from recordings import (
     FRAME_HEADER_SUFFIX,

@@ -21,11 +21,11 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from agents.cell_runner import write_scenario
-from agents.launcher import Cell
-from agents.zenoh_session import open_session, wait_connected
-from netfusion.scenario import Scenario, load_scenario, parse_scenario
+from agents.cell.launcher import Cell
+from agents.cell.runner import write_scenario
+from agents.io.zenoh_session import open_session, wait_connected
 from protocol import QueryLog, TaskResult, Telemetry, decode
+from sim.scenario import Scenario, load_scenario, parse_scenario
 
 RING_RADIUS_MM = 2000.0
 RING_HEIGHT_MM = 700.0

@@ -13,8 +13,8 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
-from agents.motion_detect import detect_moving_object
-from agents.tracking import (
+from agents.vision.motion_detect import detect_moving_object
+from agents.vision.tracking import (
     BallTracker,
     ColourSpec,
     FrozenInputDetector,

@@ -1,11 +1,11 @@
 """Tracking accuracy on rendered views nobody tuned: the tool ball's point against the true
 projection of its centre as the wrist hides more of it (views from above at growing elevation),
 the target's point against the projected hole centre as elevation and blur vary, and both in
-camera rigs drawn at random (`netfusion.rigs`). Real PyBullet renders through the cell's JPEG
+camera rigs drawn at random (`sim.rigs`). Real PyBullet renders through the cell's JPEG
 path; the sensor unit's own ViewTracker, which finds the tool from its motion.
 
 With --calibrate: the tool's and the target's stated 1-sigma against their true errors (the
-constants of `agents.circle_fit.stated_error` and `agents.view_tracker.marker_track` were fitted
+constants of `agents.vision.circle_fit.stated_error` and `agents.vision.view_tracker.marker_track` were fitted
 on FIT_SEEDS). Measured (error / stated sigma per axis; 2D NEES, 2 when calibrated; "means" are
 each view's mean of its 4 frames at a pose, with the figure the sensor unit states for it):
 
@@ -32,13 +32,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from agents.frames import sigma_of
-from agents.tracking import ColourSpec, Track
-from agents.view_tracker import ViewTracker, colour_spec
-from netfusion.rigs import RandomViews, draw_views
-from netfusion.scenario import CameraSpec, Scenario, load_scenario
+from agents.vision.frames import sigma_of
+from agents.vision.tracking import ColourSpec, Track
+from agents.vision.view_tracker import ViewTracker, colour_spec
 from sim.pybullet_backend import PybulletBackend, encode_image
 from sim.render import project_mm
+from sim.rigs import RandomViews, draw_views
+from sim.scenario import CameraSpec, Scenario, load_scenario
 
 BALL_RADIUS_MM = 17.5  # half the tool sphere's diameter (sim.puma.PumaSpec.tool_diameter)
 RED = ColourSpec(hue_lo=170, hue_hi=8, sat_lo=120, val_lo=60)  # the tool ball, for the truth only
@@ -234,7 +234,8 @@ def calibration_samples(seeds: range, frames: int = 4,
 
 
 FIT_SEEDS = range(14)
-"""The rigs the stated error's constants were fitted on (agents.circle_fit, agents.view_tracker)."""
+"""The rigs the stated error's constants were fitted on (agents.vision.circle_fit,
+agents.vision.view_tracker)."""
 HELD_OUT_SEEDS = range(100, 106)
 """Rigs drawn apart from them: the calibration is checked there."""
 
@@ -242,7 +243,7 @@ HELD_OUT_SEEDS = range(100, 106)
 @dataclass(frozen=True)
 class Calibration:
     """Errors over stated 1-sigma, per axis: of single frames, and of each view's mean at a pose
-    with the sigma the sensor unit states for such a mean (`agents.frames`)."""
+    with the sigma the sensor unit states for such a mean (`agents.vision.frames`)."""
 
     frames: int
     frame_nees: float
@@ -338,7 +339,7 @@ def main() -> None:
     for el in (15.0, 30.0, 50.0, 70.0):
         print(f"{el:<10g}" + "".join(f"{_fmt(results[f'e{el:g}b{b:g}'].target_error_px, 9)}" for b in blurs))
 
-    print(f"\nRandom rigs (netfusion.rigs, {args.rigs} x 4 views)")
+    print(f"\nRandom rigs (sim.rigs, {args.rigs} x 4 views)")
     print(f"{'view':<8} {'occluded':>8} {'tool px':>8} {'quality':>7} {'sigma px':>8} {'target px':>9} "
           f"{'ms/frame':>8}")
     rig = measure_views(rig_cameras(range(args.rigs)))

@@ -17,8 +17,8 @@ import time
 from collections.abc import Callable
 from importlib.metadata import version
 
-from agents.launcher import Cell
-from agents.zenoh_session import (
+from agents.cell.launcher import Cell
+from agents.io.zenoh_session import (
     install_signal_handlers,
     network_from_args,
     open_session,

@@ -38,9 +38,9 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike
 
-from netfusion.scenario import Scenario
 from protocol.faults import FaultLevel
 from protocol.robot import InsertCode, MoveRefusal
+from sim.scenario import Scenario
 
 Vec3 = tuple[float, float, float]
 

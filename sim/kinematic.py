@@ -7,12 +7,12 @@ from __future__ import annotations
 import numpy as np
 
 from netfusion.cameras import PinholeCamera
-from netfusion.scenario import CameraSpec, Scenario
 from protocol.faults import FaultLevel
 from protocol.robot import InsertCode
 from sim.contract import Features, GroundTruth, InsertAnswer, MoveAnswer, Vec3, new_world_id, t3
 from sim.envelope import SafetyEnvelope, limits_refused, rate_refused
 from sim.feature_faults import FeatureFault, apply_fault
+from sim.scenario import CameraSpec, Scenario
 
 CLEARANCE_MM = 2.0
 """How far off the hole's axis the kinematic peg still enters (the PyBullet peg's clearance)."""

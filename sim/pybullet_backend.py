@@ -11,12 +11,12 @@ from dataclasses import replace
 import cv2
 import numpy as np
 
-from netfusion.scenario import CameraSpec, Scenario
 from protocol.faults import FaultLevel
 from sim.contract import EncodedFrame, GroundTruth, InsertAnswer, MoveAnswer, Vec3, new_world_id, t3
 from sim.envelope import SafetyEnvelope, rate_refused
 from sim.image_faults import FaultInjector, ImageFault
 from sim.render import CameraConfig, Renderer, projected_box
+from sim.scenario import CameraSpec, Scenario
 from sim.world import PybulletWorld, WorldConfig
 
 DEFAULT_FOV_DEG = 32.0

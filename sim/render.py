@@ -16,8 +16,8 @@ from typing import Literal
 import numpy as np
 import pybullet as p
 
-from netfusion.scenario import FOV_MAX_DEG, FOV_MIN_DEG, view_refusal
 from sim.image_faults import PixelBox, gaussian_blur, radial_distort
+from sim.scenario import FOV_MAX_DEG, FOV_MIN_DEG, view_refusal
 
 MM = 1e-3
 Backend = Literal["egl", "tiny"]

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from agents.launcher import (
+from agents.cell.launcher import (
     Processes,
     free_tcp_port,
     network_environment,
@@ -20,8 +20,8 @@ from agents.launcher import (
     terminate,
     wait_listening,
 )
-from agents.launcher import spawn as spawn_process
-from agents.zenoh_session import NetworkConfig, open_session, wait_connected
+from agents.cell.launcher import spawn as spawn_process
+from agents.io.zenoh_session import NetworkConfig, open_session, wait_connected
 
 # Routers and cells started by tests register in a folder of this test session's own: they
 # must not show up in (or be found through) the user's registry of local cells.

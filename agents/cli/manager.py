@@ -1,0 +1,35 @@
+"""`netfusion manager`: the fusion unit; tenders contracts and drives the robot to the target."""
+
+from __future__ import annotations
+
+import argparse
+
+from sim.scenario import load_scenario
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from agents.io.zenoh_session import add_network_arguments, add_wait_argument
+
+    parser.add_argument("--scenario", metavar="FILE|NAME", help="scenario file or shipped name")
+    parser.add_argument("--id", default="manager", help="manager id (default manager)")
+    parser.add_argument("--task", default="task-1", help="task id (default task-1)")
+    parser.add_argument(
+        "--tasks",
+        metavar="FILE",
+        help="run the tasks of a JSON list in turn, each [{task_id, seed, start_mm, target_mm}] "
+        "after resetting the robot to its set-up (a fresh world); --task is then not used",
+    )
+    add_wait_argument(parser)
+    add_network_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    from agents.io.zenoh_session import install_signal_handlers, network_from_args
+    from agents.manager_agent import load_tasks, run_manager
+
+    scenario = load_scenario(args.scenario)
+    tasks = None if args.tasks is None else load_tasks(args.tasks)
+    stop = install_signal_handlers()
+    return run_manager(
+        scenario, network_from_args(args), stop, manager_id=args.id, task_id=args.task, tasks=tasks
+    )

@@ -1,0 +1,33 @@
+"""`netfusion sim`: the simulated world (robot, target, cameras) as a process of the cell."""
+
+from __future__ import annotations
+
+import argparse
+
+from sim.scenario import load_scenario
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from agents.io.zenoh_session import add_network_arguments, add_wait_argument
+
+    parser.add_argument(
+        "--scenario", metavar="FILE|NAME", help="scenario file or shipped name (default: default)"
+    )
+    parser.add_argument("--id", default="sim", help="agent id (default sim)")
+    parser.add_argument("--frame-rate", type=float, default=20.0, help="frames per second per camera")
+    add_wait_argument(parser)
+    add_network_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    from agents.io.zenoh_session import install_signal_handlers, network_from_args
+    from agents.sim_agent import run_sim
+
+    stop = install_signal_handlers()
+    return run_sim(
+        load_scenario(args.scenario),
+        network_from_args(args),
+        stop,
+        agent_id=args.id,
+        frame_rate_hz=args.frame_rate,
+    )

@@ -1,0 +1,140 @@
+"""`netfusion up`: start a whole cell as separate processes, watch the task, summarise it.
+
+The cell: a Zenoh router on loopback (the embedded default, port 7447 unless a process holds
+it or another live cell claimed it), the MCAP recorder, the sim, one sensor unit per camera and
+the manager. The first line printed names the router's endpoint. Everything goes into a run
+folder: `cell.json` (endpoint, root, pid), the effective scenario, every process's log, the
+recording and (with --json) the outcome. While it runs the cell is registered on this machine
+(see `agents.io.zenoh_session.cells_dir`), so `netfusion inject` and the other verbs find it
+without --connect.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import sys
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from agents.cli import EXIT_FAILED, EXIT_OK
+from sim.rigs import concrete
+from sim.scenario import Scenario, load_scenario, shipped_names
+
+if TYPE_CHECKING:
+    from agents.io.zenoh_session import CellEntry
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "scenario",
+        nargs="?",
+        metavar="SCENARIO",
+        help=f"scenario file, or a shipped one: {', '.join(shipped_names())} (default: default)",
+    )
+    parser.add_argument("--json", type=Path, metavar="PATH", help="write the outcome as JSON")
+    parser.add_argument("--run-dir", type=Path, metavar="DIR", help="run folder (default runs/NAME-TIME)")
+    parser.add_argument(
+        "--port", type=int, help="router port (default 7447, or a free one if a process holds it)"
+    )
+    parser.add_argument("--root", default="nf", help="key-expression root of the cell (default nf)")
+    parser.add_argument("--no-record", action="store_true", help="do not record to MCAP")
+    parser.add_argument("--timeout", type=float, metavar="S", help="give up after S seconds")
+    parser.add_argument("--quiet", action="store_true", help="no progress line")
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    with contextlib.ExitStack() as registration:  # the cell stays registered until it ends
+        return _run(args, scenario, registration)
+
+
+def _claim(
+    port: int | None, root: str, run_dir: Path, registration: contextlib.ExitStack
+) -> CellEntry:
+    """Pick the router's port and register the cell under the registry's lock, so that two
+    cells started at once never pick the same port (the first router may not listen yet)."""
+    from agents.cell.runner import pick_port
+    from agents.io.zenoh_session import (
+        CellEntry,
+        cells_dir,
+        claimed_ports,
+        pid_alive,
+        read_cells,
+        registered,
+        registry_lock,
+    )
+
+    def entry(claimed: set[int]) -> CellEntry:
+        chosen = pick_port(port, claimed)
+        return CellEntry(
+            endpoint=f"tcp/127.0.0.1:{chosen}",
+            root=root,
+            pid=os.getpid(),
+            started=time.time(),
+            run_dir=str(run_dir),
+        )
+
+    directory = cells_dir()
+    if directory is None:
+        return entry(set())
+    try:
+        with registry_lock(directory):
+            found = entry(claimed_ports(read_cells(directory), pid_alive))
+            registration.enter_context(registered(found, directory))
+            return found
+    except OSError:  # no registry here: the cell still runs, undiscoverable
+        return entry(set())
+
+
+def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.ExitStack) -> int:
+    from tqdm import tqdm
+
+    from agents.cell.runner import run_cell
+
+    run_dir = args.run_dir or Path("runs") / f"{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    bar = tqdm(
+        total=scenario.servo.criterion.max_iterations,
+        desc="iterations",
+        unit="it",
+        disable=args.quiet or not sys.stderr.isatty(),
+        leave=False,
+    )
+
+    def show(t) -> None:
+        bar.n = t.iteration
+        est = "-" if t.distance_mm is None else f"{t.distance_mm:.1f}±{t.distance_sigma_mm or 0:.1f} mm"
+        bar.set_postfix_str(f"{t.phase} est {est} contractors {','.join(t.contractors)}")
+
+    cell = _claim(args.port, args.root, run_dir, registration)
+    print(f"netfusion up: router {cell.endpoint}, root {args.root!r}", flush=True)
+    scenario = concrete(scenario)  # random views: one rig, drawn from the scenario's seed
+    print(f"netfusion up: scenario {scenario.name!r}, {len(scenario.cameras)} cameras, run folder {run_dir}")
+    try:
+        out = run_cell(
+            scenario,
+            run_dir,
+            port=cell.port,
+            root=args.root,
+            record=not args.no_record,
+            timeout_s=args.timeout,
+            on_telemetry=show,
+        )
+    finally:
+        bar.close()
+    state = "succeeded" if out.success else "FAILED"
+    dist = "unknown" if out.final_distance_mm is None else f"{out.final_distance_mm:.2f} mm"
+    print(f"task {state}: {out.reason}")
+    print(
+        f"  iterations {out.iterations}, final distance to the goal {dist} (ground truth), "
+        f"wall time {out.wall_time_s:.1f} s"
+    )
+    for c in out.contractors:
+        print(f"  from iteration {c['iteration']}: contractors {', '.join(c['ids']) or 'none'}")
+    print(f"  {len(out.events)} events; recording {out.recording or 'off'}; logs {run_dir / 'logs'}")
+    if args.json:
+        args.json.write_text(out.to_json(), encoding="utf-8")
+        print(f"  outcome written to {args.json}")
+    return EXIT_OK if out.success else EXIT_FAILED

@@ -1,0 +1,1 @@
+"""Plumbing every agent shares: the Zenoh session, AgentIO, the steady clock, bounded queues."""

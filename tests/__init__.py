@@ -1,0 +1,1 @@
+"""netfusion's tests, one folder per package."""
