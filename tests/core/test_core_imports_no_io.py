@@ -22,32 +22,32 @@ FORBIDDEN = (
 """Top-level names the core must not load: the shell's packages and the I/O libraries."""
 
 _PROBE = """
-import json, pkgutil, sys
-import netfusion
-names = sorted(m.name for m in pkgutil.walk_packages(netfusion.__path__, "netfusion."))
-for name in names + sys.argv[1:]:
-    __import__(name)
+import importlib, json, pkgutil, sys
+package = importlib.import_module(sys.argv[1])
+names = sorted(m.name for m in pkgutil.walk_packages(package.__path__, sys.argv[1] + "."))
+for name in names + sys.argv[2:]:
+    importlib.import_module(name)
 loaded = sorted({m.split(".")[0] for m in sys.modules})
 print(json.dumps({"imported": names, "loaded": loaded}))
 """
 
 
-def loaded_after_import(*extra: str) -> tuple[list[str], set[str]]:
-    """Import every `netfusion` module (and `extra` ones) in a fresh interpreter: the core's
-    modules imported, and the forbidden top-level names then in `sys.modules`."""
-    run = subprocess.run([sys.executable, "-c", _PROBE, *extra], cwd=ROOT, capture_output=True,
-                         text=True, timeout=120, check=True)
+def loaded_after_import(package: str, *extra: str) -> tuple[list[str], set[str]]:
+    """Import every module of `package` (and `extra` ones) in a fresh interpreter: the modules
+    imported, and the top-level names then in `sys.modules`."""
+    run = subprocess.run([sys.executable, "-c", _PROBE, package, *extra], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120, check=True)
     out = json.loads(run.stdout)
-    return out["imported"], set(out["loaded"]) & set(FORBIDDEN)
+    return out["imported"], set(out["loaded"])
 
 
 def test_importing_the_core_loads_no_shell_and_no_io() -> None:
-    imported, forbidden = loaded_after_import()
+    imported, loaded = loaded_after_import("netfusion")
     assert "netfusion.servo" in imported and "netfusion.montecarlo" in imported
-    assert forbidden == set()
+    assert loaded & set(FORBIDDEN) == set()
 
 
 def test_the_probe_sees_a_forbidden_import() -> None:
     """The same probe, given one module of the shell, reports what it pulls in: the check can fail."""
-    _, forbidden = loaded_after_import("agents.io.zenoh_session")
-    assert {"agents", "zenoh", "protocol"} <= forbidden
+    _, loaded = loaded_after_import("netfusion", "agents.io.zenoh_session")
+    assert {"agents", "zenoh", "protocol"} <= loaded & set(FORBIDDEN)
