@@ -11,6 +11,7 @@ import importlib
 import logging
 import os
 import sys
+from collections.abc import Iterable
 
 from netfusion.errors import ConfigError
 
@@ -34,7 +35,9 @@ VERBS: dict[str, tuple[str, str]] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(verbs: Iterable[str] = VERBS) -> argparse.ArgumentParser:
+    """The whole command line; only the `verbs` named get their options, so a process started
+    for one verb imports that verb's module and no other (every agent of a cell starts so)."""
     parser = argparse.ArgumentParser(
         prog="netfusion",
         description=(
@@ -46,12 +49,15 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="verb", metavar="VERB")
     for verb, (module, summary) in VERBS.items():
         p = sub.add_parser(verb, help=summary, description=summary)
-        importlib.import_module(f"agents.cli.{module}").add_arguments(p)
+        if verb in verbs:
+            importlib.import_module(f"agents.cli.{module}").add_arguments(p)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    verb = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser([verb] if verb in VERBS else [])
     args = parser.parse_args(argv)
     if args.verb is None:
         parser.print_help()
