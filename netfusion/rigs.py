@@ -5,8 +5,9 @@ Every view looks at the scene from a shell around it: distance, elevation and az
 uniformly, its aim jittered about the middle of the tool's start and the goal. Its field of
 view, resolution, barrel distortion (k1), blur and sensor noise are drawn from ranges too.
 A drawn view is kept only if the target, the goal and a box around the tool's start (where the
-test moves go) project inside its image with a margin, at a usable image scale; otherwise it is
-drawn again, a bounded number of times.
+test moves go) project inside its image with a margin, at a usable image scale, and (in the
+rendered world) the arm's own wrist leaves enough of the tool's ball in view at the start and at
+the goal; otherwise it is drawn again, a bounded number of times.
 
 The draw is a pure function of (scenario, seed, run index); the drawn cameras are written into
 the run's scenario, so a run can be repeated from its folder alone.
@@ -67,6 +68,20 @@ class RandomViews(BaseModel):
     )
     min_px_per_mm: float = Field(0.35, ge=0, description="least image scale at the aim point")
     max_tries: int = Field(200, ge=1, le=100_000, description="draws per view before giving up")
+    tool_radius_mm: float = Field(
+        17.5, gt=0, description="radius of the rendered tool's ball, the point the units track"
+    )
+    tool_cover_mm: tuple[tuple[float, float, float], ...] = Field(
+        ((20.0, 17.5, 73.75), (40.0, 33.75, 113.75)),
+        description="the rendered arm's parts on the tool's axis above the ball, which hide it "
+        "from steep views: (radius, bottom, top) of each cylinder, above the ball's centre (the "
+        "Puma's flange and wrist hub; the peg points down in every pose of the task)",
+    )
+    min_tool_visible: float = Field(
+        0.5, ge=0, le=1, description="least share of the ball's image the arm must leave in view "
+        "(rendered world): where the wrist hides more, the units neither find the tool from its "
+        "motion nor track it without bias"
+    )
 
     @model_validator(mode="after")
     def _ranges(self) -> RandomViews:
@@ -175,6 +190,58 @@ def view_miss(cam: CameraSpec, points_mm: np.ndarray, margin_px: float, min_px_p
     return ""
 
 
+_DISC = np.stack(np.meshgrid(np.linspace(-1, 1, 25), np.linspace(-1, 1, 25)), axis=-1).reshape(-1, 2)
+_DISC = _DISC[np.sum(_DISC**2, axis=1) <= 1.0]
+"""Sample points of the ball's image (a unit disc), where its visible share is counted."""
+
+
+def tool_visible(eye_mm: np.ndarray, ball_mm: np.ndarray, radius_mm: float,
+                 cover_mm: tuple[tuple[float, float, float], ...]) -> float:
+    """Share of the ball's image (seen from `eye_mm`) that no cylinder of the cover hides: the
+    sight line from each point of the ball's near side to the eye (parallel, the ball being
+    small against its distance) against each cylinder on the ball's vertical axis."""
+    w = np.asarray(eye_mm, dtype=float) - np.asarray(ball_mm, dtype=float)
+    w /= np.linalg.norm(w)
+    u = np.cross(w, (0.0, 0.0, 1.0))
+    u = u / np.linalg.norm(u) if np.linalg.norm(u) > 1e-9 else np.array([1.0, 0.0, 0.0])
+    v = np.cross(w, u)
+    a, b = _DISC[:, 0:1], _DISC[:, 1:2]
+    p = radius_mm * (a * u + b * v + np.sqrt(np.clip(1.0 - a**2 - b**2, 0.0, None)) * w)
+    hidden = np.zeros(len(p), dtype=bool)
+    for r, bottom, top in cover_mm:
+        if w[2] > 1e-12:  # the bottom face, from below
+            t = (bottom - p[:, 2]) / w[2]
+            xy = p[:, :2] + t[:, None] * w[:2]
+            hidden |= (t > 0) & (np.sum(xy**2, axis=1) < r**2)
+        qa = w[0] ** 2 + w[1] ** 2  # the side: |p_xy + t w_xy| = r
+        if qa > 1e-12:
+            qb = 2.0 * (p[:, :2] @ w[:2])
+            qc = np.sum(p[:, :2] ** 2, axis=1) - r**2
+            disc = qb**2 - 4.0 * qa * qc
+            root = np.sqrt(np.where(disc >= 0, disc, 0.0))
+            for t in ((-qb - root) / (2 * qa), (-qb + root) / (2 * qa)):
+                z = p[:, 2] + t * w[2]
+                hidden |= (disc >= 0) & (t > 0) & (z > bottom) & (z < top)
+    return float(1.0 - hidden.mean())
+
+
+def tool_miss(s: Scenario, cam: CameraSpec) -> str:
+    """Why the rendered arm hides its own tool from a camera ('' when it does not, and always in
+    the kinematic world): at the start and at the goal, the share of the ball in view."""
+    rv = s.random_views
+    if s.backend != "pybullet" or rv is None or not rv.tool_cover_mm:
+        return ""
+    offset = tool_point_offset_mm(s)
+    target = np.asarray(s.target.position_mm, dtype=float)
+    balls = (np.asarray(s.robot.start_mm, dtype=float) + offset, target + np.asarray(s.servo.goal_offset_mm))
+    seen = min(tool_visible(np.asarray(cam.eye_mm), ball, rv.tool_radius_mm, rv.tool_cover_mm)
+               for ball in balls)
+    if seen < rv.min_tool_visible:
+        return (f"the arm's wrist hides the tool's ball (only {seen:.0%} of it in view, below "
+                f"{rv.min_tool_visible:.0%})")
+    return ""
+
+
 def _draw_one(rv: RandomViews, name: str, aim: np.ndarray, rng: np.random.Generator) -> CameraSpec:
     from netfusion.scenario import CameraSpec
 
@@ -223,7 +290,7 @@ def draw_views(s: Scenario, seed: int, index: int) -> tuple[CameraSpec, ...]:
         misses: Counter[str] = Counter()
         for _ in range(rv.max_tries):
             cam = _draw_one(rv, name, aim, rng)
-            why = view_miss(cam, points, rv.margin_px, rv.min_px_per_mm)
+            why = view_miss(cam, points, rv.margin_px, rv.min_px_per_mm) or tool_miss(s, cam)
             if not why:
                 views.append(cam)
                 break
