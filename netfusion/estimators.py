@@ -80,10 +80,13 @@ class Estimator(Protocol):
         moved_xi: np.ndarray | None,
         goal_offset_xi: np.ndarray,
         goal_offset_px: np.ndarray | None = None,
+        model_px2: np.ndarray | None = None,
     ) -> tuple[FilterState, Views, StepReport]:
         """One update from the views' residuals (eq. 4): `moved_xi` is the move executed since
         the last update (None before the first), `goal_offset_px` the pinhole images of the goal
-        offset where known (nan: project it with the test moves)."""
+        offset where known (nan: project it with the test moves), `model_px2` (..., J) the
+        variance per image axis of each residual's own model error where the caller knows it
+        (for the innovation test; None: none)."""
         ...
 
 
@@ -220,8 +223,10 @@ class PaperEstimator:
         moved_xi: np.ndarray | None,
         goal_offset_xi: np.ndarray,
         goal_offset_px: np.ndarray | None = None,
+        model_px2: np.ndarray | None = None,
     ) -> tuple[FilterState, Views, StepReport]:
-        del moved_xi  # the paper lumps the executed motion into the random walk
+        del moved_xi, model_px2  # the paper lumps the executed motion into the random walk, and
+        # has no innovation test
         F = views.fit.projections
         z = goal_residual(tool_px, target_px, F, goal_offset_xi, goal_offset_px)
         H, z = fusion_equation(F, z, usable)
@@ -356,6 +361,7 @@ class NetfusionEstimator:
         moved_xi: np.ndarray | None,
         goal_offset_xi: np.ndarray,
         goal_offset_px: np.ndarray | None = None,
+        model_px2: np.ndarray | None = None,
     ) -> tuple[FilterState, Views, StepReport]:
         c = self.config
         xi, P = state.xi, state.P
@@ -371,7 +377,11 @@ class NetfusionEstimator:
             pinhole = np.isfinite(goal_offset_px[..., :1])
             xi_rel = np.where(pinhole, xi[..., None, :], xi_rel)
         R = self.measurement_noise(views, xi_rel, P)
-        nis = kalman.nis(xi[..., None, :], P[..., None, :, :], F, z, R)
+        # The innovation test allows for a residual's known model error (the parallel model's
+        # perspective error of a goal offset): a healthy view's residual carries it, so it is no
+        # sign of a fault. The update's weights stay the views' noise.
+        R_test = R if model_px2 is None else R + model_px2[..., None, None] * np.eye(2)
+        nis = kalman.nis(xi[..., None, :], P[..., None, :, :], F, z, R_test)
         fits = usable & (nis < c.gate)
         I_j, i_j = kalman.information_contribution(F, z, R)
         # Views that fit must still determine xi on their own; if they do not, the filter rather

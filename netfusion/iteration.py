@@ -63,6 +63,7 @@ def iterate(
     goal_offset_xi: np.ndarray,
     max_step_mm: float,
     goal_offset_px: np.ndarray | None = None,
+    model_px2: np.ndarray | None = None,
 ) -> Iteration:
     """Fuse the views' residuals into xi (eqs. 7-8) and command the down-scaled correction."""
     state, views, report = estimator.step(
@@ -74,6 +75,7 @@ def iterate(
         moved_xi=moved_xi,
         goal_offset_xi=goal_offset_xi,
         goal_offset_px=goal_offset_px,
+        model_px2=model_px2,
     )
     if image_motion is None:
         motion_px = np.full(usable.shape[:-1], np.nan)

@@ -43,9 +43,12 @@ from netfusion.views import Views
 
 Vec3 = tuple[float, float, float]
 
-SERVO_VERSION = 2
+SERVO_VERSION = 3
 """The decisions' version: a recording is re-run (`replay --check`) only by the same one.
-2: the goal offset's pinhole images from the target placed by weighted least squares."""
+2: the goal offset's pinhole images from the target placed by weighted least squares.
+3: the goal placed anew after test moves made again at the goal while its error keeps a claim
+off; tool samples thinned by spread, not age; the innovation test allows for the parallel
+offset's perspective error."""
 
 class ServoConfig(BaseModel):
     """Everything the servo needs; defaults follow the paper, with netfusion's estimator."""
@@ -93,6 +96,15 @@ class ServoConfig(BaseModel):
     fit_false_alarm: float = Field(
         1e-3, gt=0, lt=1, description="chance that views whose fits agree on the target's place "
         "are taken to disagree (the chi-square test that drops a fit)"
+    )
+    replace_goal: bool = Field(
+        True, description="place the goal anew from the views' pinhole fits after every set of test "
+        "moves made where the goal is (the fits hold every move executed since); False: once"
+    )
+    goal_retests: int = Field(
+        2, ge=0, description="times the test moves are made again at the goal while its own stated "
+        "error keeps the criterion from a claim (within max_retests): each set gives every view's "
+        "pinhole fit three tool samples more, spread about the goal, and the goal is placed anew"
     )
     verify_min_views: int = Field(
         3, ge=3, description="views that must pass the innovation test for a claim to be verified: "
@@ -196,6 +208,8 @@ class FusionServo:
         self._pending: Move | None = None
         self._test_index = 0
         self._retests = 0
+        self._goal_retests = 0
+        self._placed_after = -1  # the retest count at the last placement of the goal
         self._unfused_xi = np.zeros(3)
         self._travelled_mm = np.zeros(3)  # odometry since the start
         self._test_site_mm = np.zeros(3)  # where the last test moves began
@@ -204,7 +218,7 @@ class FusionServo:
         self._corrections = 0
         self._done: Done | None = None
         self.used: tuple[str, ...] = ()
-        self._pinhole: dict[str, np.ndarray] = {}  # fixed pinhole images of the goal offset
+        self._pinhole: dict[str, np.ndarray] = {}  # pinhole images of the goal offset, per camera
         # How well the goal is known (mm^2): zero without an offset, None until it is placed.
         self._goal_cov: np.ndarray | None = None if np.any(self._goal_xi) else np.zeros((3, 3))
 
@@ -264,8 +278,8 @@ class FusionServo:
         self._views = self._views.observe_target(target, seen).report_noise(noise)
         self._last_tool = {cam: t for cam, (t, _) in seen_now.items()}
         for cam, (t, _) in seen_now.items():
-            kept = self._samples.setdefault(cam, [])[-(self.config.fit_samples - 1):]
-            self._samples[cam] = [*kept, (self._travelled_mm.copy(), t)]
+            kept = [*self._samples.get(cam, []), (self._travelled_mm.copy(), t)]
+            self._samples[cam] = _thinned(kept, self.config.fit_samples)
 
         if self._test_index < 3:
             return self._test_move()
@@ -288,7 +302,8 @@ class FusionServo:
         else:
             moved_xi = self._unfused_xi
         was_correction = self._pending is not None and self._pending.kind == "correction"
-        self._fix_pinhole_offset(usable)  # may shift the filter: before iterate
+        fits = self._fits(usable)
+        self._fix_pinhole_offset(usable, fits)  # may shift the filter: before iterate
         it = iterate(
             self._estimator,
             self._filter,
@@ -302,6 +317,7 @@ class FusionServo:
             goal_offset_xi=self._goal_xi,
             max_step_mm=self.config.max_step_mm,
             goal_offset_px=self._goal_offset_px(),
+            model_px2=self._offset_model_px2(fits, usable),
         )
         self._filter, self._views, self._unfused_xi = it.filter, it.views, np.zeros(3)
         self.used = tuple(i for i, u in zip(self._ids, it.used, strict=True) if u)
@@ -352,7 +368,11 @@ class FusionServo:
     def _test_move(self) -> Move:
         if self._test_index == 0:
             self._test_site_mm = self._travelled_mm.copy()
-        d = tuple(float(x) for x in self._D[:, self._test_index])
+        # Test moves made again to place the goal alternate the sign of all but the first (the
+        # safe one, upwards in a scenario with a cube below), so the fits' samples spread both
+        # ways about the goal; the fusion learns them as moves like any other.
+        sign = -1.0 if self._goal_retests % 2 == 1 and self._test_index > 0 else 1.0
+        d = tuple(float(sign * x) for x in self._D[:, self._test_index])
         self._test_index += 1
         self._pending = Move(displacement_mm=d, kind="test", iteration=self._corrections)
         return self._pending
@@ -398,6 +418,12 @@ class FusionServo:
                 # A goal offset is projected into the images with the test moves' projections,
                 # which perspective makes wrong far from where they were made: test here.
                 return self._retest("test moves again where the goal is")
+            if (goal_dominates and self._goal_retests < self.config.goal_retests
+                    and self._retests < self.config.max_retests):
+                # What keeps the claim off is how well the views' fits place the goal, not the
+                # filter: more spread samples teach the fits, where more frames here would not.
+                self._goal_retests += 1
+                return self._retest("test moves again to place the goal better")
             return self._claim(f"criterion {c.name} fired")
         if self._corrections >= c.max_iterations:
             why = f"iteration limit {c.max_iterations} reached"
@@ -414,29 +440,11 @@ class FusionServo:
             return None
         return np.array([self._pinhole.get(cam, (np.nan, np.nan)) for cam in self._ids], dtype=float)
 
-    def _fix_pinhole_offset(self, usable: np.ndarray) -> None:
-        """Place the goal once by pinhole fits to the executed moves, and say how well it is known.
-
-        Tried at each step after test moves made where the servo now is (or anywhere, once no
-        retest is left). The views' fits place the target from its mean image by weighted least
-        squares (netfusion.projective.locate), each fit weighed by how well it knows the target's
-        image, which lies below every tool sample; a fit that disagrees with the others beyond
-        chance (`fit_false_alarm`) is dropped while three remain. The goal is the target plus the
-        offset, and each kept view's offset image is its fit's image of the goal less its mean
-        target image: an error of the placed target moves the goal alike in every view, so the
-        views stay consistent and only the goal moves, by an error of known covariance.
-
-        Where that error is larger than the parallel model's (its images differ from the pinhole
-        ones by no more than the placement's own uncertainty explains) the parallel images stay;
-        either way the goal's covariance is kept, for the result's stated uncertainty. Fixed, the
-        images do not jitter as fits change; the switch moves the goal, and the filter with it.
-        """
-        c = self.config
-        if self._goal_cov is not None or c.offset_model != "pinhole":
-            return
-        if self._test_moves_too_far():
-            return
-        fits = {}
+    def _fits(self, usable: np.ndarray) -> dict[int, ProjectiveModel]:
+        """Each usable view's pinhole fit to its tool samples, where one fits."""
+        c, fits = self.config, {}
+        if c.offset_model != "pinhole" or not np.any(self._goal_xi):
+            return fits
         for j, cam in enumerate(self._ids):
             samples = self._samples.get(cam)
             if usable[j] and samples:
@@ -447,32 +455,101 @@ class FusionServo:
                 )
                 if model is not None:
                     fits[j] = model
+        return fits
+
+    def _offset_model_px2(self, fits: dict[int, ProjectiveModel], usable: np.ndarray) -> np.ndarray | None:
+        """Variance per image axis (J) of each view's residual from the parallel model's error in
+        the goal offset's image, where the parallel model projects it and a pinhole fit says
+        by how much it errs (0 elsewhere; None: nowhere).
+
+        The test moves' projections give the offset's image as seen where they were made;
+        perspective changes it along the way and along the offset itself (3-7 px on rigs of the
+        rendered scene). Every view's residual carries its own such error, so healthy views
+        disagree by it: the innovation test must allow for it. Its size is the view's fit's
+        image of the offset at the goal the filter places (the tool plus its estimated move)
+        less the parallel image, and the fit's own uncertainty of that image.
+        """
+        parallel = [j for j in fits if usable[j] and self._ids[j] not in self._pinhole]
+        if not parallel or self._filter is None:
+            return None
+        goal = self._travelled_mm + self._D @ (self._filter.xi - self._unfused_xi)
+        target = goal - np.asarray(self.config.goal_offset_mm)
+        F = self._views.fit.projections
+        out = np.zeros(len(self._ids))
+        for j in parallel:
+            error = fits[j].project(goal) - fits[j].project(target) - F[j] @ self._goal_xi
+            spread = np.trace(fits[j].difference_cov(target, goal))
+            out[j] = (float(error @ error) + spread) / 2.0
+        return out
+
+    def _fix_pinhole_offset(self, usable: np.ndarray, fits: dict[int, ProjectiveModel]) -> None:
+        """Place the goal by pinhole fits to the executed moves, again after every set of test
+        moves at the goal, and say how well it is known.
+
+        Tried at each step after test moves made where the servo now is (or anywhere, once no
+        retest is left). The views' fits place the target from its mean image by weighted least
+        squares (netfusion.projective.locate), each fit weighed by how well it knows the target's
+        image, which lies below every tool sample; a fit that disagrees with the others beyond
+        chance (`fit_false_alarm`) is dropped while three remain. The goal is the target plus the
+        offset, and each kept view's offset image is its fit's image of the goal less its mean
+        target image: an error of the placed target moves the goal alike in every view, so the
+        views stay consistent and only the goal moves, by an error of known covariance.
+
+        Every executed move adds a tool sample to each view's fit, so the goal is placed anew
+        from all of them after each set of test moves made at the goal (`replace_goal`,
+        `goal_retests`): the fits, and the place, improve as the servo works (between sets the
+        samples barely spread, and a fit's first-order covariance would trust them too much).
+        Where the placement's error is larger than the parallel model's (its images differ from
+        the pinhole ones by no more than the placement's own uncertainty explains) the parallel
+        images are taken; either way the goal's covariance is kept, for the
+        result's stated uncertainty. A change of the offset's images moves the goal alike in
+        every view: the filter's estimate moves with it (its least-squares image), so that the
+        step does not read the change as a measurement.
+        """
+        c = self.config
+        if c.offset_model != "pinhole" or not np.any(self._goal_xi):
+            return
+        if self._goal_cov is not None and (not c.replace_goal or self._placed_after == self._retests):
+            return
+        if self._test_moves_too_far():
+            return
         placed = _place_target(fits, self._views, self._target_mean_cov(), c.fit_false_alarm)
         if placed is None:
             return
         kept, where = placed
-        offset_mm = np.asarray(c.goal_offset_mm)
-        goal_mm = where.point_mm + offset_mm
+        goal_mm = where.point_mm + np.asarray(c.goal_offset_mm)
         F = self._views.fit.projections
         parallel = parallel_offset(F, self._goal_xi)
         target = self._views.noise.mean  # the static target's mean image, not one frame's
-        change = np.zeros_like(parallel)
         pinhole = {j: fits[j].project(goal_mm) - target[j] for j in kept}
+        with_pinhole = parallel.copy()
         for j, image in pinhole.items():
-            change[j] = image - parallel[j]
-        # The residuals all change by `change`: in xi, the least-squares move of the goal.
-        H, z = fusion_equation(F, change, usable)
-        shift = np.linalg.lstsq(H, z, rcond=None)[0]
-        shift_mm = self._D @ shift
+            with_pinhole[j] = image
+        # Parallel images err by the least-squares move of the goal between the two (less the
+        # placement's noise in it); pinhole ones by the placement's error: take the smaller.
+        shift_mm = self._D @ self._goal_shift(with_pinhole - parallel, usable)
         placement = np.trace(where.cov_mm2)
-        # Parallel images err by the shift (less the placement's noise in it); pinhole ones by
-        # the placement's error: take the smaller expected error.
+        before = self._goal_offset_images(parallel)
         if float(shift_mm @ shift_mm) - placement <= placement:
             self._goal_cov = where.cov_mm2 + np.outer(shift_mm, shift_mm)
-            return
-        self._goal_cov = where.cov_mm2
-        self._pinhole = {self._ids[j]: image for j, image in pinhole.items()}
-        self._filter = replace(self._filter, xi=self._filter.xi + shift)
+            self._pinhole = {}
+        else:
+            self._goal_cov = where.cov_mm2
+            self._pinhole = {self._ids[j]: image for j, image in pinhole.items()}
+        self._placed_after = self._retests
+        moved = self._goal_shift(self._goal_offset_images(parallel) - before, usable)
+        self._filter = replace(self._filter, xi=self._filter.xi + moved)
+
+    def _goal_offset_images(self, parallel: np.ndarray) -> np.ndarray:
+        """Each view's image of the goal offset as the fusion takes it now (J x 2 px)."""
+        pinhole = self._goal_offset_px()
+        return parallel if pinhole is None else np.where(np.isfinite(pinhole), pinhole, parallel)
+
+    def _goal_shift(self, change_px: np.ndarray, usable: np.ndarray) -> np.ndarray:
+        """The move of xi that a change of the offset's images (J x 2 px) makes: every residual
+        changes by it, so its least-squares image in test-move coefficients."""
+        H, z = fusion_equation(self._views.fit.projections, change_px, usable)
+        return np.linalg.lstsq(H, z, rcond=None)[0]
 
     def _target_mean_cov(self) -> np.ndarray:
         """Covariance (J x 2 x 2, px^2) of each view's mean target image: one position's variance,
@@ -513,6 +590,20 @@ class FusionServo:
         return self._finish(True, reason, code, sigma_mm=sigma, unverified=why)
 
 
+def _thinned(samples: list[tuple[np.ndarray, np.ndarray]], most: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """At most `most` tool samples, the newest always kept: while there are more, the older of
+    the two nearest goes. A long servo near the goal would otherwise crowd out the far samples
+    that give a pinhole fit its lever on the target, which lies below all of them."""
+    kept = list(samples)
+    while len(kept) > most:
+        points = np.array([p for p, _ in kept])
+        gaps = np.linalg.norm(points[:, None] - points[None], axis=-1)
+        gaps[np.diag_indices(len(kept))] = np.inf
+        i, j = np.unravel_index(int(np.argmin(gaps)), gaps.shape)
+        del kept[min(i, j)]
+    return kept
+
+
 def _place_target(
     fits: dict[int, ProjectiveModel], views: Views, pixel_cov: np.ndarray, false_alarm: float
 ) -> tuple[list[int], Located] | None:
@@ -521,7 +612,10 @@ def _place_target(
     kept = sorted(fits)
     target = views.noise.mean
     while len(kept) >= 2:
-        where = locate([fits[j] for j in kept], target[kept], pixel_cov[kept])
+        try:
+            where = locate([fits[j] for j in kept], target[kept], pixel_cov[kept])
+        except np.linalg.LinAlgError:
+            return None  # the fits leave the place undetermined (Gauss-Newton met a singular step)
         if where.chi2 <= chi2_quantile(where.dof, 1.0 - false_alarm):
             return kept, where
         if len(kept) == 2:

@@ -43,7 +43,7 @@ class LeastSquares:
         return views, np.ones(seen.shape, dtype=bool)
 
     def step(self, state, views, *, tool_px, target_px, usable, moved_xi, goal_offset_xi,
-             goal_offset_px=None) -> tuple[FilterState, Views, StepReport]:
+             goal_offset_px=None, model_px2=None) -> tuple[FilterState, Views, StepReport]:
         F = views.fit.projections
         z = goal_residual(tool_px, target_px, F, goal_offset_xi, goal_offset_px)
         H, z = fusion_equation(F, z, usable)
