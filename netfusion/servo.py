@@ -441,8 +441,11 @@ class FusionServo:
         return np.array([self._pinhole.get(cam, (np.nan, np.nan)) for cam in self._ids], dtype=float)
 
     def _fits(self, usable: np.ndarray) -> dict[int, ProjectiveModel]:
-        """Each usable view's pinhole fit to its tool samples, where one fits."""
+        """Each usable view's pinhole fit to its tool samples, where one fits them within the
+        view's noise: samples that no pinhole camera explains (a tool image that jumped) would
+        place the goal wrong, and excuse their own view in the innovation test."""
         c, fits = self.config, {}
+        var = self._views.noise.variance_px2
         if c.offset_model != "pinhole" or not np.any(self._goal_xi):
             return fits
         for j, cam in enumerate(self._ids):
@@ -453,7 +456,7 @@ class FusionServo:
                     np.array(points), np.array(pixels),
                     min_samples=c.fit_min_samples, min_spread_mm=c.fit_min_spread_mm,
                 )
-                if model is not None:
+                if model is not None and _fits_its_samples(model, float(var[j]), c.fit_false_alarm):
                     fits[j] = model
         return fits
 
@@ -467,7 +470,8 @@ class FusionServo:
         rendered scene). Every view's residual carries its own such error, so healthy views
         disagree by it: the innovation test must allow for it. Its size is the view's fit's
         image of the offset at the goal the filter places (the tool plus its estimated move)
-        less the parallel image, and the fit's own uncertainty of that image.
+        less the parallel image, and the fit's own uncertainty of that image. A view without a
+        fit that explains its samples (`_fits`) gets no allowance.
         """
         parallel = [j for j in fits if usable[j] and self._ids[j] not in self._pinhole]
         if not parallel or self._filter is None:
@@ -588,6 +592,15 @@ class FusionServo:
             why = f"the goal is known to {sigma:.2f} mm (1-sigma), not below {bound:g} mm"
         code = DoneCode.UNVERIFIED if why else DoneCode.CONVERGED
         return self._finish(True, reason, code, sigma_mm=sigma, unverified=why)
+
+
+def _fits_its_samples(model: ProjectiveModel, variance_px2: float, false_alarm: float) -> bool:
+    """Whether a fit's reprojection error is what the view's noise explains: its sum of squares
+    over the variance within the chi-square quantile of 2N - 11 degrees of freedom."""
+    dof = 2 * model.samples - 11
+    if dof <= 0:
+        return False
+    return model.samples * model.rms_px**2 / variance_px2 <= chi2_quantile(dof, 1.0 - false_alarm)
 
 
 def _thinned(samples: list[tuple[np.ndarray, np.ndarray]], most: int) -> list[tuple[np.ndarray, np.ndarray]]:
