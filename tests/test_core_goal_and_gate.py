@@ -22,8 +22,8 @@ RUNS = 40
 MOST_CANCELLED = 4
 """Runs of RUNS allowed to end with a healthy view declared faulty. Were the servo to do it in 1 %
 of runs, more than this would be seen with chance 4.9e-5. Before the test allowed for the parallel
-offset's perspective error, 7 of 30 such runs did (measured now: 0 of 100 with 4 views, 1 of 100
-with 3)."""
+offset's perspective error, 7 of 30 such runs did (measured now: 0 of these 40; 0 of 100 with
+4 views and 1 of 100 with 3 on other seeds)."""
 
 
 def _rigged(count: int) -> Scenario:
@@ -87,7 +87,7 @@ def test_a_view_that_jumps_is_still_caught(step: int) -> None:
 def test_test_moves_again_at_the_goal_place_it_better() -> None:
     """Over 24 drawn rigs (the same rigs and noise either way), the goal placed anew after up to
     two more sets of test moves at the goal against the goal placed once. Measured: mean
-    distance 1.64 against 2.07 mm (the goal's own error 1.12 against 1.60 mm)."""
+    distance 1.43 against 2.23 mm; the bound asks for a tenth less."""
     s = _rigged(4)
     again = [_drive(s, run)[2] for run in range(24)]
     once = [_drive(s, run, goal_retests=0, replace_goal=False)[2] for run in range(24)]
