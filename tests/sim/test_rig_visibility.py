@@ -12,9 +12,9 @@ import cv2
 import numpy as np
 import pytest
 
-from netfusion.rigs import RandomViews, draw_views, pose_of, tool_visible
-from netfusion.scenario import CameraSpec, Scenario, parse_scenario, shipped_scenario
 from sim.puma import PumaSpec
+from sim.rigs import RandomViews, draw_views, pose_of, tool_visible
+from sim.scenario import CameraSpec, Scenario, parse_scenario, shipped_scenario
 
 RED_BGR = ((0, 120, 60), (8, 255, 255), (170, 120, 60), (179, 255, 255))  # the ball, HSV bounds
 

@@ -13,10 +13,10 @@ from math import comb
 import numpy as np
 import pytest
 
-from netfusion.rigs import draw_views
-from netfusion.scenario import Scenario, parse_scenario, shipped_scenario
 from netfusion.servo import Done, FusionServo, Observation, _thinned
 from sim.kinematic import camera_model
+from sim.rigs import draw_views
+from sim.scenario import Scenario, parse_scenario, shipped_scenario
 
 RUNS = 40
 MOST_CANCELLED = 4
