@@ -1,30 +1,33 @@
 """The sensor-unit process: one camera's tracker, its Contract Net side and its measurements.
 
-Frames arrive as feature frames (kinematic sim) or images (rendered sim, tracked here on a
-worker thread: Zenoh's callback only drops the payload into a latest-only mailbox); the unit
-answers calls for proposals, awards and measurement requests for its contract.
+Frames arrive as feature frames (kinematic sim) or images from the unit's frame source (the
+rendered sim's over Zenoh, or a camera, stream or file through OpenCV: `agents.sources`), tracked
+here on a worker thread; a source that stalls, does not open or ends is the unit's fault, said in
+its bids and measurement replies. The unit answers calls for proposals, awards and measurement
+requests for its contract.
 """
 
 from __future__ import annotations
 
-import hashlib
 import threading
 import time
 
-import cv2
 import numpy as np
 import zenoh
 
+from agents.contract_net.common import Refusal
 from agents.contract_net.responder import Ability, ContractSide
 from agents.io.bounded import DropOldest, worth_logging
 from agents.io.runtime import AgentIO, Request
 from agents.io.zenoh_session import NetworkConfig, open_session
+from agents.sources.choose import make_source
+from agents.sources.frame import Frame, FrameSource
 from agents.vision.frames import (
     FROZEN_INPUT,
+    NO_FRAME,
     TOOL_LOST,
     TOOL_UNKNOWN,
     FrameBuffer,
-    Latest,
     Measurement,
     Seen,
     Unmeasured,
@@ -52,21 +55,27 @@ from protocol import (
 from protocol.base import ProtocolError
 from protocol.contract_net import Failure, FailureCode
 from protocol.faults import effective
-from protocol.image_codec import decode_image_frame
 from sim.feature_faults import FeatureFault, apply_fault
 from sim.scenario import CameraSpec, TrackingSpec
 
 MIN_NOISE_SAMPLES = 10  # frames before the unit reports its noise (the fusion's R follows it)
 RECENT = 10  # frames that judge whether the unit sees tool and target now
 MAX_JOBS = 32  # queued measurement requests; a manager asks one per contract at a time
+JUDGE_S = 0.25  # a silent source is judged again this often, so bids follow its health
 
 
 class SensorAgent:
     """Moves messages between Zenoh and one camera's frames, tracker and contract state."""
 
-    def __init__(self, io: AgentIO, spec: CameraSpec, tracking: TrackingSpec | None = None) -> None:
-        """`tracking` None: the unit gets feature frames; else it tracks in images."""
+    def __init__(self, io: AgentIO, spec: CameraSpec, tracking: TrackingSpec | None = None,
+                 source: str | None = None) -> None:
+        """`tracking` None: the unit gets feature frames; else it tracks in images from `source`
+        (a URL, device, file or 'zenoh'; None: the camera spec's, by default the sim's frames)."""
         self.io, self.spec, self.tracking = io, spec, tracking
+        self.source_text = source if source is not None else spec.source
+        self.source: FrameSource | None = None
+        self.source_fault: str | None = None  # the last source refusal logged
+        self.stopping = threading.Event()
         self.side = ContractSide(unit_id=io.id, camera_id=spec.id)
         self.frames = FrameBuffer()
         self.noise = PositionNoise()
@@ -75,7 +84,6 @@ class SensorAgent:
         self.lock = threading.Lock()
         self.jobs: DropOldest[tuple[Request, MeasureRequest]] = DropOldest(MAX_JOBS)
         self.worker = threading.Thread(target=self._work, name="measure", daemon=True)
-        self.images: Latest[bytes] = Latest()
         self.tracker = None if tracking is None else ViewTracker(
             colour_spec(tracking.target_colour), tracking.window_px
         )
@@ -89,8 +97,11 @@ class SensorAgent:
         if self.tracker is None:
             self.io.subscribe(k.cam_features(self.spec.id), FeatureFrame, self.on_features)
         else:
+            self.source = make_source(self.source_text, session=self.io.session,
+                                      frame_key=k.cam_frame(self.spec.id), camera_id=self.spec.id)
+            self.io.log.info("frames from %s", self.source.where)
+            self.source.start()
             self.imager.start()
-            self.io.declare(self.io.session.declare_subscriber(k.cam_frame(self.spec.id), self.on_image))
         self.io.declare(
             self.io.session.liveliness().declare_subscriber(k.alive_role("manager"), self.on_manager)
         )
@@ -106,10 +117,12 @@ class SensorAgent:
 
     def stop(self) -> None:
         self.jobs.close()
-        self.images.close()
+        self.stopping.set()
         self.worker.join(timeout=2.0)
         if self.imager.is_alive():
             self.imager.join(timeout=2.0)
+        if self.source is not None:
+            self.source.close()
 
     def on_manager(self, sample: zenoh.Sample) -> None:
         """A manager's liveliness is gone: a contract with it is void."""
@@ -149,36 +162,36 @@ class SensorAgent:
             self.noise.add(Track(f.target_px, 1.0, "ok", ""))
         self._judge()
 
-    def on_image(self, sample: zenoh.Sample) -> None:
-        self.images.put(sample.payload.to_bytes())  # decoding here would stall all receiving
-
     def _track_images(self) -> None:
-        while (payload := self.images.take()) is not None:
+        assert self.source is not None
+        while not self.stopping.is_set():
             try:
-                self._track(payload)
+                frame = self.source.next(JUDGE_S)
+                if frame is None:
+                    self._judge()  # no frame: the source's health may have changed
+                else:
+                    self._track(frame)
             except (ProtocolError, ImageInputError) as e:
                 self.bad_frames += 1
                 self.io.log.warning("rejected frame: %s", getattr(e, "reason", e))
             except Exception:
                 self.io.log.exception("tracking failed")
 
-    def _track(self, payload: bytes) -> None:
+    def _track(self, frame: Frame) -> None:
         assert self.tracker is not None and self.tracking is not None
-        header, pixels = decode_image_frame(payload)
-        if header.camera_id != self.spec.id:
-            raise ProtocolError(f"frame of camera {header.camera_id} on {self.spec.id}'s key")
-        self._world(header.world_id)
-        image = cv2.imdecode(np.frombuffer(pixels, np.uint8), cv2.IMREAD_COLOR)
-        if image is None or image.shape[:2] != (header.height, header.width):
-            raise ProtocolError(f"{header.encoding} data does not decode to the header's size")
-        tracks = self.tracker.update(image)
+        if frame.world_id is not None:  # a camera cannot tell a reset scene
+            self._world(frame.world_id)
+        if frame.image.shape[:2] != (self.spec.height, self.spec.width):
+            raise ProtocolError(f"a {frame.image.shape[1]}x{frame.image.shape[0]} frame from "
+                                f"{self.source_where}, the camera is {self.spec.width}x{self.spec.height}")
+        tracks = self.tracker.update(frame.image)
         seen_tool = tracks.tool is not None and tracks.tool.ok
         tool = tracks.tool.position_px if seen_tool else None
-        digest = hashlib.blake2b(pixels, digest_size=8).digest()
+        digest = frame.digest
         # The tool is lost only where its tracker lost it; a partly hidden ball is still seen,
         # with a lower quality and a larger noise.
         target = tracks.target
-        self.frames.add(Seen(header.frame_seq, header.capture_ns, tool, target.position_px, digest,
+        self.frames.add(Seen(frame.seq, frame.capture_ns, tool, target.position_px, digest,
                              tool_quality=tracks.tool.quality if seen_tool else 0.0,
                              tool_noise_px=tracks.tool.noise_px if seen_tool else None,
                              tool_bias_px=tracks.tool.bias_px if seen_tool else None,
@@ -201,6 +214,8 @@ class SensorAgent:
             # point is noisier), not only by how often.
             quality = sum(s.tool_quality for s in recent if s.tool_px is not None
                           and s.target_px is not None) / max(len(recent), 1)
+        source = None if self.source is None else self.source.refusal(time.monotonic())
+        self._say_source(source)
         with self.lock:
             self.side = self.side.with_ability(
                 Ability(
@@ -209,8 +224,24 @@ class SensorAgent:
                     tracking_ok=ok,
                     quality=quality,
                     noise_px=self._noise_px(),
+                    source=source,
                 )
             )
+
+    @property
+    def source_where(self) -> str:
+        return "features" if self.source is None else self.source.where
+
+    def _say_source(self, refusal: Refusal | None) -> None:
+        """Log the source's health when it changes (the bids and replies carry it anyway)."""
+        code = None if refusal is None else str(refusal.code)
+        if code == self.source_fault:
+            return
+        if refusal is None:
+            self.io.log.info("source %s serves again", self.source_where)
+        else:
+            self.io.log.warning("source fault %s: %s", refusal.code, refusal.reason)
+        self.source_fault = code
 
     def _noise_px(self) -> float | None:
         """The target's observed noise, floored for images (sub-pixel trackers are not that good);
@@ -304,6 +335,9 @@ class SensorAgent:
             result = TOOL_UNKNOWN
         if isinstance(result, Measurement) and frozen(self.frames.recent(RECENT)):
             result = FROZEN_INPUT
+        source = None if self.source is None else self.source.refusal(time.monotonic())
+        if result is NO_FRAME and source is not None:  # no frame came: say why
+            result = Unmeasured(source.as_failure, source.reason)
         if isinstance(result, Unmeasured):
             if result.code is FailureCode.FROZEN:  # the unit gives its contract up
                 with self.lock:
@@ -356,11 +390,13 @@ def run_sensor(
     *,
     unit_id: str,
     tracking: TrackingSpec | None = None,
+    source: str | None = None,
 ) -> int:
-    """Serve one camera until `stop` is set; with `tracking` the unit tracks in images."""
+    """Serve one camera until `stop` is set; with `tracking` the unit tracks in images from
+    `source` (None: the camera spec's)."""
     with open_session(net) as session:
         io = AgentIO(session, net.keys, "sensor", unit_id)
-        agent = SensorAgent(io, spec, tracking)
+        agent = SensorAgent(io, spec, tracking, source)
         agent.start()
         try:
             stop.wait()

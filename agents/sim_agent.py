@@ -16,6 +16,7 @@ from agents.io.bounded import DropOldest, worth_logging
 from agents.io.clock import steady_ns
 from agents.io.runtime import AgentIO, Request
 from agents.io.zenoh_session import NetworkConfig, open_session
+from agents.sources.ip_cameras import ip_cameras
 from protocol import (
     CameraFault,
     FaultAck,
@@ -79,6 +80,8 @@ class SimAgent:
         self.keep_answers_s = max(ANSWER_MIN_KEEP_S, 2 * world.scenario.contracts.move_timeout_ms / 1000)
         self.last_command = ""  # the last command the robot executed: ground truth names it
         self.world_id = world.truth().world_id  # stamped on every frame: a new one is a reset
+        self.on_picture: Callable[[EncodedFrame], None] | None = None
+        """Also hands every rendered picture here (the views served as IP cameras)."""
         self._script(0)
 
     def start(self) -> None:
@@ -272,6 +275,8 @@ class SimAgent:
                                       world_id=world_id)
                 self.io.session.put(self.io.keys.cam_frame(seen.camera_id),
                                     encode_image_frame(header, data))
+                if self.on_picture is not None:
+                    self.on_picture(seen)
             case _:  # the camera delivered no frame
                 pass
 
@@ -307,15 +312,18 @@ def run_sim(
     *,
     agent_id: str = "sim",
     frame_rate_hz: float = 20.0,
+    http_port: int | None = None,
 ) -> int:
     """Serve the world until `stop` is set; a rendered world publishes at its idle rate between
-    moves (every move publishes fresh frames once it has settled)."""
+    moves (every move publishes fresh frames once it has settled). With `http_port` (0: any
+    free one) its views are also served as HTTP MJPEG streams on loopback."""
     world = make_world(scenario)
     rate = scenario.render.idle_rate_hz if scenario.backend == "pybullet" else frame_rate_hz
     try:
-        with open_session(net) as session:
+        with open_session(net) as session, ip_cameras(world, http_port) as pictures:
             io = AgentIO(session, net.keys, "sim", agent_id)
             agent = SimAgent(io, world)
+            agent.on_picture = pictures
             agent.start()
             try:
                 next_frame = time.monotonic()

@@ -27,6 +27,12 @@ class RefuseCode(StrEnum):
     """It does not see the target the task needs."""
     NO_TOOL_OR_TARGET = "no_tool_or_target"
     """It sees neither of the two the task needs."""
+    SOURCE_UNAVAILABLE = "source_unavailable"
+    """Its frame source does not open (a wrong URL, a camera not there) or broke off."""
+    SOURCE_STALLED = "source_stalled"
+    """Its frame source is open but has delivered no frame for too long (a stream that stopped)."""
+    SOURCE_ENDED = "source_ended"
+    """Its frame source ended (a video file played to its end)."""
 
 
 class FailureCode(StrEnum):
@@ -50,6 +56,12 @@ class FailureCode(StrEnum):
     """The request was addressed to another unit."""
     NOT_HELD = "not_held"
     """The unit holds no such contract."""
+    SOURCE_UNAVAILABLE = "source_unavailable"
+    """The unit's frame source does not open or broke off (see RefuseCode)."""
+    SOURCE_STALLED = "source_stalled"
+    """The unit's frame source delivers no frames any more."""
+    SOURCE_ENDED = "source_ended"
+    """The unit's frame source ended."""
 
 
 class CallForProposals(Message):

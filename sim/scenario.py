@@ -83,6 +83,11 @@ class CameraSpec(_Model):
     pixel_noise: float = Field(2.0, ge=0, description="grey-level sensor noise (rendered)")
     noise_px: float = Field(2.236, ge=0, description="1-sigma of each tracked image position")
     sees_target: bool = True
+    source: str | None = Field(
+        None, max_length=1000, description="where its unit's pictures come from (rendered): "
+        "'zenoh' or none for the sim's frames, a device (0, /dev/video0), a video file, or an "
+        "http:// (MJPEG) or rtsp:// URL; `netfusion sensor --source` overrides it"
+    )
 
 
 class RobotSpec(_Model):

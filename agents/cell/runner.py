@@ -62,6 +62,8 @@ class CellOutcome:
     sigma_mm: float | None = None
     """The 1-sigma the servo stated for the final position error, where its criterion fired."""
     verified: bool = False
+    iteration_s: float | None = None
+    """Mean time between the servo's steps (measure, fuse, move), as the watcher heard them."""
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2)
@@ -80,6 +82,7 @@ class Watcher:
         self.truth: Truth | None = None  # the last heard: for watching, never for evaluation
         self.truths = TruthLedger()
         self.last_step: FusionStep | None = None  # the done step, else the last one heard
+        self.step_times: list[float] = []  # monotonic arrival of each servo step
         self.contractors: list[dict[str, object]] = []
         self.alive: set[str] = set()
         self.done = threading.Event()
@@ -98,6 +101,7 @@ class Watcher:
                 self.truth = msg
                 self.truths.add(msg)
             elif isinstance(msg, FusionStep):
+                self.step_times.append(time.monotonic())
                 if self.last_step is None or self.last_step.decision != "done":
                     self.last_step = msg
             elif isinstance(msg, Telemetry):
@@ -188,13 +192,15 @@ def run_cell(
     on_telemetry: Callable[[Telemetry], None] | None = None,
     during: Callable[[Cell, Watcher], None] | None = None,
     task_id: str | None = None,
+    sim_args: Sequence[str] = (),
 ) -> CellOutcome:
     """Start router, recorder, sim, one sensor unit per camera and the manager (its task
     `task_id`, else the manager's default); wait for the task's result; end every process (the
     recorder last, so the recording is complete)."""
     watcher = Watcher(on_telemetry)
     with _StandingCell(scenario, run_dir, port=port, root=root, record=record,
-                       watch=(watcher.sample, watcher.presence, watcher.alive)) as cell:
+                       watch=(watcher.sample, watcher.presence, watcher.alive),
+                       sim_args=sim_args) as cell:
         cell.start_manager(["--scenario", cell.scenario_file, *(["--task", task_id] if task_id else [])])
         if during is not None:
             during(cell.cell, watcher)
@@ -254,11 +260,13 @@ class _StandingCell:
     subscriptions; `stop` ends the manager, the agents, then the recorder."""
 
     def __init__(self, scenario: Scenario, run_dir: Path, *, port: int | None, root: str,
-                 record: bool, watch: tuple[Callable, Callable, set[str]]) -> None:
+                 record: bool, watch: tuple[Callable, Callable, set[str]],
+                 sim_args: Sequence[str] = ()) -> None:
         # One cell, one rig: random views are drawn from the scenario's seed and written into the
         # run's scenario as concrete cameras, so the run repeats from its folder.
         self.scenario = concrete(scenario)
         self.run_dir, self.root, self.port, self.watch = run_dir, root, port, watch
+        self.sim_args = list(sim_args)  # e.g. its views served as IP cameras
         self.recording = run_dir / "recording.mcap" if record else None
         self.exit_codes: dict[str, int | None] = {}
         self.crashed: list[str] = []
@@ -296,7 +304,7 @@ class _StandingCell:
         if self.recording is not None:
             cell.start("recorder", ["record", "--out", str(self.recording), "--overwrite"])
             _await(alive, k.alive("recorder", "recorder"), 15.0)
-        cell.start("sim", ["sim", "--scenario", self.scenario_file])
+        cell.start("sim", ["sim", "--scenario", self.scenario_file, *self.sim_args])
         for cam in self.scenario.cameras:
             cell.start(f"sensor-{cam.id}", ["sensor", cam.id, "--scenario", self.scenario_file])
 
@@ -363,7 +371,13 @@ def _outcome(watcher: Watcher, cell: _StandingCell, finished: bool, timeout_s: f
         code=None if code is None else str(code),
         sigma_mm=sigma,
         verified=verified,
+        iteration_s=_mean_interval(watcher.step_times),
     )
+
+
+def _mean_interval(times: Sequence[float]) -> float | None:
+    """The mean spacing of `times`; None for fewer than two."""
+    return (times[-1] - times[0]) / (len(times) - 1) if len(times) >= 2 else None
 
 
 def _await_result(watcher: Watcher, cell: Processes, limit_s: float) -> bool:

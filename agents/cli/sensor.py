@@ -14,6 +14,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("camera", help="id of the scenario camera this unit owns")
     parser.add_argument("--scenario", metavar="FILE|NAME", help="scenario file or shipped name")
     parser.add_argument("--id", help="unit id (default: unit-CAMERA)")
+    parser.add_argument(
+        "--source", metavar="URL|DEVICE|FILE",
+        help="where the pictures come from, overriding the scenario's camera: an http:// (MJPEG) "
+        "or rtsp:// URL, a device (0, /dev/video0), a video file, or 'zenoh' (the sim's frames)",
+    )
     add_wait_argument(parser)
     add_network_arguments(parser)
 
@@ -21,16 +26,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from agents.io.zenoh_session import install_signal_handlers, network_from_args
     from agents.sensor_agent import run_sensor
+    from agents.sources.kinds import SourceKind, source_kind
 
     scenario = load_scenario(args.scenario)
     specs = {c.id: c for c in scenario.cameras}
     if args.camera not in specs:
         raise ConfigError(f"scenario {scenario.name!r} has no camera {args.camera!r} (has {sorted(specs)})")
+    rendered = scenario.backend == "pybullet"
+    if args.source is not None and not rendered and source_kind(args.source) is not SourceKind.ZENOH:
+        raise ConfigError(f"--source {args.source}: the {scenario.backend} sim's cameras give tracked "
+                          "points, not pictures; a picture source needs a rendered scenario")
     stop = install_signal_handlers()
     return run_sensor(
         specs[args.camera],
         network_from_args(args),
         stop,
         unit_id=args.id or f"unit-{args.camera}",
-        tracking=scenario.tracking if scenario.backend == "pybullet" else None,
+        tracking=scenario.tracking if rendered else None,
+        source=args.source,
     )

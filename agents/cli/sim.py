@@ -15,6 +15,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--id", default="sim", help="agent id (default sim)")
     parser.add_argument("--frame-rate", type=float, default=20.0, help="frames per second per camera")
+    parser.add_argument(
+        "--http-cameras", type=int, metavar="PORT", nargs="?", const=0,
+        help="also serve each rendered view as an HTTP MJPEG stream on 127.0.0.1:PORT "
+        "(http://127.0.0.1:PORT/CAMERA.mjpg; no PORT: a free one; the log names the URLs)",
+    )
     add_wait_argument(parser)
     add_network_arguments(parser)
 
@@ -30,4 +35,5 @@ def run(args: argparse.Namespace) -> int:
         stop,
         agent_id=args.id,
         frame_rate_hz=args.frame_rate,
+        http_port=args.http_cameras,
     )

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from agents.cli import EXIT_FAILED, EXIT_OK
+from netfusion.errors import ConfigError
 from sim.rigs import concrete
 from sim.scenario import Scenario, load_scenario, shipped_names
 
@@ -43,6 +44,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-record", action="store_true", help="do not record to MCAP")
     parser.add_argument("--timeout", type=float, metavar="S", help="give up after S seconds")
     parser.add_argument("--quiet", action="store_true", help="no progress line")
+    parser.add_argument(
+        "--cameras", choices=("zenoh", "http"), default="zenoh",
+        help="how units get the rendered views: the sim's frames over Zenoh (default), or http: "
+        "the sim serves each view as an MJPEG stream on loopback and the units open the URLs "
+        "with OpenCV, as they would IP cameras",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -89,6 +96,21 @@ def _claim(
         return entry(set())
 
 
+def _over_http(scenario: Scenario) -> tuple[Scenario, list[str]]:
+    """The scenario with its cameras read from the sim's MJPEG streams, and the sim's flags."""
+    from agents.cell.launcher import free_tcp_port
+    from agents.sources.ip_cameras import served_over_http
+
+    if scenario.backend != "pybullet":
+        raise ConfigError(f"--cameras http: scenario {scenario.name!r} renders no pictures "
+                          f"(backend {scenario.backend}); use a pybullet one")
+    port = free_tcp_port()
+    served = served_over_http(scenario, port)
+    for c in served.cameras:
+        print(f"netfusion up: camera {c.id} served at {c.source}")
+    return served, ["--http-cameras", str(port)]
+
+
 def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.ExitStack) -> int:
     from tqdm import tqdm
 
@@ -111,6 +133,9 @@ def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.
     cell = _claim(args.port, args.root, run_dir, registration)
     print(f"netfusion up: router {cell.endpoint}, root {args.root!r}", flush=True)
     scenario = concrete(scenario)  # random views: one rig, drawn from the scenario's seed
+    sim_args: list[str] = []
+    if args.cameras == "http":
+        scenario, sim_args = _over_http(scenario)
     print(f"netfusion up: scenario {scenario.name!r}, {len(scenario.cameras)} cameras, run folder {run_dir}")
     try:
         out = run_cell(
@@ -121,6 +146,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.
             record=not args.no_record,
             timeout_s=args.timeout,
             on_telemetry=show,
+            sim_args=sim_args,
         )
     finally:
         bar.close()
@@ -131,6 +157,9 @@ def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.
         f"  iterations {out.iterations}, final distance to the goal {dist} (ground truth), "
         f"wall time {out.wall_time_s:.1f} s"
     )
+    if out.iteration_s is not None:
+        print(f"  {1 / out.iteration_s:.2f} iterations/s ({out.iteration_s * 1000:.0f} ms each, "
+              f"cameras over {args.cameras})")
     for c in out.contractors:
         print(f"  from iteration {c['iteration']}: contractors {', '.join(c['ids']) or 'none'}")
     print(f"  {len(out.events)} events; recording {out.recording or 'off'}; logs {run_dir / 'logs'}")

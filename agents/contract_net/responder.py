@@ -41,6 +41,8 @@ class Ability:
     tracking_ok: bool = False
     quality: float = 0.0
     noise_px: float | None = None
+    source: Refusal | None = None
+    """Why the unit's frame source cannot serve (it stalled, would not open, ended); None if it can."""
 
     def __post_init__(self) -> None:
         if not (isinstance(self.quality, int | float) and 0.0 <= self.quality <= 1.0):
@@ -51,6 +53,8 @@ class Ability:
 
     def cannot_serve(self, needs: Needs) -> Refusal | None:
         """Why this ability falls short of `needs`, or None if it is enough."""
+        if self.source is not None:  # a source fault is named as such, not as poor tracking
+            return self.source
         if not self.tracking_ok:
             return Refusal(RefuseCode.TRACKING, "tracking is not healthy")
         return shortfall(self.sees_tool, self.sees_target, needs)
@@ -151,6 +155,10 @@ class ContractSide:
                    f"contract {request.contract_id} is not held (holding {held.contract_id})")
         else:
             short = self.ability.cannot_serve(self.offers.get(held.conversation_id, BOTH))
+            # A stalled source may deliver again within the request's deadline (a sim that
+            # renders nothing during a long move): the request waits for a frame like any other.
+            if short is not None and short.code is RefuseCode.SOURCE_STALLED:
+                short = None
             why = None if short is None else (short.as_failure, short.reason)
         if why is None:
             return self, None

@@ -205,14 +205,25 @@ class Latest(Generic[T]):
             if self._item is not None:
                 self.replaced += 1
             self._item = item
-            self._cond.notify()
+            self._cond.notify_all()
 
-    def take(self) -> T | None:
-        """The newest item, waiting for one; None once closed."""
+    def take(self, timeout_s: float | None = None) -> T | None:
+        """The newest item, waiting for one (at most `timeout_s`, None: for ever); None once
+        closed or at the timeout."""
         with self._cond:
-            self._cond.wait_for(lambda: self._item is not None or self._closed)
+            self._cond.wait_for(lambda: self._item is not None or self._closed, timeout=timeout_s)
             item, self._item = self._item, None
             return None if self._closed else item
+
+    def wait_taken(self, timeout_s: float) -> bool:
+        """Wait until the item put was taken or the box closed (a producer that must not run
+        ahead of its consumer); whether it was."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._item is None or self._closed, timeout=timeout_s)
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
 
     def close(self) -> None:
         with self._cond:
