@@ -22,6 +22,7 @@ from agents.io.runtime import AgentIO, Request
 from agents.io.zenoh_session import NetworkConfig, open_session
 from agents.sources.choose import make_source
 from agents.sources.frame import Frame, FrameSource
+from agents.sources.sight import sight
 from agents.vision.frames import (
     FROZEN_INPUT,
     NO_FRAME,
@@ -184,19 +185,9 @@ class SensorAgent:
         if frame.image.shape[:2] != (self.spec.height, self.spec.width):
             raise ProtocolError(f"a {frame.image.shape[1]}x{frame.image.shape[0]} frame from "
                                 f"{self.source_where}, the camera is {self.spec.width}x{self.spec.height}")
-        tracks = self.tracker.update(frame.image)
-        seen_tool = tracks.tool is not None and tracks.tool.ok
-        tool = tracks.tool.position_px if seen_tool else None
-        digest = frame.digest
-        # The tool is lost only where its tracker lost it; a partly hidden ball is still seen,
-        # with a lower quality and a larger noise.
-        target = tracks.target
-        self.frames.add(Seen(frame.seq, frame.capture_ns, tool, target.position_px, digest,
-                             tool_quality=tracks.tool.quality if seen_tool else 0.0,
-                             tool_noise_px=tracks.tool.noise_px if seen_tool else None,
-                             tool_bias_px=tracks.tool.bias_px if seen_tool else None,
-                             target_noise_px=target.noise_px, target_bias_px=target.bias_px))
-        self.noise.add(tracks.target)
+        seen, target = sight(self.tracker, frame)
+        self.frames.add(seen)
+        self.noise.add(target)
         self._judge()
 
     def _judge(self) -> None:

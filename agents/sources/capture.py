@@ -10,10 +10,12 @@ judged by `health.source_refusal`.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 
 import cv2
@@ -34,7 +36,24 @@ sooner, from the time of the last frame (`health.STALL_S`)."""
 REOPEN_S = 1.0
 """Between attempts to open a source that would not open or broke off."""
 LOW_DELAY = "fflags;nobuffer|flags;low_delay"
-"""FFmpeg options for live streams (no input buffering); a user's own setting wins."""
+"""FFmpeg options for live streams (no input buffering); a user's own setting wins. Never for
+files: with them this build's FFV1 decoder reads no frame of a file at all (measured)."""
+_OPTIONS = "OPENCV_FFMPEG_CAPTURE_OPTIONS"
+_options_lock = threading.Lock()  # the options are read from the environment at each open
+
+
+@contextlib.contextmanager
+def _ffmpeg_options(options: str | None) -> Iterator[None]:
+    """FFmpeg's capture options for one open (the environment is the only way in)."""
+    with _options_lock:
+        before = os.environ.get(_OPTIONS)
+        if options is not None and before is None:
+            os.environ[_OPTIONS] = options
+        try:
+            yield
+        finally:
+            if before is None:
+                os.environ.pop(_OPTIONS, None)
 
 
 class CaptureSource:
@@ -103,8 +122,6 @@ class CaptureSource:
                 return
 
     def _open(self) -> cv2.VideoCapture | None:
-        if self.kind is SourceKind.STREAM:
-            os.environ.setdefault("OPENCV_FFMPEG_CAPTURE_OPTIONS", LOW_DELAY)
         if self.kind is SourceKind.FILE and not os.path.isfile(self.target):
             self._set(error="no such file")
             return None
@@ -112,7 +129,8 @@ class CaptureSource:
         api = cv2.CAP_ANY if self.kind is SourceKind.DEVICE else cv2.CAP_FFMPEG
         params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, OPEN_TIMEOUT_MS,
                   cv2.CAP_PROP_READ_TIMEOUT_MSEC, READ_TIMEOUT_MS]
-        cap = cv2.VideoCapture(device, api, params)
+        with _ffmpeg_options(LOW_DELAY if self.kind is SourceKind.STREAM else None):
+            cap = cv2.VideoCapture(device, api, params)
         if not cap.isOpened():
             cap.release()
             self._set(error="OpenCV could not open it")
