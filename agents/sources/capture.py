@@ -135,7 +135,8 @@ class CaptureSource:
             cap.release()
             self._set(error="OpenCV could not open it")
             return None
-        self._set(opened_s=time.monotonic(), last_frame_s=None, error="")
+        # The last frame's time stays: a stream opened again but silent is still stalled.
+        self._set(opened_s=time.monotonic(), error="")
         log.info("source %s open (%s)", self.where, cap.getBackendName())
         return cap
 

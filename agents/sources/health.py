@@ -25,7 +25,7 @@ class SourceStatus:
     opened_s: float | None = None
     """When the source was last opened; None while it is not open."""
     last_frame_s: float | None = None
-    """When its newest frame arrived; None before the first since it opened."""
+    """When its newest frame arrived (kept when it is opened again); None before the first."""
     ended: bool = False
     """A file played to its end (a stream that breaks is reopened instead)."""
     frames: int = 0
