@@ -54,6 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
+    if args.cameras == "http" and scenario.backend != "pybullet":
+        raise ConfigError(f"--cameras http: scenario {scenario.name!r} renders no pictures "
+                          f"(backend {scenario.backend}); use a pybullet one")
     with contextlib.ExitStack() as registration:  # the cell stays registered until it ends
         return _run(args, scenario, registration)
 
@@ -101,9 +104,6 @@ def _over_http(scenario: Scenario) -> tuple[Scenario, list[str]]:
     from agents.cell.launcher import free_tcp_port
     from agents.sources.ip_cameras import served_over_http
 
-    if scenario.backend != "pybullet":
-        raise ConfigError(f"--cameras http: scenario {scenario.name!r} renders no pictures "
-                          f"(backend {scenario.backend}); use a pybullet one")
     port = free_tcp_port()
     served = served_over_http(scenario, port)
     for c in served.cameras:

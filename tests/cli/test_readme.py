@@ -112,6 +112,14 @@ NOT_RUN: dict[str, str] = {
     "netfusion manager --zenoh-config DIR/manager.json5 --scenario S": SECURE_CELL,
     "netfusion record --zenoh-config DIR/recorder.json5 --out rec.mcap": SECURE_CELL,
     "netfusion inject --zenoh-config DIR/inject.json5 cam0 noisy": SECURE_CELL,
+    "netfusion up pybullet --cameras http": "a whole rendered cell; tests/agents/cell/test_camera_sources.py "
+                                            "runs the same cell (run_cell with the scenario and sim "
+                                            "flags `--cameras http` gives), faults and all",
+    "netfusion sim --http-cameras '[PORT]'": "a synopsis; the cell of `up --cameras http` starts it",
+    "netfusion sensor CAMERA --source URL": "a synopsis; test_camera_sources.py starts units so",
+    "netfusion sensor cam0 --source rtsp://192.0.2.10/stream1 --scenario my_cell.yaml --connect "
+    "tcp/ROUTER:7447": "needs a real camera and the user's scenario",
+    "python bench/bench_sources.py": "a benchmark of four rendered cells (bench/README.md)",
 }
 
 
