@@ -22,6 +22,7 @@ from agents.io.runtime import AgentIO, Request
 from agents.io.zenoh_session import NetworkConfig, open_session
 from agents.sources.choose import make_source
 from agents.sources.frame import Frame, FrameSource
+from agents.sources.health import STALL_S
 from agents.sources.sight import sight
 from agents.vision.frames import (
     FROZEN_INPUT,
@@ -69,11 +70,12 @@ class SensorAgent:
     """Moves messages between Zenoh and one camera's frames, tracker and contract state."""
 
     def __init__(self, io: AgentIO, spec: CameraSpec, tracking: TrackingSpec | None = None,
-                 source: str | None = None) -> None:
+                 source: str | None = None, stall_s: float | None = None) -> None:
         """`tracking` None: the unit gets feature frames; else it tracks in images from `source`
         (a URL, device, file or 'zenoh'; None: the camera spec's, by default the sim's frames)."""
         self.io, self.spec, self.tracking = io, spec, tracking
         self.source_text = source if source is not None else spec.source
+        self.stall_s = STALL_S if stall_s is None else stall_s
         self.source: FrameSource | None = None
         self.source_fault: str | None = None  # the last source refusal logged
         self.stopping = threading.Event()
@@ -99,7 +101,8 @@ class SensorAgent:
             self.io.subscribe(k.cam_features(self.spec.id), FeatureFrame, self.on_features)
         else:
             self.source = make_source(self.source_text, session=self.io.session,
-                                      frame_key=k.cam_frame(self.spec.id), camera_id=self.spec.id)
+                                      frame_key=k.cam_frame(self.spec.id), camera_id=self.spec.id,
+                                      stall_s=self.stall_s)
             self.io.log.info("frames from %s", self.source.where)
             self.source.start()
             self.imager.start()
@@ -382,12 +385,13 @@ def run_sensor(
     unit_id: str,
     tracking: TrackingSpec | None = None,
     source: str | None = None,
+    stall_s: float | None = None,
 ) -> int:
     """Serve one camera until `stop` is set; with `tracking` the unit tracks in images from
     `source` (None: the camera spec's)."""
     with open_session(net) as session:
         io = AgentIO(session, net.keys, "sensor", unit_id)
-        agent = SensorAgent(io, spec, tracking, source)
+        agent = SensorAgent(io, spec, tracking, source, stall_s)
         agent.start()
         try:
             stop.wait()

@@ -49,7 +49,10 @@ def one_cell(path: str, run_dir: Path) -> tuple[CellOutcome, list[float]]:
     if path == "http":
         port = free_tcp_port()
         scenario, sim_args = served_over_http(scenario, port), ["--http-cameras", str(port)]
-    out = run_cell(scenario, run_dir, sim_args=sim_args)
+    # A port and key root of its own: a stray agent of another cell on this machine (one that
+    # found the default port) must not join this one.
+    out = run_cell(scenario, run_dir, port=free_tcp_port(), root=f"bench{os.getpid()}",
+                   sim_args=sim_args)
     return out, step_intervals_ms(Path(out.recording)) if out.recording else []
 
 

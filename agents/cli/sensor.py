@@ -19,6 +19,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="where the pictures come from, overriding the scenario's camera: an http:// (MJPEG) "
         "or rtsp:// URL, a device (0, /dev/video0), a video file, or 'zenoh' (the sim's frames)",
     )
+    parser.add_argument(
+        "--stall-s", type=float, default=None, metavar="S",
+        help="an OpenCV source silent this long is stalled: the unit refuses work (default 2; "
+        "give more to a camera slower than 2 frames per second)",
+    )
     add_wait_argument(parser)
     add_network_arguments(parser)
 
@@ -32,6 +37,8 @@ def run(args: argparse.Namespace) -> int:
     specs = {c.id: c for c in scenario.cameras}
     if args.camera not in specs:
         raise ConfigError(f"scenario {scenario.name!r} has no camera {args.camera!r} (has {sorted(specs)})")
+    if args.stall_s is not None and not 0 < args.stall_s < float("inf"):
+        raise ConfigError(f"--stall-s {args.stall_s}: give a positive number of seconds")
     rendered = scenario.backend == "pybullet"
     if args.source is not None and not rendered and source_kind(args.source) is not SourceKind.ZENOH:
         raise ConfigError(f"--source {args.source}: the {scenario.backend} sim's cameras give tracked "
@@ -44,4 +51,5 @@ def run(args: argparse.Namespace) -> int:
         unit_id=args.id or f"unit-{args.camera}",
         tracking=scenario.tracking if rendered else None,
         source=args.source,
+        stall_s=args.stall_s,
     )
