@@ -162,3 +162,8 @@ class Keys:
         if found is None or found[0] != "alive":
             raise ProtocolError(f"{key!r} is not a liveliness key under {self.root!r}")
         return found[1]["role"], found[1]["id"]
+
+
+def default_unit_id(camera: str) -> str:
+    """The id of the sensor unit that watches `camera`, unless it is given another."""
+    return check_id(f"unit-{camera}", "unit id")

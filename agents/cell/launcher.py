@@ -6,6 +6,7 @@ and tracked by PID; every one is signalled by its PID alone.
 
 from __future__ import annotations
 
+import argparse
 import os
 import signal
 import socket
@@ -16,9 +17,12 @@ import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Self
+from typing import IO, TYPE_CHECKING, Self
 
 from agents.io.zenoh_session import NetworkConfig
+
+if TYPE_CHECKING:
+    from agents.cell.security import Profile
 
 _PROJECT_ROOT = Path(__file__).resolve().parents[2]
 """Folder holding the top-level packages, put on the children's PYTHONPATH."""
@@ -249,7 +253,8 @@ class Cell(Processes):
     Agents learn the router's endpoint and the key root from the environment
     (`NETFUSION_CONNECT`, `NETFUSION_ROOT`); flags in their argv still win. Leaving the
     `with` block, also on an exception, SIGTERMs every process (agents first, router last),
-    waits `grace_s` and SIGKILLs what is left.
+    waits `grace_s` and SIGKILLs what is left. With a secure `profile` (written for this port),
+    every process is started with its own identity's Zenoh file, and `net` is the watcher's.
     """
 
     ROUTER = "router"
@@ -264,6 +269,7 @@ class Cell(Processes):
         env: Mapping[str, str] | None = None,
         router_timeout_s: float = 15.0,
         grace_s: float = 5.0,
+        profile: Profile | None = None,
     ) -> None:
         self.port = free_tcp_port() if port is None else port
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
@@ -271,6 +277,13 @@ class Cell(Processes):
         super().__init__(
             env={**(env or {}), **network_environment(self.net)}, log_dir=log_dir, grace_s=grace_s
         )
+        self.profile = profile
+        if profile is not None:
+            from agents.io.zenoh_session import network_from_args
+
+            watch = argparse.Namespace(zenoh_config=profile.role("watch"), wait=None)
+            self.net = network_from_args(watch, discover=False)
+            self.endpoint = self.net.connect[0]
         self._agents = dict(agents or {})
         self._router_timeout_s = router_timeout_s
 
@@ -290,6 +303,12 @@ class Cell(Processes):
             self.__exit__(None, None, None)
             raise
         return self
+
+    def start(self, name: str, argv: Sequence[str]) -> subprocess.Popen[bytes]:
+        """As `Processes.start`; in a secure cell with `name`'s own Zenoh file."""
+        if self.profile is not None:
+            argv = [*argv, "--zenoh-config", str(self.profile.of_process(name, list(argv)))]
+        return super().start(name, argv)
 
     def close(self, last: Sequence[str] = ()) -> None:
         """End every process, agents before the router (idempotent)."""

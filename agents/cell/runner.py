@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import yaml
@@ -27,8 +28,12 @@ from agents.manager_agent import TaskSetUp
 from protocol import FusionStep, TaskResult, Telemetry, Truth
 from protocol.base import ProtocolError
 from protocol.codec import decode
+from protocol.keys import default_unit_id
 from sim.rigs import concrete
 from sim.scenario import Scenario
+
+if TYPE_CHECKING:
+    from agents.cell.security import Profile
 
 DEFAULT_PORT = 7447
 RESULT_GRACE_S = 2.0
@@ -177,6 +182,20 @@ def pick_port(port: int | None, claimed: Collection[int] = ()) -> int:
     return free_tcp_port()
 
 
+SECURE_PROFILE_DIR = "profile"
+"""In the run folder of a secure cell: its profile (TLS certificates, credentials, access control)."""
+
+
+def secure_profile(scenario: Scenario, run_dir: Path, root: str, port: int) -> Profile:
+    """A fresh secure profile for this cell on loopback: mutual TLS, one identity per role and
+    one per sensor unit, deny-by-default access control generated for the cell's keys."""
+    from agents.cell.security import ProfileOptions, write_profile
+
+    units = tuple(default_unit_id(cam.id) for cam in scenario.cameras)
+    opts = ProfileOptions(root=root, port=port, tls=True, mutual=True, units=units)
+    return write_profile(run_dir / SECURE_PROFILE_DIR, opts, overwrite=True)
+
+
 def run_cell(
     scenario: Scenario,
     run_dir: Path,
@@ -188,12 +207,14 @@ def run_cell(
     on_telemetry: Callable[[Telemetry], None] | None = None,
     during: Callable[[Cell, Watcher], None] | None = None,
     task_id: str | None = None,
+    secure: bool = False,
 ) -> CellOutcome:
     """Start router, recorder, sim, one sensor unit per camera and the manager (its task
     `task_id`, else the manager's default); wait for the task's result; end every process (the
-    recorder last, so the recording is complete)."""
+    recorder last, so the recording is complete). `secure`: on a fresh secure profile written
+    into the run folder (see `secure_profile`)."""
     watcher = Watcher(on_telemetry)
-    with _StandingCell(scenario, run_dir, port=port, root=root, record=record,
+    with _StandingCell(scenario, run_dir, port=port, root=root, record=record, secure=secure,
                        watch=(watcher.sample, watcher.presence, watcher.alive)) as cell:
         cell.start_manager(["--scenario", cell.scenario_file, *(["--task", task_id] if task_id else [])])
         if during is not None:
@@ -254,7 +275,8 @@ class _StandingCell:
     subscriptions; `stop` ends the manager, the agents, then the recorder."""
 
     def __init__(self, scenario: Scenario, run_dir: Path, *, port: int | None, root: str,
-                 record: bool, watch: tuple[Callable, Callable, set[str]]) -> None:
+                 record: bool, watch: tuple[Callable, Callable, set[str]],
+                 secure: bool = False) -> None:
         # One cell, one rig: random views are drawn from the scenario's seed and written into the
         # run's scenario as concrete cameras, so the run repeats from its folder.
         self.scenario = concrete(scenario)
@@ -263,11 +285,15 @@ class _StandingCell:
         self.exit_codes: dict[str, int | None] = {}
         self.crashed: list[str] = []
         self.t0 = time.monotonic()
+        self.secure = secure
 
     def __enter__(self) -> _StandingCell:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.scenario_file = str(write_scenario(self.scenario, self.run_dir))
-        self._cell = Cell({}, root=self.root, port=pick_port(self.port), log_dir=self.run_dir / "logs")
+        port = pick_port(self.port)
+        profile = secure_profile(self.scenario, self.run_dir, self.root, port) if self.secure else None
+        self._cell = Cell({}, root=self.root, port=port, log_dir=self.run_dir / "logs",
+                          profile=profile)
         self.cell = self._cell.__enter__()
         try:
             self._start()

@@ -25,83 +25,112 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from agents.io.zenoh_session import ROOT_METADATA_KEY
 from netfusion.errors import ConfigError
 from protocol.base import ProtocolError
-from protocol.keys import Keys
+from protocol.key_rules import RULES, key_expr
+from protocol.keys import Keys, check_id, default_unit_id
 
-ROLES: tuple[str, ...] = ("manager", "sensor", "sim", "recorder", "inject")
-"""One Zenoh identity (user name, and certificate common name with mutual TLS) per role."""
+ROLES: tuple[str, ...] = ("manager", "sensor", "sim", "recorder", "inject", "watch")
+"""One Zenoh identity (user name, and certificate common name with mutual TLS) per role; with
+units named, each unit has its own identity instead of the shared `sensor` one. `watch` hears
+truth, telemetry, results and presence: whoever watches the cell's task (`netfusion up`)."""
 
 ROUTER_FILE = "router.json5"
 CREDENTIALS_FILE = "credentials.txt"
 CA_FILE = "ca.pem"
 _CERT_DAYS = 365
+UNIT_PREFIX = "sensor."
+"""A unit's identity is this prefix and its unit id (so that no unit id can name a role)."""
 
 # Message kinds of Zenoh's access control, grouped by what an agent does with a key.
-_PUBLISH = {"ingress": ["put"]}
-_SUBSCRIBE = {"ingress": ["declare_subscriber"], "egress": ["put"]}
-_ASK = {"ingress": ["query"], "egress": ["reply", "declare_queryable"]}
-_SERVE = {"ingress": ["declare_queryable", "reply"], "egress": ["query"]}
-_TOKEN = {"ingress": ["liveliness_token"]}
-_WATCH = {
-    "ingress": ["declare_liveliness_subscriber", "liveliness_query"],
-    "egress": ["liveliness_token", "reply"],
+_FLOWS: dict[str, dict[str, list[str]]] = {
+    "publish": {"ingress": ["put"]},
+    "subscribe": {"ingress": ["declare_subscriber"], "egress": ["put"]},
+    "ask": {"ingress": ["query"], "egress": ["reply", "declare_queryable"]},
+    "serve": {"ingress": ["declare_queryable", "reply"]},
+    # A query for every unit (`sensor/*/cfp`) is within no one unit's key: each unit hears
+    # queries on the whole pattern and may declare and answer on its own key only.
+    "hear": {"egress": ["query"]},
+    "token": {"ingress": ["liveliness_token"]},
+    "watch": {
+        "ingress": ["declare_liveliness_subscriber", "liveliness_query"],
+        "egress": ["liveliness_token", "reply"],
+    },
 }
-# inject waits until its publisher matches a subscriber, which it learns from the declaration
-_PUBLISH_MATCHED = {"ingress": ["put"], "egress": ["declare_subscriber"]}
+_TOKENS = ("manager", "sensor", "sim", "recorder")
+"""Roles whose agents declare a liveliness token (alive/<role>/<id>)."""
+_WATCHES: dict[str, tuple[str, ...]] = {
+    "manager": ("sensor",),  # who can bid
+    "sensor": ("manager",),  # a unit drops a contract whose manager is gone
+    "sim": ("manager",),  # the robot obeys the manager that is alive (see the sim agent)
+    "recorder": ("**",),
+    "watch": ("**",),
+}
 
 
-def _grants(keys: Keys) -> dict[str, list[tuple[dict[str, list[str]], list[str]]]]:
-    """What each role may do on which keys; everything else is denied by the router."""
-    r = keys.root
-    sensor_services = [f"{r}/sensor/*/{s}" for s in ("cfp", "contract", "measure", "describe")]
-    robot = [f"{r}/robot/move", f"{r}/robot/insert"]
-    return {
-        "manager": [
-            (_ASK, sensor_services + robot),
-            (_PUBLISH, [f"{r}/manager/**", f"{r}/log/**"]),
-            (_TOKEN, [f"{r}/alive/manager/*"]),
-            (_WATCH, [f"{r}/alive/sensor/*"]),
-        ],
-        "sensor": [
-            (_SERVE, [*sensor_services, f"{r}/sensor/*/fault"]),
-            (_SUBSCRIBE, [f"{r}/cam/*/frame", f"{r}/cam/*/features", f"{r}/sensor/*/fault"]),
-            (_TOKEN, [f"{r}/alive/sensor/*"]),
-            (_WATCH, [f"{r}/alive/manager/*"]),
-        ],
-        "sim": [
-            (_SERVE, [*robot, f"{r}/cam/*/fault"]),
-            (_SUBSCRIBE, [f"{r}/cam/*/fault"]),
-            (_PUBLISH, [f"{r}/cam/*/frame", f"{r}/cam/*/features", f"{r}/sim/truth"]),
-            (_TOKEN, [f"{r}/alive/sim/*"]),
-        ],
-        "recorder": [
-            (_SUBSCRIBE, [f"{r}/**"]),
-            (_PUBLISH, [f"{r}/log/**"]),
-            (_TOKEN, [f"{r}/alive/recorder/*"]),
-            (_WATCH, [f"{r}/alive/**"]),
-        ],
-        # A fault is a confirmed exchange (the target answers applied or refused); the asker
-        # publishes the exchange as a QueryLog so that the recording holds it.
-        "inject": [
-            (_ASK, [f"{r}/cam/*/fault", f"{r}/sensor/*/fault"]),
-            (_PUBLISH, [f"{r}/log/*/fault"]),
-        ],
-    }
+def unit_identity(unit_id: str) -> str:
+    """The identity (user name, certificate common name) of sensor unit `unit_id`."""
+    return UNIT_PREFIX + check_id(unit_id, "unit id")
 
 
-def access_control(keys: Keys, *, by_certificate: bool = False) -> dict[str, Any]:
-    """The router's `access_control` section: deny by default, allow each role its grants.
+def role_of(identity: str) -> tuple[str, str | None]:
+    """(role, unit id or None) of an identity."""
+    if identity.startswith(UNIT_PREFIX):
+        return "sensor", identity[len(UNIT_PREFIX):]
+    return identity, None
 
-    A subject is a role's user name; with `by_certificate` it must also present a client
-    certificate whose common name is the role (both must match).
+
+def _grants(keys: Keys, identity: str) -> dict[str, list[str]]:
+    """What one identity may do (flow name -> key expressions), derived from the key rules:
+    the speaking side of a key named after its speaker is that one agent's key only."""
+    role, unit = role_of(identity)
+    own = {} if unit is None else {"id": unit}
+    grants: dict[str, list[str]] = {}
+
+    def grant(flow: str, expr: str) -> None:
+        grants.setdefault(flow, [])
+        if expr not in grants[flow]:
+            grants[flow].append(expr)
+
+    for name, rule in RULES.items():
+        if role in rule.senders:
+            grant("ask" if rule.queried else "publish",
+                  key_expr(keys, name, **(own if rule.own == "sender" else {})))
+        if role == rule.replier:
+            grant("serve", key_expr(keys, name, **(own if rule.own == "replier" else {})))
+            grant("hear", key_expr(keys, name))
+        if role in rule.readers:  # a unit hears its own fault key only
+            grant("subscribe", key_expr(keys, name, **(own if rule.own else {})))
+    if role == "recorder":
+        grant("subscribe", keys.everything())
+    if role in _TOKENS:
+        grant("token", keys.alive(role, unit) if unit else f"{keys.root}/alive/{role}/*")
+    for watched in _WATCHES.get(role, ()):
+        grant("watch", keys.alive_all() if watched == "**" else keys.alive_role(watched))
+    return grants
+
+
+def identities(opts: ProfileOptions) -> tuple[str, ...]:
+    """Every identity of a profile: the roles, with one per named unit instead of `sensor`."""
+    if not opts.units:
+        return ROLES
+    return (*(r for r in ROLES if r != "sensor"), *(unit_identity(u) for u in opts.units))
+
+
+def access_control(
+    keys: Keys, *, by_certificate: bool = False, units: tuple[str, ...] = ()
+) -> dict[str, Any]:
+    """The router's `access_control` section: deny by default, allow each identity its grants.
+
+    A subject is an identity's user name; with `by_certificate` it must also present a client
+    certificate whose common name is the identity (both must match).
     """
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
-    for role, grants in _grants(keys).items():
+    for identity in identities(ProfileOptions(root=keys.root, units=units)):
         ids = []
-        for n, (flows, key_exprs) in enumerate(grants):
-            for flow, messages in flows.items():
-                rule_id = f"{role}-{n}-{flow}"
+        for flow_name, key_exprs in _grants(keys, identity).items():
+            for flow, messages in _FLOWS[flow_name].items():
+                rule_id = f"{identity}-{flow_name}-{flow}"
                 ids.append(rule_id)
                 rules.append(
                     {
@@ -112,17 +141,37 @@ def access_control(keys: Keys, *, by_certificate: bool = False) -> dict[str, Any
                         "key_exprs": key_exprs,
                     }
                 )
-        subject: dict[str, Any] = {"id": role, "usernames": [role]}
+        subject: dict[str, Any] = {"id": identity, "usernames": [identity]}
         if by_certificate:
-            subject["cert_common_names"] = [role]
+            subject["cert_common_names"] = [identity]
         subjects.append(subject)
-        policies.append({"id": role, "rules": ids, "subjects": [role]})
+        policies.append({"id": identity, "rules": ids, "subjects": [identity]})
     return {
         "enabled": True,
         "default_permission": "deny",
         "rules": rules,
         "subjects": subjects,
         "policies": policies,
+    }
+
+
+def traffic_limits(keys: Keys) -> dict[str, Any]:
+    """The router's own size limits (`low_pass_filter`), from the key rules: a message over its
+    key's size is dropped at the router, before any agent sees it."""
+    by_size: dict[int, list[str]] = {}
+    for name, rule in RULES.items():
+        by_size.setdefault(rule.max_bytes, []).append(key_expr(keys, name))
+    return {
+        "low_pass_filter": [
+            {
+                "id": f"size-{size}",
+                "flows": ["ingress"],
+                "messages": ["put", "query", "reply"],
+                "key_exprs": exprs,
+                "size_limit": size,
+            }
+            for size, exprs in sorted(by_size.items())
+        ]
     }
 
 
@@ -146,12 +195,18 @@ class ProfileOptions:
     mutual: bool = False
     bind: str | None = None
     """Address the router listens on (default `host`); e.g. 0.0.0.0 behind a NAT."""
+    units: tuple[str, ...] = ()
+    """Sensor units that get an identity each (none: one `sensor` identity for every unit)."""
 
     def __post_init__(self) -> None:
         try:
             Keys(self.root)  # a bad root is refused before anything is written
+            for unit in self.units:
+                check_id(unit, "unit id")
         except ProtocolError as exc:
             raise ConfigError(str(exc)) from None
+        if len(set(self.units)) != len(self.units):
+            raise ConfigError(f"a unit is named twice in {', '.join(self.units)}")
         if self.mutual and not self.tls:
             raise ConfigError("--mutual needs --tls")
         if not 0 < self.port < 65536:
@@ -191,13 +246,16 @@ def role_config(
 def router_zenoh_config(
     opts: ProfileOptions, credentials_file: Path, tls: TlsFiles | None
 ) -> dict[str, Any]:
-    """The router's Zenoh configuration: credentials dictionary, access control, TLS."""
+    """The router's Zenoh configuration: credentials dictionary, access control, size limits,
+    TLS."""
+    keys = Keys(opts.root)
     config: dict[str, Any] = {
         "mode": "router",
         "listen": {"endpoints": [opts.endpoint(opts.bind or opts.host)]},
         "metadata": {ROOT_METADATA_KEY: opts.root},
         "transport": {"auth": {"usrpwd": {"dictionary_file": str(credentials_file)}}},
-        "access_control": access_control(Keys(opts.root), by_certificate=opts.mutual),
+        "access_control": access_control(keys, by_certificate=opts.mutual, units=opts.units),
+        **traffic_limits(keys),
     }
     if tls is not None:
         config["transport"]["link"] = {
@@ -308,35 +366,64 @@ class Profile:
     router: Path
     credentials: Path
     roles: dict[str, Path] = field(default_factory=dict)
+    """Identity -> its Zenoh file: one per role, and one per unit when units are named."""
 
     def role(self, role: str) -> Path:
-        """The Zenoh file to start a process of `role` with (`--zenoh-config`)."""
+        """The Zenoh file to start a process of `role` (or identity) with (`--zenoh-config`)."""
         if role not in self.roles:
             raise ConfigError(f"no role {role!r}: use one of {', '.join(self.roles)}")
         return self.roles[role]
 
+    def unit(self, unit_id: str) -> Path:
+        """The Zenoh file of sensor unit `unit_id`: its own, else the shared `sensor` one."""
+        own = self.roles.get(unit_identity(unit_id))
+        return own if own is not None else self.role("sensor")
 
-def profile_paths(folder: Path) -> Profile:
+    def of_process(self, name: str, argv: list[str] | tuple[str, ...] = ()) -> Path:
+        """The Zenoh file of a cell's process by the name the launcher gives it: `router`,
+        `recorder`, `sim`, `manager`, `watch`, or `sensor-CAMERA` (its unit: `--id` in `argv`,
+        else the camera's default unit)."""
+        if name == "router":
+            return self.router
+        if name.startswith("sensor-"):
+            given = list(argv)
+            unit = given[given.index("--id") + 1] if "--id" in given[:-1] else None
+            return self.unit(unit or default_unit_id(name.removeprefix("sensor-")))
+        return self.role(name)
+
+
+def profile_paths(folder: Path, units: tuple[str, ...] = ()) -> Profile:
     """The file layout of a profile in `folder` (whether or not it is written yet)."""
     folder = folder.resolve()
     return Profile(
         folder=folder,
         router=folder / ROUTER_FILE,
         credentials=folder / CREDENTIALS_FILE,
-        roles={role: folder / f"{role}.json5" for role in ROLES},
+        roles={who: folder / f"{who}.json5" for who in identities(ProfileOptions(units=units))},
     )
+
+
+def read_profile(folder: Path) -> Profile:
+    """A written profile, with the identities it holds (ConfigError if it has no router file)."""
+    folder = folder.resolve()
+    if not (folder / ROUTER_FILE).is_file():
+        raise ConfigError(f"{folder}: no {ROUTER_FILE} (write one with `netfusion secure init`)")
+    users = [line.split(":", 1)[0] for line in
+             (folder / CREDENTIALS_FILE).read_text().splitlines() if line]
+    units = tuple(u for who in users if (u := role_of(who)[1]) is not None)
+    return profile_paths(folder, units)
 
 
 def write_profile(folder: Path, opts: ProfileOptions, *, overwrite: bool = False) -> Profile:
     """Make fresh passwords (and certificates with TLS) and write every configuration file."""
-    paths = profile_paths(folder)
+    paths = profile_paths(folder, opts.units)
     if paths.router.exists() and not overwrite:
         raise ConfigError(f"{paths.router} exists: pass --overwrite to replace the profile")
     try:
         paths.folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"cannot create {paths.folder}: {exc.strerror}") from None
-    passwords = {role: secrets.token_urlsafe(24) for role in ROLES}
+    passwords = {who: secrets.token_urlsafe(24) for who in paths.roles}
     _write_private(
         paths.credentials, "".join(f"{r}:{p}\n" for r, p in passwords.items()).encode()
     )
@@ -365,7 +452,7 @@ def _write_certificates(
     )
     router = _write_pair(folder, "router", router_cert, router_key)
     roles: dict[str, TlsFiles] = {}
-    for role in ROLES:
+    for role in identities(opts):
         if opts.mutual:
             key = _new_key()
             cert = _certificate(role, key, issuer, usage=ExtendedKeyUsageOID.CLIENT_AUTH)
@@ -391,6 +478,8 @@ def cell_commands(
         commands["recorder"] = ["record", "--out", str(recording), "--overwrite", *role("recorder")]
     commands["sim"] = ["sim", "--scenario", scenario, *role("sim")]
     for cam in cameras:
-        commands[f"sensor-{cam}"] = ["sensor", cam, "--scenario", scenario, *role("sensor")]
+        sensor = f"sensor-{cam}"
+        commands[sensor] = ["sensor", cam, "--scenario", scenario,
+                            "--zenoh-config", str(profile.of_process(sensor))]
     commands["manager"] = ["manager", "--scenario", scenario, *role("manager")]
     return commands

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from netfusion.errors import ConfigError
+from protocol.keys import default_unit_id
 from sim.scenario import load_scenario
 
 
@@ -31,6 +32,6 @@ def run(args: argparse.Namespace) -> int:
         specs[args.camera],
         network_from_args(args),
         stop,
-        unit_id=args.id or f"unit-{args.camera}",
+        unit_id=args.id or default_unit_id(args.camera),
         tracking=scenario.tracking if scenario.backend == "pybullet" else None,
     )

@@ -43,6 +43,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-record", action="store_true", help="do not record to MCAP")
     parser.add_argument("--timeout", type=float, metavar="S", help="give up after S seconds")
     parser.add_argument("--quiet", action="store_true", help="no progress line")
+    parser.add_argument(
+        "--secure",
+        action="store_true",
+        help="run on a fresh secure profile written into the run folder (mutual TLS, an identity "
+        "per role and per sensor unit, deny-by-default access control); other verbs join the "
+        "cell with --zenoh-config RUN/profile/ROLE.json5",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -52,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _claim(
-    port: int | None, root: str, run_dir: Path, registration: contextlib.ExitStack
+    port: int | None, root: str, run_dir: Path, registration: contextlib.ExitStack,
+    scheme: str = "tcp",
 ) -> CellEntry:
     """Pick the router's port and register the cell under the registry's lock, so that two
     cells started at once never pick the same port (the first router may not listen yet)."""
@@ -70,7 +78,7 @@ def _claim(
     def entry(claimed: set[int]) -> CellEntry:
         chosen = pick_port(port, claimed)
         return CellEntry(
-            endpoint=f"tcp/127.0.0.1:{chosen}",
+            endpoint=f"{scheme}/127.0.0.1:{chosen}",
             root=root,
             pid=os.getpid(),
             started=time.time(),
@@ -108,7 +116,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.
         est = "-" if t.distance_mm is None else f"{t.distance_mm:.1f}±{t.distance_sigma_mm or 0:.1f} mm"
         bar.set_postfix_str(f"{t.phase} est {est} contractors {','.join(t.contractors)}")
 
-    cell = _claim(args.port, args.root, run_dir, registration)
+    cell = _claim(args.port, args.root, run_dir, registration, "tls" if args.secure else "tcp")
     print(f"netfusion up: router {cell.endpoint}, root {args.root!r}", flush=True)
     scenario = concrete(scenario)  # random views: one rig, drawn from the scenario's seed
     print(f"netfusion up: scenario {scenario.name!r}, {len(scenario.cameras)} cameras, run folder {run_dir}")
@@ -121,6 +129,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.
             record=not args.no_record,
             timeout_s=args.timeout,
             on_telemetry=show,
+            secure=args.secure,
         )
     finally:
         bar.close()

@@ -12,9 +12,11 @@ from typing import Any, TypeVar
 
 import zenoh
 
+from agents.io.bounded import worth_logging
 from agents.io.clock import steady_ns
 from protocol import Keys, Message, ProtocolError, QueryLog, QueryReply, Stamper
 from protocol.codec import decode, encode, payload_as_json
+from protocol.key_rules import RateGate, refusal, size_refusal
 
 M = TypeVar("M", bound=Message)
 
@@ -46,6 +48,8 @@ class AgentIO:
         self.stamper = Stamper(agent_id)
         self.log = logging.getLogger(f"netfusion.{role}.{agent_id}")
         self.rejected = 0
+        self.refused = 0  # of those, the ones off their key's rules (see `admit`, `decode_why`)
+        self.gate = RateGate(keys)
         self.unsent = 0  # own messages that could not be built or encoded (see `publish`)
         self._lock = threading.Lock()
         self._declared: list[Any] = []
@@ -79,22 +83,54 @@ class AgentIO:
         return msg
 
     # --- incoming ---------------------------------------------------------------------------
-    def decode(self, payload: zenoh.ZBytes | bytes | None, expected: Any, where: str) -> Any:
+    def decode(
+        self, payload: zenoh.ZBytes | bytes | None, expected: Any, where: str, *, reply: bool = False
+    ) -> Any:
         """The message (of a type in `expected`), or None after logging and counting why not."""
-        return self.decode_why(payload, expected, where)[0]
+        return self.decode_why(payload, expected, where, reply=reply)[0]
 
     def decode_why(
-        self, payload: zenoh.ZBytes | bytes | None, expected: Any, where: str
+        self, payload: zenoh.ZBytes | bytes | None, expected: Any, where: str, *, reply: bool = False
     ) -> tuple[Any, str]:
-        """(message, "") or, after logging and counting the rejection, (None, its reason)."""
+        """(message, "") or, after logging and counting the rejection, (None, its reason).
+
+        `where` is the concrete key the message came on: besides decoding, it must be within the
+        key's rate and size, and of a kind (and, on a key named after its speaker, from a sender)
+        that the key admits (protocol.key_rules); `reply` says it answers a query on that key."""
+        raw = payload if isinstance(payload, bytes) else (payload.to_bytes() if payload else b"")
+        if why := self.admit(where, len(raw)):
+            return None, why
         try:
-            raw = payload if isinstance(payload, bytes) else (payload.to_bytes() if payload else b"")
-            return decode(raw, expected), ""
+            msg = decode(raw, expected)
         except ProtocolError as e:
             with self._lock:
                 self.rejected += 1
             self.log.warning("rejected message on %s: %s", where, e.reason)
             return None, e.reason
+        if why := refusal(self.keys, where, msg.kind, msg.sender, reply=reply):
+            self._refuse(where, why)
+            return None, why
+        return msg, ""
+
+    def admit(self, where: str, size: int) -> str:
+        """'' if a payload of `size` bytes on key `where` is within the key's rate and size;
+        else, after logging and counting it, why not (a flood is logged sparsely)."""
+        with self._lock:
+            why = self.gate.admit(where, time.monotonic())
+        if why:
+            self._refuse(where, why, sparse=True)
+            return why
+        if why := size_refusal(self.keys, where, size):
+            self._refuse(where, why)
+        return why
+
+    def _refuse(self, where: str, why: str, *, sparse: bool = False) -> None:
+        with self._lock:
+            self.rejected += 1  # a refused message is a rejected one, told apart in `refused`
+            self.refused += 1
+            count = self.refused
+        if not sparse or worth_logging(count):
+            self.log.warning("refused message on %s: %s (%d refused)", where, why, count)
 
     def declare(self, entity: Any) -> Any:
         self._declared.append(entity)
@@ -115,9 +151,13 @@ class AgentIO:
         def on_query(query: zenoh.Query) -> None:
             request = Request(query, key)
             if cls is None:
+                if why := self.admit(key, 0):
+                    query.reply_err(f"refused: {why}".encode())
+                    return
                 _guarded(self.log, handle, request, None)
                 return
-            msg, why = self.decode_why(query.payload, cls, str(query.key_expr))
+            # judged on the queryable's own key: the query's may be a wildcard (`sensor/*/cfp`)
+            msg, why = self.decode_why(query.payload, cls, key)
             if msg is None:
                 # the querier learns why, so a bad client can be fixed from its own side
                 query.reply_err(f"rejected: {why}".encode())
@@ -168,7 +208,7 @@ class AgentIO:
                 raw = sample.payload.to_bytes()
                 where = str(reply.ok.key_expr) if reply.ok is not None else key
                 log.append(QueryReply(key=where, ok=reply.ok is not None, payload=payload_as_json(raw)))
-                if reply.ok is not None and (msg := self.decode(raw, replies, where)) is not None:
+                if reply.ok is not None and (msg := self.decode(raw, replies, where, reply=True)) is not None:
                     got.append((where, msg, arrived))
             self._log_query(key, payload, log, (time.perf_counter() - t0) * 1e3, topic)
             answers.append(got)

@@ -396,10 +396,10 @@ class CellEntry(BaseModel):
 
     @property
     def port(self) -> int | None:
-        """The TCP port of `endpoint`, if it is a tcp endpoint."""
+        """The TCP port of `endpoint`, if it is a tcp (or tls, over tcp) endpoint."""
         proto, _, address = self.endpoint.partition("/")
         port = address.rpartition(":")[2]
-        return int(port) if proto == "tcp" and port.isdigit() else None
+        return int(port) if proto in ("tcp", "tls") and port.isdigit() else None
 
 
 def choose_cell(
