@@ -6,9 +6,9 @@ All decisions are made by pure parts: `FusionServo` (test moves, fusion, termina
 
 from __future__ import annotations
 
+import secrets
 import threading
 import time
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -140,7 +140,9 @@ class ManagerAgent:
         self.last_command = ""  # the last command the robot executed: it keys the ground truth
         # Drawn per run: a restarted manager of the same id must not send a command id the sim
         # has executed already (it would answer the old move's result without moving).
-        self.run_id = uuid.uuid4().hex[:8]
+        # 64 random bits in every command id: an intruder cannot guess one to replay, nor make
+        # the sim answer it from its retry memory instead of the manager's own
+        self.run_id = secrets.token_hex(8)
         self.called: set[str] = set()  # units that bid at some call for proposals
         # Windows, not lists: a peer that makes events (refusals, bad replies) cannot make the
         # Telemetry or the TaskResult grow past what the codec sends; the drops are counted.

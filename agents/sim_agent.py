@@ -7,15 +7,19 @@ truth goes on its own key (`sim/truth`), for evaluation and recording only.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections.abc import Callable
 from typing import Any
 
+import zenoh
+
 from agents.io.bounded import DropOldest, worth_logging
 from agents.io.clock import steady_ns
 from agents.io.runtime import AgentIO, Request
 from agents.io.zenoh_session import NetworkConfig, open_session
+from agents.robot_guard import RobotGuard
 from protocol import (
     CameraFault,
     FaultAck,
@@ -31,6 +35,7 @@ from protocol import (
     ResetResult,
     Truth,
 )
+from protocol.base import ProtocolError
 from protocol.faults import effective, fault_params
 from protocol.image_codec import encode_image_frame
 from protocol.measurement import ImageFrame
@@ -79,6 +84,8 @@ class SimAgent:
         self.keep_answers_s = max(ANSWER_MIN_KEEP_S, 2 * world.scenario.contracts.move_timeout_ms / 1000)
         self.last_command = ""  # the last command the robot executed: ground truth names it
         self.world_id = world.truth().world_id  # stamped on every frame: a new one is a reset
+        self.guard = RobotGuard()  # which manager the robot obeys
+        self.guard_lock = threading.Lock()  # not `lock`: a render must not stall a callback
         self._script(0)
 
     def start(self) -> None:
@@ -91,6 +98,23 @@ class SimAgent:
         for cam in self.world.camera_ids:  # one queryable per camera: nobody answers for another
             self.io.serve(k.cam_fault(cam), CameraFault, lambda request, f: self.on_fault(f, request))
         self.io.declare(self.io.session.liveliness().declare_token(k.alive("sim", self.io.id)))
+        self.io.declare(self.io.session.liveliness().declare_subscriber(
+            k.alive_role("manager"), self._on_manager, history=True))
+
+    def _on_manager(self, sample: zenoh.Sample) -> None:
+        with contextlib.suppress(ProtocolError):
+            _, manager = self.io.keys.parse_alive(str(sample.key_expr))
+            with self.guard_lock:
+                self.guard.presence(manager, sample.kind == zenoh.SampleKind.PUT)
+
+    def _obeyed(self, query: Request, cmd: MoveCommand | InsertCommand | ResetCommand) -> bool:
+        """Whether the robot takes `cmd` from its manager; a refusal is logged and answered."""
+        with self.guard_lock:
+            why = self.guard.refusal(cmd)
+        if why:
+            self.io.log.warning("%s", why)
+            query.query.reply_err(why.encode())
+        return not why
 
     def _later(self, handle: Callable[[Request, Any], None]) -> Callable[[Request, Any], None]:
         return lambda request, msg: self._queue((handle, request, msg))
@@ -117,6 +141,8 @@ class SimAgent:
         return True
 
     def on_move(self, query: Request, cmd: MoveCommand) -> None:
+        if not self._obeyed(query, cmd):
+            return
         now = time.monotonic()
         self._forget_answers(now)
         kept = self.answered.get(cmd.command_id)
@@ -163,6 +189,8 @@ class SimAgent:
                 self.io.log.info("scripted fault %s on %s at %d", f.fault, f.camera, corrections)
 
     def on_insert(self, query: Request, cmd: InsertCommand) -> None:
+        if not self._obeyed(query, cmd):
+            return
         with self.lock:
             out = self.world.insert(depth_mm=cmd.depth_mm, max_force_n=cmd.max_force_n)
             self.last_command = cmd.command_id
@@ -186,6 +214,8 @@ class SimAgent:
         """A fresh world at the command's set-up, under a new world id, its cameras' faults
         cleared and the scenario's scripted ones due from correction 0; answered with the new
         world id. A set-up a fresh cell would refuse changes nothing (LIMITS)."""
+        if not self._obeyed(query, cmd):
+            return
         kept = self.answered.get(cmd.command_id)
         if kept is not None:  # a retry whose reply was lost: a second reset would be a new world
             self.io.reply(query, ResetResult, **kept[1])

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from agents.cli import EXIT_OK
+from agents.io.exposure import is_loopback, refusal, secured
 from agents.io.zenoh_session import (
     CellEntry,
     add_network_arguments,
@@ -21,7 +22,9 @@ from agents.io.zenoh_session import (
     network_from_args,
     open_session,
     registered,
+    router_config,
 )
+from netfusion.errors import ConfigError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -31,6 +34,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         metavar="FILE",
         help="accept only clients whose user:password is a line of FILE",
+    )
+    parser.add_argument(
+        "--insecure",
+        action="store_true",
+        help="listen beyond loopback on the open profile (anyone who reaches it can move the "
+        "robot); without it such a router refuses to start (exit 2)",
     )
     parser.add_argument(
         "--no-register",
@@ -44,6 +53,8 @@ def run(args: argparse.Namespace) -> int:
     net = network_from_args(args, discover=False)
     if args.credentials_file is not None:
         net = net.model_copy(update={"credentials_file": args.credentials_file})
+    if why := refusal(net.listen, secured(router_config(net)), args.insecure):
+        raise ConfigError(why)
     stop = install_signal_handlers()
     entry = CellEntry(
         endpoint=connectable(net.listen[0]), root=net.root, pid=os.getpid(), started=time.time()
@@ -55,6 +66,9 @@ def run(args: argparse.Namespace) -> int:
             f"(zid {session.zid()}, root {net.root!r})",
             flush=True,
         )
+        if args.insecure and any(not is_loopback(e) for e in net.listen):
+            print("netfusion router: WARNING: the open profile beyond loopback (--insecure): "
+                  "anyone who reaches it can move the robot", flush=True)
         stop.wait()
     print("netfusion router: stopped", flush=True)
     return EXIT_OK

@@ -1,14 +1,18 @@
 """`netfusion secure init DIR`: a secure profile for a cell that spans machines.
 
-    netfusion secure init profile --host 10.0.0.5 --tls --mutual
+    netfusion secure init profile --host 10.0.0.5 --tls --mutual --scenario S
     netfusion router  --zenoh-config profile/router.json5
-    netfusion manager --zenoh-config profile/manager.json5 --scenario ...
+    netfusion manager --zenoh-config profile/manager.json5 --scenario S
+    netfusion sensor CAM --zenoh-config profile/sensor.unit-CAM.json5 --scenario S
 
-Writes a router configuration (credentials dictionary, deny-by-default access control, TLS
-certificate) and one client configuration per role (manager, sensor, sim, recorder, inject),
-each with its own user and password; with --tls a fresh certificate authority signs the
-router's certificate, and with --mutual every role also gets a client certificate whose common
-name is its role. Copy each role's file (and the CA and its own key pair) to its machine only.
+Writes a router configuration (credentials dictionary, deny-by-default access control generated
+from the cell's key rules, size limits, TLS certificate) and one client configuration per
+identity: one per role (manager, sim, recorder, inject, watch) and one per sensor unit (the units
+of --scenario's cameras and every --unit; with none, one `sensor` identity that every unit
+shares), each with its own user and password; with --tls a fresh certificate authority signs
+the router's certificate, and with --mutual every identity also gets a client certificate whose
+common name is the identity. Copy each identity's file (and the CA and its own key pair) to its
+machine only.
 """
 
 from __future__ import annotations
@@ -36,12 +40,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--mutual", action="store_true", help="mutual TLS: clients present role certificates"
     )
     init.add_argument("--overwrite", action="store_true", help="replace an existing profile")
+    init.add_argument(
+        "--scenario", help="an identity for the sensor unit of each of this scenario's cameras"
+    )
+    init.add_argument(
+        "--unit", action="append", default=[], metavar="ID", help="an identity for unit ID (repeatable)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     from agents.cell.security import ProfileOptions, write_profile
+    from protocol.keys import default_unit_id
 
+    units = list(args.unit)
+    if args.scenario is not None:
+        from sim.rigs import concrete
+        from sim.scenario import load_scenario
+
+        cameras = concrete(load_scenario(args.scenario)).cameras
+        units += [u for u in (default_unit_id(c.id) for c in cameras) if u not in units]
     opts = ProfileOptions(
+        units=tuple(units),
         root=args.root,
         host=args.host,
         port=args.port,
