@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import Literal
 
+from protocol.base import ProtocolError
 from protocol.keys import LAYOUT, Keys
 from protocol.registry import BY_KIND
 
@@ -114,6 +115,20 @@ def rule_of(keys: Keys, key: str) -> tuple[str, KeyRule, tuple[tuple[str, str], 
         return None
     name, ids = found
     return name, RULES[name], tuple(sorted(ids.items()))
+
+
+@lru_cache(maxsize=1024)
+def keys_of(key: str) -> Keys | None:
+    """The key layout (its root) a concrete key belongs to, for a watcher of any root."""
+    chunks = key.split("/")
+    for n in range(1, len(chunks)):
+        try:
+            keys = Keys("/".join(chunks[:n]))
+        except ProtocolError:
+            return None
+        if keys.match(key) is not None:
+            return keys
+    return None
 
 
 def refusal(keys: Keys, key: str, kind: str, sender: str, *, reply: bool = False) -> str:

@@ -308,6 +308,8 @@ class Cell(Processes):
         """As `Processes.start`; in a secure cell with `name`'s own Zenoh file."""
         if self.profile is not None:
             argv = [*argv, "--zenoh-config", str(self.profile.of_process(name, list(argv)))]
+            if name == self.ROUTER:
+                argv.append("--log-refusals")
         return super().start(name, argv)
 
     def close(self, last: Sequence[str] = ()) -> None:

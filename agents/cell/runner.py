@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import subprocess
 import threading
@@ -28,6 +29,7 @@ from agents.manager_agent import TaskSetUp
 from protocol import FusionStep, TaskResult, Telemetry, Truth
 from protocol.base import ProtocolError
 from protocol.codec import decode
+from protocol.key_rules import keys_of, refusal
 from protocol.keys import default_unit_id
 from sim.rigs import concrete
 from sim.scenario import Scenario
@@ -38,6 +40,7 @@ if TYPE_CHECKING:
 DEFAULT_PORT = 7447
 RESULT_GRACE_S = 2.0
 """How long a result is still waited for once its manager has ended."""
+_log = logging.getLogger("netfusion.cell")
 CELL_FILE = "cell.json"
 """In the run folder: the router's endpoint, the key root and the pid of the cell's owner."""
 
@@ -135,10 +138,19 @@ class Watcher:
 
 
 def _decoded(sample: zenoh.Sample) -> Telemetry | TaskResult | Truth | FusionStep | None:
+    """The message, if it decodes and its key admits its kind and sender (a Truth put on a
+    manager's key is refused and logged, not taken for the ground truth)."""
+    key = str(sample.key_expr)
     try:
-        return decode(sample.payload.to_bytes(), (Telemetry, TaskResult, Truth, FusionStep))
+        msg = decode(sample.payload.to_bytes(), (Telemetry, TaskResult, Truth, FusionStep))
     except ProtocolError:
         return None
+    keys = keys_of(key)
+    why = refusal(keys, key, msg.kind, msg.sender) if keys else f"{key} is no key of a cell"
+    if why:
+        _log.warning("refused message on %s: %s", key, why)
+        return None
+    return msg
 
 
 class TaskWatchers:

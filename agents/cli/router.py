@@ -42,6 +42,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "robot); without it such a router refuses to start (exit 2)",
     )
     parser.add_argument(
+        "--log-refusals",
+        action="store_true",
+        help="log every message the access control refuses (identity, action, key; a flood once "
+        "a second); costs the router a trace line per message it routes",
+    )
+    parser.add_argument(
         "--no-register",
         action="store_true",
         help="do not register on this machine for discovery (the launcher's cells: whoever "
@@ -55,6 +61,10 @@ def run(args: argparse.Namespace) -> int:
         net = net.model_copy(update={"credentials_file": args.credentials_file})
     if why := refusal(net.listen, secured(router_config(net)), args.insecure):
         raise ConfigError(why)
+    if args.log_refusals:
+        from agents.io.refusal_log import log_router_refusals
+
+        log_router_refusals()
     stop = install_signal_handlers()
     entry = CellEntry(
         endpoint=connectable(net.listen[0]), root=net.root, pid=os.getpid(), started=time.time()
