@@ -67,10 +67,12 @@ RUN: dict[str, str] = {
     "netfusion VERB --help": "test_help_of_every_verb",
     "netfusion replay --check FILE": "test_replay_check_reproduces_both_cells",
     "netfusion replay FILE '[--speed' 'X]'": "test_router_registers_and_a_replay_reaches_it",
-    "netfusion router --listen tcp/0.0.0.0:7447": "test_router_registers_and_a_replay_reaches_it",
+    "netfusion router --listen tcp/0.0.0.0:7447 --insecure": "test_router_registers_and_a_replay_reaches_it",
     "netfusion record --recover CUT --out FIXED": "test_record_recover_rewrites_a_cut_recording",
     "netfusion secure init DIR --host ROUTER_ADDR '[--port' '7447]' '[--root' 'nf]' '[--tls' "
-    "'[--mutual]]'": "test_secure_init_writes_every_role_file",
+    "'[--mutual]]' '[--scenario' 'S]' '[--unit' 'ID]'": "test_secure_init_writes_every_role_file",
+    "netfusion secure init DIR --host ROUTER_ADDR --tls --mutual --scenario pybullet":
+        "test_secure_init_writes_every_role_file",
 }
 """README command -> the test here that runs it (a synopsis: with its placeholders filled)."""
 
@@ -84,7 +86,7 @@ NOT_RUN: dict[str, str] = {
     "python -m pytest -q -m 'not cell'": "the suite without its cells, this module's quick tests "
                                          "among them (CI runs it)",
     "netfusion router": "names the verb; its default endpoint tcp/127.0.0.1:7447 may be another "
-                        "cell's, so it is run as `netfusion router --listen tcp/0.0.0.0:PORT`",
+                        "cell's, so it is run as `netfusion router --listen tcp/0.0.0.0:PORT --insecure`",
     "netfusion montecarlo": "the paper's full tables, 1000 runs per configuration for both "
                             "estimators (minutes on 2 cores); tests/cli/test_montecarlo_cli.py "
                             "runs the verb on a few runs",
@@ -107,9 +109,11 @@ NOT_RUN: dict[str, str] = {
     "netfusion inject unit-cam-xz dead --level sensor": "a sensor-level fault ends a contract: "
         "tests/agents/cell/test_faults_runtime.py (test_sensor_fault_injected_mid_task) injects it mid-task",
     "netfusion router --zenoh-config DIR/router.json5": SECURE_CELL,
-    "netfusion sim --zenoh-config DIR/sim.json5 --scenario S": SECURE_CELL,
-    "netfusion sensor CAM --zenoh-config DIR/sensor.json5 --scenario S": SECURE_CELL,
-    "netfusion manager --zenoh-config DIR/manager.json5 --scenario S": SECURE_CELL,
+    "netfusion sim --zenoh-config DIR/sim.json5 --scenario pybullet": SECURE_CELL,
+    "netfusion sensor cam0 --zenoh-config DIR/sensor.unit-cam0.json5 --scenario pybullet": SECURE_CELL,
+    "netfusion manager --zenoh-config DIR/manager.json5 --scenario pybullet": SECURE_CELL,
+    "netfusion up --secure": "the whole cell on a fresh secure profile: tests/agents/cell/test_attacks.py "
+                             "runs it (run_cell with secure=True) under attack",
     "netfusion record --zenoh-config DIR/recorder.json5 --out rec.mcap": SECURE_CELL,
     "netfusion inject --zenoh-config DIR/inject.json5 cam0 noisy": SECURE_CELL,
 }
@@ -582,8 +586,8 @@ def test_secure_init_writes_every_role_file(tmp_path: Path) -> None:
     text = README.read_text(encoding="utf-8")
     named = {a.removeprefix("DIR/") for s in shown_commands(text) for a in s.argv if a.startswith("DIR/")}
     assert named >= {"router.json5", "inject.json5"}, named
-    ran = run(["netfusion", "secure", "init", "DIR", "--host", "127.0.0.1", "--tls", "--mutual"],
-              tmp_path, environment(tmp_path))
+    ran = run(["netfusion", "secure", "init", "DIR", "--host", "127.0.0.1", "--tls", "--mutual",
+               "--scenario", "pybullet"], tmp_path, environment(tmp_path))
     assert ran.code == EXIT_OK, ran.output
     written = {p.name for p in (tmp_path / "DIR").iterdir()}
     assert named <= written, (named, written)
@@ -642,7 +646,8 @@ def test_router_registers_and_a_replay_reaches_it(kinematic: CellRun, tmp_path: 
     cells.mkdir()
     env = environment(cells)
     port = free_tcp_port()
-    router = Background(["netfusion", "router", "--listen", f"tcp/0.0.0.0:{port}"], tmp_path, env)
+    router = Background(["netfusion", "router", "--listen", f"tcp/0.0.0.0:{port}", "--insecure"],
+                        tmp_path, env)
     heard: list[str] = []
     try:
         assert router.wait_line(30.0).startswith(f"netfusion router: listening on tcp/0.0.0.0:{port}")

@@ -18,6 +18,7 @@ import pytest
 
 from agents.cell.launcher import Processes, netfusion_command
 from agents.cell.security import ProfileOptions, cell_commands, write_profile
+from protocol.keys import default_unit_id
 
 pytestmark = pytest.mark.cell  # every test here starts processes of a cell
 
@@ -76,7 +77,8 @@ def machines() -> Iterator[dict[str, str]]:
 def test_secure_cell_across_namespaces(machines: dict[str, str], tmp_path: Path) -> None:
     profile = write_profile(
         tmp_path / "profile",
-        ProfileOptions(root="nfx", host=f"{SUBNET}.1", port=7447, tls=True, mutual=True),
+        ProfileOptions(root="nfx", host=f"{SUBNET}.1", port=7447, tls=True, mutual=True,
+                       units=tuple(default_unit_id(c) for c in CAMERAS)),
     )
     commands = cell_commands(profile, "default", CAMERAS, tmp_path / "recording.mcap")
     where = {"router": "hub", "recorder": "hub", "manager": "hub", "sim": "world"}

@@ -178,7 +178,7 @@ class Watcher:
 
 def move(session: zenoh.Session, keys: Keys, dx_mm: float) -> list[MoveResult]:
     """Ask the robot for a move; the replies that came back."""
-    cmd = Stamper("intruder").make(
+    cmd = Stamper("manager").make(
         MoveCommand, command_id="m1", manager_id="manager", displacement_mm=(dx_mm, 0, 0),
         test_move=False,
     )
