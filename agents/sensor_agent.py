@@ -150,7 +150,9 @@ class SensorAgent:
         self._judge()
 
     def on_image(self, sample: zenoh.Sample) -> None:
-        self.images.put(sample.payload.to_bytes())  # decoding here would stall all receiving
+        payload = sample.payload.to_bytes()
+        if not self.io.admit(str(sample.key_expr), len(payload)):  # within the key's size, rate
+            self.images.put(payload)  # decoding here would stall all receiving
 
     def _track_images(self) -> None:
         while (payload := self.images.take()) is not None:

@@ -1,9 +1,11 @@
-"""The secure profile of a cell that spans machines: per-role credentials, router access control
-and, optionally, TLS with a self-made certificate authority (mutual TLS on request).
+"""The secure profile of a cell: an identity per role and per sensor unit, router access control
+generated from the key rules (protocol/key_rules.py), size limits, and TLS with a self-made
+certificate authority (mutual TLS on request).
 
-Pure builders (`access_control`, `role_config`, `router_zenoh_config`) decide what goes into each
-Zenoh configuration; `write_profile` is the shell that makes keys and writes the files. Every
-process of the cell is then started with its role's file as `--zenoh-config`.
+Pure builders (`access_control`, `traffic_limits`, `role_config`, `router_zenoh_config`) decide
+what goes into each Zenoh configuration; `write_profile` is the shell that makes keys and writes
+the files. Every process of the cell is then started with its identity's file as
+`--zenoh-config` (`Profile.of_process` names it).
 """
 
 from __future__ import annotations
