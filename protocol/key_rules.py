@@ -17,9 +17,10 @@ from protocol.keys import LAYOUT, Keys
 from protocol.registry import BY_KIND
 
 SMALL = 64 * 1024
-"""Bytes of a command, a reply or a telemetry record (JSON messages are at most 1 MiB anyway)."""
+"""Bytes of a message with no free prose in it (feature frames, ground truth)."""
 BIG = 1 << 20
-"""Bytes of a message that carries a history or a query's whole exchange."""
+"""Bytes of a message that may carry prose (a reason, an event's detail) or a history: the JSON
+codec's own limit, for a long reason is cut to its bound with a marker, not refused."""
 FRAME = 8 << 20
 """Bytes of one encoded camera frame (a raw 1280x960 BGR frame is 3.7 MB)."""
 PACE = 1000.0
@@ -47,7 +48,7 @@ class KeyRule:
     own: Speaker | None = None
     """Whose id fills the key's `id` slot: that side's messages must carry it as their sender,
     and, in a secure cell, only the identity of that agent may speak there."""
-    max_bytes: int = SMALL
+    max_bytes: int = BIG
     max_per_s: float = PACE
 
     def admits(self, kind: str, *, reply: bool) -> bool:
@@ -63,7 +64,7 @@ def _k(*classes: str) -> tuple[str, ...]:
 
 RULES: dict[str, KeyRule] = {
     "cam_frame": KeyRule(_k("image_frame"), ("sim",), readers=("sensor",), max_bytes=FRAME),
-    "cam_features": KeyRule(_k("feature_frame"), ("sim",), readers=("sensor",)),
+    "cam_features": KeyRule(_k("feature_frame"), ("sim",), readers=("sensor",), max_bytes=SMALL),
     # A fault is asked (the target answers applied or refused); one put is heard on the open
     # profile only (the router lets nobody put it).
     "cam_fault": KeyRule(_k("camera_fault"), ("inject",), queried=True, replies=_k("fault_ack"),
@@ -85,15 +86,13 @@ RULES: dict[str, KeyRule] = {
                             replies=_k("insert_result"), replier="sim"),
     "robot_reset": KeyRule(_k("reset_command"), ("manager",), queried=True,
                            replies=_k("reset_result"), replier="sim"),
-    "sim_truth": KeyRule(_k("truth"), ("sim",), readers=("watch",)),
+    "sim_truth": KeyRule(_k("truth"), ("sim",), readers=("watch",), max_bytes=SMALL),
     "manager_telemetry": KeyRule(_k("telemetry"), ("manager",), readers=("watch",), own="sender"),
-    "manager_result": KeyRule(_k("task_result"), ("manager",), readers=("watch",), own="sender",
-                              max_bytes=BIG),
+    "manager_result": KeyRule(_k("task_result"), ("manager",), readers=("watch",), own="sender"),
     "manager_task": KeyRule(_k("task_start"), ("manager",), readers=("watch",), own="sender"),
-    "manager_fusion": KeyRule(_k("fusion_step"), ("manager",), readers=("watch",), own="sender",
-                              max_bytes=BIG),
+    "manager_fusion": KeyRule(_k("fusion_step"), ("manager",), readers=("watch",), own="sender"),
     "log": KeyRule(_k("query_log"), ("manager", "inject"), readers=("watch",),
-                   own="sender", max_bytes=BIG, max_per_s=5 * PACE),
+                   own="sender", max_per_s=5 * PACE),
 }
 """Every message key of the layout (`alive` carries liveliness tokens, not messages)."""
 

@@ -148,7 +148,7 @@ def _decoded(sample: zenoh.Sample) -> Telemetry | TaskResult | Truth | FusionSte
     keys = keys_of(key)
     why = refusal(keys, key, msg.kind, msg.sender) if keys else f"{key} is no key of a cell"
     if why:
-        _log.warning("refused message on %s: %s", key, why)
+        _log.warning("rejected message on %s: %s", key, why)
         return None
     return msg
 

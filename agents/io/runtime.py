@@ -12,7 +12,6 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from agents.io.bounded import worth_logging
 from agents.io.clock import steady_ns
 from protocol import Keys, Message, ProtocolError, QueryLog, QueryReply, Stamper
 from protocol.codec import decode, encode, payload_as_json
@@ -114,23 +113,22 @@ class AgentIO:
 
     def admit(self, where: str, size: int) -> str:
         """'' if a payload of `size` bytes on key `where` is within the key's rate and size;
-        else, after logging and counting it, why not (a flood is logged sparsely)."""
+        else, after logging and counting it, why not."""
         with self._lock:
             why = self.gate.admit(where, time.monotonic())
         if why:
-            self._refuse(where, why, sparse=True)
+            self._refuse(where, why)
             return why
         if why := size_refusal(self.keys, where, size):
             self._refuse(where, why)
         return why
 
-    def _refuse(self, where: str, why: str, *, sparse: bool = False) -> None:
+    def _refuse(self, where: str, why: str) -> None:
+        """Count and log a refusal as every rejection is logged: one line each, key and why."""
         with self._lock:
             self.rejected += 1  # a refused message is a rejected one, told apart in `refused`
             self.refused += 1
-            count = self.refused
-        if not sparse or worth_logging(count):
-            self.log.warning("refused message on %s: %s (%d refused)", where, why, count)
+        self.log.warning("rejected message on %s: %s", where, why)
 
     def declare(self, entity: Any) -> Any:
         self._declared.append(entity)

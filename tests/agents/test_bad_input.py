@@ -220,9 +220,10 @@ def frame_variants(cam: str) -> list[bytes]:
 
 def huge_refusals(cfp: bytes) -> list[bytes]:
     """Refusals of the round `cfp` opens, from the HUGE_REASONS units: in time and in the
-    round's conversation, so the manager copies their reasons into its events."""
+    round's conversation, so the manager copies their reasons into its events. Sent as the unit
+    whose key answers them (a reply from another sender on a unit's key is refused)."""
     conversation = decode_as(cfp, CallForProposals).conversation_id
-    return [changed(HOSTILE.make(Refuse, conversation_id=conversation, unit_id=unit,
+    return [changed(Stamper("unit-bogus").make(Refuse, conversation_id=conversation, unit_id=unit,
                                  code=RefuseCode.TRACKING, reason="r"),
                     reason=f"{unit} " + "r" * (n - len(unit) - 1))
             for unit, n in HUGE_REASONS.items()]

@@ -55,8 +55,9 @@ def test_what_the_cell_sends_is_admitted(key: str, kind: str, sender: str, reply
 
 
 def test_size_limit_per_key() -> None:
-    assert size_refusal(K, K.robot_move(), 1000) == ""
-    assert "limit" in size_refusal(K, K.robot_move(), RULES["robot_move"].max_bytes + 1)
+    assert size_refusal(K, K.sim_truth(), 1000) == ""
+    assert "limit" in size_refusal(K, K.sim_truth(), RULES["sim_truth"].max_bytes + 1)
+    assert size_refusal(K, K.robot_move(), 900_000) == ""  # a long reason is cut, not refused
     assert size_refusal(K, K.cam_frame("c"), 2_000_000) == ""
 
 
