@@ -640,7 +640,7 @@ def test_record_recover_rewrites_a_cut_recording(kinematic: CellRun, tmp_path: P
 
 @pytest.mark.cell
 def test_router_registers_and_a_replay_reaches_it(kinematic: CellRun, tmp_path: Path) -> None:
-    """`netfusion router --listen tcp/0.0.0.0:PORT` registers while it runs, so `netfusion replay
+    """`netfusion router --listen tcp/0.0.0.0:PORT --insecure` registers while it runs, so `netfusion replay
     FILE --speed 10` finds it with no flag; a subscriber hears every message it replays."""
     cells = tmp_path / "cells"
     cells.mkdir()

@@ -238,7 +238,9 @@ def test_a_registered_router_is_found_without_flags(registry: Path) -> None:
     port, root = free_tcp_port(), f"nf-{uuid.uuid4().hex[:8]}"
     env = _env(registry)
     router = spawn_command(
-        netfusion_command(["router", "--listen", f"tcp/0.0.0.0:{port}", "--root", root]), env=env
+        # a wildcard listener (registered as loopback) on the open profile needs --insecure
+        netfusion_command(["router", "--listen", f"tcp/0.0.0.0:{port}", "--root", root, "--insecure"]),
+        env=env,
     )
     heard = threading.Event()
     try:
