@@ -102,7 +102,7 @@ class SensorAgent:
         else:
             self.source = make_source(self.source_text, session=self.io.session,
                                       frame_key=k.cam_frame(self.spec.id), camera_id=self.spec.id,
-                                      stall_s=self.stall_s)
+                                      stall_s=self.stall_s, admit=self.io.admit)
             self.io.log.info("frames from %s", self.source.where)
             self.source.start()
             self.imager.start()

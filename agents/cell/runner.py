@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import subprocess
 import threading
@@ -15,6 +16,7 @@ import time
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import yaml
@@ -27,12 +29,18 @@ from agents.manager_agent import TaskSetUp
 from protocol import FusionStep, TaskResult, Telemetry, Truth
 from protocol.base import ProtocolError
 from protocol.codec import decode
+from protocol.key_rules import keys_of, refusal
+from protocol.keys import default_unit_id
 from sim.rigs import concrete
 from sim.scenario import Scenario
+
+if TYPE_CHECKING:
+    from agents.cell.security import Profile
 
 DEFAULT_PORT = 7447
 RESULT_GRACE_S = 2.0
 """How long a result is still waited for once its manager has ended."""
+_log = logging.getLogger("netfusion.cell")
 CELL_FILE = "cell.json"
 """In the run folder: the router's endpoint, the key root and the pid of the cell's owner."""
 
@@ -134,10 +142,19 @@ class Watcher:
 
 
 def _decoded(sample: zenoh.Sample) -> Telemetry | TaskResult | Truth | FusionStep | None:
+    """The message, if it decodes and its key admits its kind and sender (a Truth put on a
+    manager's key is refused and logged, not taken for the ground truth)."""
+    key = str(sample.key_expr)
     try:
-        return decode(sample.payload.to_bytes(), (Telemetry, TaskResult, Truth, FusionStep))
+        msg = decode(sample.payload.to_bytes(), (Telemetry, TaskResult, Truth, FusionStep))
     except ProtocolError:
         return None
+    keys = keys_of(key)
+    why = refusal(keys, key, msg.kind, msg.sender) if keys else f"{key} is no key of a cell"
+    if why:
+        _log.warning("rejected message on %s: %s", key, why)
+        return None
+    return msg
 
 
 class TaskWatchers:
@@ -181,6 +198,20 @@ def pick_port(port: int | None, claimed: Collection[int] = ()) -> int:
     return free_tcp_port()
 
 
+SECURE_PROFILE_DIR = "profile"
+"""In the run folder of a secure cell: its profile (TLS certificates, credentials, access control)."""
+
+
+def secure_profile(scenario: Scenario, run_dir: Path, root: str, port: int) -> Profile:
+    """A fresh secure profile for this cell on loopback: mutual TLS, one identity per role and
+    one per sensor unit, deny-by-default access control generated for the cell's keys."""
+    from agents.cell.security import ProfileOptions, write_profile
+
+    units = tuple(default_unit_id(cam.id) for cam in scenario.cameras)
+    opts = ProfileOptions(root=root, port=port, tls=True, mutual=True, units=units)
+    return write_profile(run_dir / SECURE_PROFILE_DIR, opts, overwrite=True)
+
+
 def run_cell(
     scenario: Scenario,
     run_dir: Path,
@@ -193,12 +224,14 @@ def run_cell(
     during: Callable[[Cell, Watcher], None] | None = None,
     task_id: str | None = None,
     sim_args: Sequence[str] = (),
+    secure: bool = False,
 ) -> CellOutcome:
     """Start router, recorder, sim, one sensor unit per camera and the manager (its task
     `task_id`, else the manager's default); wait for the task's result; end every process (the
-    recorder last, so the recording is complete)."""
+    recorder last, so the recording is complete). `secure`: on a fresh secure profile written
+    into the run folder (see `secure_profile`)."""
     watcher = Watcher(on_telemetry)
-    with _StandingCell(scenario, run_dir, port=port, root=root, record=record,
+    with _StandingCell(scenario, run_dir, port=port, root=root, record=record, secure=secure,
                        watch=(watcher.sample, watcher.presence, watcher.alive),
                        sim_args=sim_args) as cell:
         cell.start_manager(["--scenario", cell.scenario_file, *(["--task", task_id] if task_id else [])])
@@ -261,7 +294,7 @@ class _StandingCell:
 
     def __init__(self, scenario: Scenario, run_dir: Path, *, port: int | None, root: str,
                  record: bool, watch: tuple[Callable, Callable, set[str]],
-                 sim_args: Sequence[str] = ()) -> None:
+                 sim_args: Sequence[str] = (), secure: bool = False) -> None:
         # One cell, one rig: random views are drawn from the scenario's seed and written into the
         # run's scenario as concrete cameras, so the run repeats from its folder.
         self.scenario = concrete(scenario)
@@ -271,11 +304,15 @@ class _StandingCell:
         self.exit_codes: dict[str, int | None] = {}
         self.crashed: list[str] = []
         self.t0 = time.monotonic()
+        self.secure = secure
 
     def __enter__(self) -> _StandingCell:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.scenario_file = str(write_scenario(self.scenario, self.run_dir))
-        self._cell = Cell({}, root=self.root, port=pick_port(self.port), log_dir=self.run_dir / "logs")
+        port = pick_port(self.port)
+        profile = secure_profile(self.scenario, self.run_dir, self.root, port) if self.secure else None
+        self._cell = Cell({}, root=self.root, port=port, log_dir=self.run_dir / "logs",
+                          profile=profile)
         self.cell = self._cell.__enter__()
         try:
             self._start()

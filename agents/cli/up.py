@@ -50,6 +50,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "the sim serves each view as an MJPEG stream on loopback and the units open the URLs "
         "with OpenCV, as they would IP cameras",
     )
+    parser.add_argument(
+        "--secure",
+        action="store_true",
+        help="run on a fresh secure profile written into the run folder (mutual TLS, an identity "
+        "per role and per sensor unit, deny-by-default access control); other verbs join the "
+        "cell with --zenoh-config RUN/profile/ROLE.json5",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -62,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _claim(
-    port: int | None, root: str, run_dir: Path, registration: contextlib.ExitStack
+    port: int | None, root: str, run_dir: Path, registration: contextlib.ExitStack,
+    scheme: str = "tcp",
 ) -> CellEntry:
     """Pick the router's port and register the cell under the registry's lock, so that two
     cells started at once never pick the same port (the first router may not listen yet)."""
@@ -80,7 +88,7 @@ def _claim(
     def entry(claimed: set[int]) -> CellEntry:
         chosen = pick_port(port, claimed)
         return CellEntry(
-            endpoint=f"tcp/127.0.0.1:{chosen}",
+            endpoint=f"{scheme}/127.0.0.1:{chosen}",
             root=root,
             pid=os.getpid(),
             started=time.time(),
@@ -130,7 +138,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.
         est = "-" if t.distance_mm is None else f"{t.distance_mm:.1f}±{t.distance_sigma_mm or 0:.1f} mm"
         bar.set_postfix_str(f"{t.phase} est {est} contractors {','.join(t.contractors)}")
 
-    cell = _claim(args.port, args.root, run_dir, registration)
+    cell = _claim(args.port, args.root, run_dir, registration, "tls" if args.secure else "tcp")
     print(f"netfusion up: router {cell.endpoint}, root {args.root!r}", flush=True)
     scenario = concrete(scenario)  # random views: one rig, drawn from the scenario's seed
     sim_args: list[str] = []
@@ -147,6 +155,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.
             timeout_s=args.timeout,
             on_telemetry=show,
             sim_args=sim_args,
+            secure=args.secure,
         )
     finally:
         bar.close()

@@ -8,6 +8,8 @@ by its deadline, as it always did.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import cv2
 import numpy as np
 import zenoh
@@ -18,12 +20,17 @@ from agents.vision.frames import Latest
 from protocol.base import ProtocolError
 from protocol.image_codec import decode_image_frame
 
+Admit = Callable[[str, int], str]
+"""A key's gate: '' to pass a payload of that many bytes on that key, else why not."""
+
 
 class ZenohFrames:
-    """Frames of one camera from the sim's `cam/<id>/frame` key."""
+    """Frames of one camera from the sim's `cam/<id>/frame` key, each passed by `admit` (the
+    key's size and rate) before it is kept: decoding waits for the tracker's thread."""
 
-    def __init__(self, session: zenoh.Session, key: str, camera_id: str) -> None:
-        self.session, self.key, self.camera_id = session, key, camera_id
+    def __init__(self, session: zenoh.Session, key: str, camera_id: str,
+                 admit: Admit | None = None) -> None:
+        self.session, self.key, self.camera_id, self.admit = session, key, camera_id, admit
         self.where = f"zenoh {key}"
         self._box: Latest[bytes] = Latest()
         self._sub: zenoh.Subscriber | None = None
@@ -32,7 +39,9 @@ class ZenohFrames:
         self._sub = self.session.declare_subscriber(self.key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        self._box.put(sample.payload.to_bytes())
+        payload = sample.payload.to_bytes()
+        if self.admit is None or not self.admit(str(sample.key_expr), len(payload)):
+            self._box.put(payload)
 
     def next(self, timeout_s: float) -> Frame | None:
         """The newest frame; ProtocolError for a payload that is not one of this camera."""
