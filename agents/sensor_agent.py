@@ -33,7 +33,7 @@ from agents.vision.frames import (
     stated_noise_px,
 )
 from agents.vision.tracking import ImageInputError, PositionNoise, Track
-from agents.vision.view_tracker import ViewTracker, colour_spec
+from agents.vision.view_tracker import view_tracker
 from protocol import (
     AcceptProposal,
     CallForProposals,
@@ -54,7 +54,7 @@ from protocol.contract_net import Failure, FailureCode
 from protocol.faults import effective
 from protocol.image_codec import decode_image_frame
 from sim.feature_faults import FeatureFault, apply_fault
-from sim.scenario import CameraSpec, TrackingSpec
+from sim.scenario import CameraSpec, MarkerSpec, TrackingSpec
 
 MIN_NOISE_SAMPLES = 10  # frames before the unit reports its noise (the fusion's R follows it)
 RECENT = 10  # frames that judge whether the unit sees tool and target now
@@ -64,9 +64,11 @@ MAX_JOBS = 32  # queued measurement requests; a manager asks one per contract at
 class SensorAgent:
     """Moves messages between Zenoh and one camera's frames, tracker and contract state."""
 
-    def __init__(self, io: AgentIO, spec: CameraSpec, tracking: TrackingSpec | None = None) -> None:
-        """`tracking` None: the unit gets feature frames; else it tracks in images."""
-        self.io, self.spec, self.tracking = io, spec, tracking
+    def __init__(self, io: AgentIO, spec: CameraSpec, tracking: TrackingSpec | None = None,
+                 markers: MarkerSpec | None = None) -> None:
+        """`tracking` None: the unit gets feature frames; else it tracks in images (by the
+        `markers` where `tracking` says so)."""
+        self.io, self.spec, self.tracking, self.markers = io, spec, tracking, markers
         self.side = ContractSide(unit_id=io.id, camera_id=spec.id)
         self.frames = FrameBuffer()
         self.noise = PositionNoise()
@@ -76,9 +78,7 @@ class SensorAgent:
         self.jobs: DropOldest[tuple[Request, MeasureRequest]] = DropOldest(MAX_JOBS)
         self.worker = threading.Thread(target=self._work, name="measure", daemon=True)
         self.images: Latest[bytes] = Latest()
-        self.tracker = None if tracking is None else ViewTracker(
-            colour_spec(tracking.target_colour), tracking.window_px
-        )
+        self.tracker = None if tracking is None else view_tracker(tracking, markers)
         self.bad_frames = 0
         self.world_id: str | None = None  # of the last frame: a new one means a reset scene
         self.resets = 0
@@ -135,7 +135,7 @@ class SensorAgent:
             self.frames.clear()  # in place: a measurement waiting on it gets the new world's
             self.noise = PositionNoise()
             if self.tracking is not None:
-                self.tracker = ViewTracker(colour_spec(self.tracking.target_colour), self.tracking.window_px)
+                self.tracker = view_tracker(self.tracking, self.markers)
             self.io.log.info("world %s: tracking starts afresh", world_id)
         self.world_id = world_id
 
@@ -356,11 +356,12 @@ def run_sensor(
     *,
     unit_id: str,
     tracking: TrackingSpec | None = None,
+    markers: MarkerSpec | None = None,
 ) -> int:
     """Serve one camera until `stop` is set; with `tracking` the unit tracks in images."""
     with open_session(net) as session:
         io = AgentIO(session, net.keys, "sensor", unit_id)
-        agent = SensorAgent(io, spec, tracking)
+        agent = SensorAgent(io, spec, tracking, markers)
         agent.start()
         try:
             stop.wait()

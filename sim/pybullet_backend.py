@@ -10,11 +10,13 @@ from dataclasses import replace
 
 import cv2
 import numpy as np
+import pybullet as p
 
 from protocol.faults import FaultLevel
 from sim.contract import EncodedFrame, GroundTruth, InsertAnswer, MoveAnswer, Vec3, new_world_id, t3
 from sim.envelope import SafetyEnvelope, rate_refused
 from sim.image_faults import FaultInjector, ImageFault
+from sim.markers import MarkerPoses, WorldMarkers
 from sim.render import CameraConfig, Renderer, projected_box
 from sim.scenario import CameraSpec, Scenario
 from sim.world import PybulletWorld, WorldConfig
@@ -74,7 +76,17 @@ class PybulletBackend:
         self.renderer = Renderer(self.world.client, list(self.cameras.values()),
                                  self.world.render_backend, seed=base)
         self.injectors = {c: FaultInjector(base + i) for i, c in enumerate(self.cameras)}
+        self.markers = None if scenario.markers is None else WorldMarkers(self.world.client,
+                                                                          scenario.markers)
         self._fresh()
+
+    def marker_poses(self) -> MarkerPoses | None:
+        """Put the markers where tool and target are now (None: the scenario has none)."""
+        if self.markers is None:
+            return None
+        _, orn = p.getBasePositionAndOrientation(self.world.target, physicsClientId=self.world.client)
+        yaw = p.getEulerFromQuaternion(orn)[2]
+        return self.markers.place(self.tcp, self.target, yaw)
 
     def _fresh(self) -> None:
         self.world_id = new_world_id()
@@ -159,6 +171,7 @@ class PybulletBackend:
     def render(self, camera_id: str) -> np.ndarray | None:
         """The camera's BGR picture with its fault applied (None: the frame is dropped)."""
         injector = self.injectors[camera_id]
+        self.marker_poses()
         rgb = self.renderer.render(camera_id)
         box = None
         part = OCCLUSION_PARTS.get(injector.fault.kind)

@@ -173,9 +173,34 @@ class HsvRange(_Model):
     val_lo: int = Field(ge=0, le=255)
 
 
-class TrackingSpec(_Model):
-    """How sensor units find things in images: the target by its colour, the tool by its motion."""
+class MarkerSpec(_Model):
+    """Fiducial markers (AprilTag or ArUco, an OpenCV dictionary name such as apriltag_36h11 or
+    4x4_50): one on a flag carried by the tool, one on a plate beside the target. Sizes are the
+    black square's side; offsets are of the marker centres, the tool's from the peg tip (fixed in
+    the robot frame, the peg pointing down), the target's from the hole centre (turned with the
+    cube)."""
 
+    dictionary: str = Field("apriltag_36h11", pattern=r"^[a-z0-9_]{3,32}$")
+    tool_id: int = Field(0, ge=0)
+    target_id: int = Field(1, ge=0)
+    tool_size_mm: float = Field(50.0, gt=0)
+    target_size_mm: float = Field(60.0, gt=0)
+    tool_offset_mm: Vec3 = (70.0, 0.0, 62.5)
+    target_offset_mm: Vec3 = (70.0, 0.0, -59.0)
+
+    @model_validator(mode="after")
+    def _distinct(self) -> MarkerSpec:
+        if self.tool_id == self.target_id:
+            raise ValueError("tool_id and target_id must differ")
+        return self
+
+
+class TrackingSpec(_Model):
+    """How sensor units find things in images: the target by its colour (or its marker), the
+    tool by its motion (or its marker)."""
+
+    tool: Literal["motion", "marker"] = "motion"
+    target: Literal["colour", "marker"] = "colour"
     target_colour: HsvRange = HsvRange(hue_lo=18, hue_hi=38, sat_lo=100, val_lo=150)
     window_px: int = Field(96, ge=8, le=1024, description="search window around the prediction")
     min_noise_px: float = Field(0.3, ge=0, description="floor of the noise a unit reports")
@@ -211,6 +236,7 @@ class Scenario(_Model):
     faults: tuple[ScriptedFault, ...] = ()
     tracking: TrackingSpec = TrackingSpec()
     render: RenderSpec = RenderSpec()
+    markers: MarkerSpec | None = Field(None, description="fiducials drawn in the rendered world")
     insert_peg: bool = Field(False, description="finish with a force-guarded insertion")
     insert_depth_mm: float = Field(80.0, gt=0)
     insert_force_n: float = Field(20.0, gt=0)
@@ -268,7 +294,40 @@ def refusals(s: Scenario) -> list[tuple[str, str]]:
     except ConfigError as e:
         out.append(("servo.test_moves_mm", str(e)))
     out += _robot_refusals(s)
+    out += _marker_refusals(s)
     return out
+
+
+def _marker_refusals(s: Scenario) -> list[tuple[str, str]]:
+    """A marker tracker needs markers in a rendered world; with both markers tracked, the goal
+    offset is theirs: the tool marker at the hover goal less the target marker."""
+    uses = [f"tracking.{k}" for k, v in (("tool", s.tracking.tool), ("target", s.tracking.target))
+            if v == "marker"]
+    if not uses:
+        return []
+    if s.markers is None or s.backend != "pybullet":
+        return [(uses[0], "a marker tracker needs markers (the field `markers`) in the pybullet world")]
+    if len(uses) < 2:
+        return []
+    from sim.fiducials import aruco_dictionary  # OpenCV, only for a scenario with markers
+
+    try:
+        dictionary = aruco_dictionary(s.markers.dictionary)
+    except ValueError as e:
+        return [("markers.dictionary", str(e))]
+    big = [k for k in ("tool_id", "target_id") if getattr(s.markers, k) >= len(dictionary.bytesList)]
+    if big:
+        return [(f"markers.{big[0]}", f"the dictionary {s.markers.dictionary} has ids "
+                 f"0..{len(dictionary.bytesList) - 1}")]
+    m, yaw = s.markers, np.radians(s.render.target_yaw_deg)
+    turn = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0, 0, 1]])
+    goal = (np.array([0.0, 0.0, s.render.hover_mm]) + np.asarray(m.tool_offset_mm)
+            - turn @ np.asarray(m.target_offset_mm))
+    if np.abs(goal - np.asarray(s.servo.goal_offset_mm)).max() > 0.01:
+        return [("servo.goal_offset_mm", f"with both markers tracked the goal offset is "
+                 f"{_mm(goal)} mm (hover height plus tool marker offset less target marker offset), "
+                 f"got {list(s.servo.goal_offset_mm)}")]
+    return []
 
 
 def _robot_refusals(s: Scenario) -> list[tuple[str, str]]:

@@ -33,4 +33,5 @@ def run(args: argparse.Namespace) -> int:
         stop,
         unit_id=args.id or f"unit-{args.camera}",
         tracking=scenario.tracking if scenario.backend == "pybullet" else None,
+        markers=scenario.markers,
     )

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -21,7 +22,7 @@ from agents.vision.tracking import (
     search_windows,
     validate_image,
 )
-from sim.scenario import HsvRange
+from sim.scenario import HsvRange, MarkerSpec, TrackingSpec
 
 
 def colour_spec(colour: HsvRange) -> ColourSpec:
@@ -213,6 +214,28 @@ def marker_contrast(window: np.ndarray, direction: np.ndarray) -> Marker | None:
     return Marker((m["m10"] / m["m00"], m["m01"] / m["m00"]), float(m["m00"]), int(blob.sum()), bbox)
 
 
+class PointTracker(Protocol):
+    """What a view tracker asks of the tracker of one object."""
+
+    def update(self, image: np.ndarray, predicted: tuple[float, float] | None) -> Track: ...
+
+
+def view_tracker(tracking: TrackingSpec, markers: MarkerSpec | None = None) -> ViewTracker:
+    """The view tracker a scenario's tracking asks for: colour and motion, or markers."""
+    from agents.vision.fiducial import FiducialTracker  # OpenCV's aruco, only where asked
+
+    def marker(kind: str, which: str) -> FiducialTracker | None:
+        if kind != "marker":
+            return None
+        if markers is None:
+            raise ValueError(f"tracking.{which} is marker, but the scenario has no markers")
+        return FiducialTracker(markers.dictionary, getattr(markers, f"{which}_id"), tracking.window_px)
+
+    return ViewTracker(colour_spec(tracking.target_colour), tracking.window_px,
+                       target_tracker=marker(tracking.target, "target"),
+                       tool_tracker=marker(tracking.tool, "tool"))
+
+
 @dataclass(frozen=True)
 class ViewTracks:
     """One frame's tracks; `tool` is None while the tool has not been found."""
@@ -224,11 +247,15 @@ class ViewTracks:
 class ViewTracker:
     """Tracks target and tool in successive frames of one camera (not thread-safe)."""
 
-    def __init__(self, target_colour: ColourSpec, window_px: int = 96) -> None:
+    def __init__(self, target_colour: ColourSpec, window_px: int = 96, *,
+                 target_tracker: PointTracker | None = None,
+                 tool_tracker: PointTracker | None = None) -> None:
+        """The target by its colour and the tool from its motion, unless trackers for them are
+        given (a marker's: the tool is then known from the first frame)."""
         self.target_colour = target_colour
         self.window_px = window_px
-        self.target_tracker = ColourCentroid(target_colour, window_px)
-        self.tool_tracker: BallTracker | None = None
+        self.target_tracker: PointTracker = target_tracker or ColourCentroid(target_colour, window_px)
+        self.tool_tracker: PointTracker | None = tool_tracker
         self._reference: np.ndarray | None = None
         self._target_at: tuple[float, float] | None = None
         self._tool_at: tuple[float, float] | None = None

@@ -1,0 +1,128 @@
+"""Fiducial tracking: an AprilTag or ArUco marker of one id found with OpenCV's `ArucoDetector`
+(the class API; OpenCV 5 has no free detection functions), its corners refined to sub-pixel, and
+its centre taken where the diagonals of the four corners cross.
+
+Why the diagonals: a camera maps the marker's plane to the image by a homography, which keeps
+lines and their intersections; the square's centre is where its diagonals cross, so the image of
+the centre is where the imaged diagonals cross. The mean of the four imaged corners is not the
+image of the centre under perspective (it slides towards the nearer edge).
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from agents.vision.tracking import (
+    Track,
+    TrackCode,
+    edge_flags,
+    search_windows,
+    validate_image,
+)
+from sim.fiducials import aruco_dictionary
+
+CORNER_SIGMA_PX = 0.15
+"""A refined corner's 1-sigma per axis on synthetic tags with noise (CORNER_REFINE_SUBPIX)."""
+CENTRE_BIAS_PX = (0.12, 1.2)
+"""(b0, b1) of the centre's repeating error per axis: b0 + b1 (1 - quality). A foreshortened
+marker (low quality) has blurrier, more sheared corners; fitted on rendered views
+(bench/bench_fiducial.py)."""
+CENTRE_FRAME_NOISE_PX = 0.05
+"""The centre's frame-to-frame 1-sigma per axis in rendered views with sensor noise."""
+
+
+def diagonal_centre(corners: np.ndarray) -> tuple[float, float]:
+    """Where the diagonals (corner 0 to 2, corner 1 to 3) of a quad (4 x 2) cross: the image of
+    a planar square's centre. ValueError for a degenerate quad (parallel diagonals)."""
+    c = np.asarray(corners, dtype=float).reshape(4, 2)
+    # Lines in homogeneous coordinates: their cross product is their intersection.
+    h = np.c_[c, np.ones(4)]
+    point = np.cross(np.cross(h[0], h[2]), np.cross(h[1], h[3]))
+    if abs(point[2]) < 1e-12:
+        raise ValueError("the quad's diagonals are parallel")
+    return float(point[0] / point[2]), float(point[1] / point[2])
+
+
+def quad_quality(corners: np.ndarray) -> float:
+    """Shortest side over longest side of the imaged marker, in (0, 1]: 1 seen square on, lower
+    the more it is foreshortened (and the less its corners can be trusted)."""
+    c = np.asarray(corners, dtype=float).reshape(4, 2)
+    sides = np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)
+    return float(sides.min() / sides.max()) if sides.max() > 0 else 0.0
+
+
+def stated_centre_error(quality: float) -> tuple[float, float]:
+    """(noise_px, bias_px): the centre's stated 1-sigma per axis and its repeating part."""
+    b0, b1 = CENTRE_BIAS_PX
+    bias = b0 + b1 * (1.0 - quality)
+    return math.hypot(bias, CENTRE_FRAME_NOISE_PX), bias
+
+
+def aruco_detector(dictionary: str) -> cv2.aruco.ArucoDetector:
+    """A detector of an OpenCV dictionary by name ('apriltag_36h11', '4x4_50', ...) with
+    sub-pixel corner refinement."""
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    params.cornerRefinementWinSize = 3  # a small marker's cells are 3 to 6 px wide
+    params.cornerRefinementMaxIterations = 50
+    params.cornerRefinementMinAccuracy = 0.01
+    return cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params)
+
+
+class FiducialTracker:
+    """One marker id in growing windows around the prediction (the whole frame without one).
+
+    quality is `quad_quality`; noise_px and bias_px are `stated_centre_error`'s. LOST when no
+    marker of the id is found, or it touches the image border (a cut marker has no centre)."""
+
+    def __init__(self, dictionary: str, marker_id: int, window_px: int = 96) -> None:
+        if window_px < 8:
+            raise ValueError(f"window must be at least 8 px, got {window_px}")
+        self.detector = aruco_detector(dictionary)
+        self.marker_id, self.window_px = int(marker_id), window_px
+        self._side_px = 0.0
+        self.last_corners: np.ndarray | None = None
+        """The refined corners (4 x 2, px) behind the last track."""
+
+    def update(self, image: np.ndarray, predicted: tuple[float, float] | None = None) -> Track:
+        image = validate_image(image)
+        grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        # A window wide enough for the marker as last seen, with room for it to move.
+        window = max(self.window_px, math.ceil(3 * self._side_px))
+        result = Track.lost(TrackCode.NO_BLOB, f"no marker {self.marker_id}")
+        for x0, y0, x1, y1 in search_windows(image.shape, predicted, window):
+            corners = self._find(grey[y0:y1, x0:x1])
+            if corners is None:
+                continue
+            lo, hi = np.floor(corners.min(axis=0)), np.ceil(corners.max(axis=0))
+            bbox = (int(lo[0]) - 1, int(lo[1]) - 1, int(hi[0]) + 2, int(hi[1]) + 2)
+            at_image, at_window = edge_flags(bbox, (x0, y0, x1, y1), image.shape)
+            if at_image:
+                return Track.lost(TrackCode.AT_IMAGE_BORDER,
+                                  f"marker {self.marker_id} touches the image border")
+            if at_window:
+                continue
+            return self._track(corners + np.array([x0, y0], dtype=float))
+        return result
+
+    def _find(self, grey: np.ndarray) -> np.ndarray | None:
+        corners, ids, _ = self.detector.detectMarkers(grey)
+        if ids is None:
+            return None
+        hits = [c.reshape(4, 2) for c, i in zip(corners, ids.ravel(), strict=True) if i == self.marker_id]
+        # Two markers of one id: neither can be told to be the one meant.
+        return hits[0].astype(float) if len(hits) == 1 else None
+
+    def _track(self, corners: np.ndarray) -> Track:
+        self.last_corners = corners
+        quality = quad_quality(corners)
+        self._side_px = float(np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1).max())
+        try:
+            centre = diagonal_centre(corners)
+        except ValueError:
+            return Track.lost(TrackCode.LOW_SCORE, f"marker {self.marker_id} is degenerate")
+        noise, bias = stated_centre_error(quality)
+        return Track(centre, quality, "ok", noise_px=noise, bias_px=bias)

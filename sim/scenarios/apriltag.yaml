@@ -1,0 +1,45 @@
+# The rendered cell tracked by fiducials: the Puma's tool carries an AprilTag (36h11, id 0) on a
+# flag, and a plate with an AprilTag (id 1) lies on the table beside the target cube. Sensor
+# units find both by their markers (cv2.aruco, sub-pixel corners, the centre where the
+# diagonals cross), not by colour or motion. Three undistorted views about 1 m away, 640x480.
+name: apriltag
+backend: pybullet
+seed: 3
+robot:
+  start_mm: [470.0, -60.0, 240.0]
+  max_step_mm: 250.0
+  workspace_min_mm: [200.0, -450.0, 5.0]
+  workspace_max_mm: [850.0, 450.0, 650.0]
+target:
+  position_mm: [550.0, 100.0, 60.0]   # the hole centre on the cube's top face (x, y place the cube)
+cameras:
+  - {id: cam0, eye_mm: [1044.5, -511.7, 797.1], look_at_mm: [590.0, 30.0, 90.0]}
+  - {id: cam1, eye_mm: [1358.4, 165.5, 792.6], look_at_mm: [590.0, 30.0, 90.0]}
+  - {id: cam2, eye_mm: [907.8, 580.5, 796.0], look_at_mm: [590.0, 30.0, 90.0]}
+markers:
+  dictionary: apriltag_36h11
+  tool_id: 0
+  target_id: 1
+  tool_size_mm: 50.0
+  target_size_mm: 60.0
+  tool_offset_mm: [70.0, 0.0, 62.5]    # from the peg tip: beside the tool sphere's centre
+  target_offset_mm: [70.0, 0.0, -59.0] # from the hole centre: on the table, 1 mm up
+tracking:
+  tool: marker
+  target: marker
+contracts:
+  staffing_timeout_s: 40.0
+  move_timeout_ms: 20000
+  measure_timeout_ms: 3000
+servo:
+  # d_rel: the tool marker's centre goes this far above the target marker's, which leaves the
+  # peg tip 25 mm above the hole (the scenario check computes it from the markers' offsets).
+  goal_offset_mm: [0.0, 0.0, 146.5]
+  test_moves_mm: [[0.0, 0.0, 50.0], [50.0, 0.0, 0.0], [0.0, 50.0, 0.0]]
+  criterion: {estimate_mm: 1.0}
+insert_peg: true
+insert_depth_mm: 60.0
+insert_force_n: 20.0
+render:
+  encoding: jpeg
+  hover_mm: 25.0
