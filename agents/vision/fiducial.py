@@ -24,14 +24,18 @@ from agents.vision.tracking import (
 )
 from sim.fiducials import aruco_dictionary
 
-CORNER_SIGMA_PX = 0.15
-"""A refined corner's 1-sigma per axis on synthetic tags with noise (CORNER_REFINE_SUBPIX)."""
-CENTRE_BIAS_PX = (0.12, 1.2)
-"""(b0, b1) of the centre's repeating error per axis: b0 + b1 (1 - quality). A foreshortened
-marker (low quality) has blurrier, more sheared corners; fitted on rendered views
-(bench/bench_fiducial.py)."""
-CENTRE_FRAME_NOISE_PX = 0.05
-"""The centre's frame-to-frame 1-sigma per axis in rendered views with sensor noise."""
+REFINEMENT = cv2.aruco.CORNER_REFINE_CONTOUR
+"""Sub-pixel corners where the lines fitted to the marker's four edges meet. Measured on 128
+rendered marker views (bench/bench_fiducial.py; centre against its true projection): median
+0.068 px, 95th percentile 0.154, worst 0.201; CORNER_REFINE_SUBPIX (cornerSubPix at each corner)
+median 0.098 but 95th percentile 0.887, worst 1.39 (a corner drawn to a neighbouring cell's
+edge); no refinement 0.31 and 0.67; APRILTAG 0.61 and 0.72. Blur moves the fitted edges of a
+black square outwards alike, which shifts the corners (median 0.73 px) but not the centre."""
+CENTRE_ERROR_PX = (0.045, 0.041)
+"""(e0, e1) of the centre's 1-sigma per axis, e0 + e1 (1 - quality): fitted to the errors of 191
+rendered marker views against their true projections (bench/bench_fiducial.py: RMS per axis
+0.057 px where quality >= 0.8, 0.084 px below 0.6). In a rendered still scene the error repeats
+from frame to frame, so all of it is stated as bias: averaging frames does not shrink it."""
 
 
 def diagonal_centre(corners: np.ndarray) -> tuple[float, float]:
@@ -54,29 +58,26 @@ def quad_quality(corners: np.ndarray) -> float:
     return float(sides.min() / sides.max()) if sides.max() > 0 else 0.0
 
 
-def stated_centre_error(quality: float) -> tuple[float, float]:
-    """(noise_px, bias_px): the centre's stated 1-sigma per axis and its repeating part."""
-    b0, b1 = CENTRE_BIAS_PX
-    bias = b0 + b1 * (1.0 - quality)
-    return math.hypot(bias, CENTRE_FRAME_NOISE_PX), bias
+def stated_centre_error(quality: float) -> float:
+    """The centre's stated 1-sigma per axis (CENTRE_ERROR_PX) at a quality."""
+    e0, e1 = CENTRE_ERROR_PX
+    return e0 + e1 * (1.0 - quality)
 
 
 def aruco_detector(dictionary: str) -> cv2.aruco.ArucoDetector:
-    """A detector of an OpenCV dictionary by name ('apriltag_36h11', '4x4_50', ...) with
-    sub-pixel corner refinement."""
+    """A detector of an OpenCV dictionary by name ('apriltag_36h11', '4x4_50', ...) whose
+    corners are refined to sub-pixel by fitting lines to the marker's contour (REFINEMENT)."""
     params = cv2.aruco.DetectorParameters()
-    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-    params.cornerRefinementWinSize = 3  # a small marker's cells are 3 to 6 px wide
-    params.cornerRefinementMaxIterations = 50
-    params.cornerRefinementMinAccuracy = 0.01
+    params.cornerRefinementMethod = REFINEMENT
     return cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params)
 
 
 class FiducialTracker:
     """One marker id in growing windows around the prediction (the whole frame without one).
 
-    quality is `quad_quality`; noise_px and bias_px are `stated_centre_error`'s. LOST when no
-    marker of the id is found, or it touches the image border (a cut marker has no centre)."""
+    quality is `quad_quality`; noise_px and bias_px are `stated_centre_error`'s (all of it
+    repeats). LOST when no marker of the id is found, or it touches the image border (a cut
+    marker has no centre)."""
 
     def __init__(self, dictionary: str, marker_id: int, window_px: int = 96) -> None:
         if window_px < 8:
@@ -124,5 +125,5 @@ class FiducialTracker:
             centre = diagonal_centre(corners)
         except ValueError:
             return Track.lost(TrackCode.LOW_SCORE, f"marker {self.marker_id} is degenerate")
-        noise, bias = stated_centre_error(quality)
-        return Track(centre, quality, "ok", noise_px=noise, bias_px=bias)
+        sigma = stated_centre_error(quality)
+        return Track(centre, quality, "ok", noise_px=sigma, bias_px=sigma)
