@@ -31,11 +31,11 @@ OTHER_REFINEMENTS = {"cornerSubPix": cv2.aruco.CORNER_REFINE_SUBPIX,
 
 
 def drawn_views(rng: np.random.Generator, at: np.ndarray, prefix: str) -> list[CameraSpec]:
-    """Views on a shell around `at`: elevation 30..60 deg, azimuth -70..70 deg (the arm stands
+    """Views on a shell around `at`: elevation 30..52 deg, azimuth -70..70 deg (the arm stands
     behind the scene), 800..1300 mm away, with drawn blur and sensor noise."""
     out = []
     for i in range(CAMERAS_PER_WORLD):
-        el, az = np.radians(rng.uniform(30, 60)), np.radians(rng.uniform(-70, 70))
+        el, az = np.radians(rng.uniform(30, 50)), np.radians(rng.uniform(-70, 70))
         d = rng.uniform(800, 1300)
         eye = at + d * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         out.append(CameraSpec(id=f"{prefix}c{i}", eye_mm=tuple(eye.round(1)),

@@ -23,6 +23,7 @@ from sim.fiducials import QUIET_CELLS, aruco_dictionary, marker_cells, marker_te
 from sim.scenario import MarkerSpec
 
 MM = 1e-3
+STAND_RGBA = (0.55, 0.55, 0.55, 1.0)
 
 
 def quad_side_mm(spec_size_mm: float, dictionary: cv2.aruco.Dictionary) -> float:
@@ -90,8 +91,8 @@ def target_marker_mm(spec: MarkerSpec, hole_mm: np.ndarray, yaw_rad: float) -> n
 class WorldMarkers:
     """The two textured marker quads of a PyBullet client and where they are."""
 
-    def __init__(self, client: int, spec: MarkerSpec) -> None:
-        self.client, self.spec = client, spec
+    def __init__(self, client: int, spec: MarkerSpec, hole_z_mm: float) -> None:
+        self.client, self.spec, self._hole_z = client, spec, float(hole_z_mm)
         self.dictionary = aruco_dictionary(spec.dictionary)
         with tempfile.TemporaryDirectory() as folder:
             self.tool_body = _quad_body(
@@ -101,6 +102,22 @@ class WorldMarkers:
                 client, quad_side_mm(spec.target_size_mm, self.dictionary),
                 marker_texture(self.dictionary, spec.target_id), folder, "target")
         self._yaw = 0.0
+        self.stand_body = self._stand(client, quad_side_mm(spec.target_size_mm, self.dictionary))
+
+    def _stand(self, client: int, side_mm: float) -> int | None:
+        """A grey block from the table up to the target's plate (None where the plate lies on
+        the table): the plate sits on something, and what it sits on is seen as it is."""
+        height_mm = self.plate_height_mm()
+        if height_mm <= 1.0:
+            return None
+        half = (side_mm * MM / 2, side_mm * MM / 2, (height_mm - 0.5) * MM / 2)
+        shape = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=STAND_RGBA,
+                                    specularColor=(0, 0, 0), physicsClientId=client)
+        return p.createMultiBody(0, -1, shape, physicsClientId=client)
+
+    def plate_height_mm(self, hole_z_mm: float | None = None) -> float:
+        """The target plate's height above the table (z = 0): the hole's height plus the offset."""
+        return (self.spec.target_offset_mm[2] + (self._hole_z if hole_z_mm is None else hole_z_mm))
 
     def place(self, tcp_mm: np.ndarray, hole_mm: np.ndarray, yaw_rad: float) -> MarkerPoses:
         """Put the tool's quad at the tool and the target's beside the hole (facing up, the
@@ -113,6 +130,10 @@ class WorldMarkers:
         turn = p.getQuaternionFromEuler((0.0, 0.0, yaw_rad))
         p.resetBasePositionAndOrientation(self.target_body, target * MM, turn,
                                           physicsClientId=self.client)
+        if self.stand_body is not None:
+            below = np.array([target[0], target[1], (target[2] - 0.5) / 2])
+            p.resetBasePositionAndOrientation(self.stand_body, below * MM, turn,
+                                              physicsClientId=self.client)
         return self.poses(tcp_mm, hole_mm)
 
     def poses(self, tcp_mm: np.ndarray, hole_mm: np.ndarray) -> MarkerPoses:

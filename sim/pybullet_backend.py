@@ -76,8 +76,8 @@ class PybulletBackend:
         self.renderer = Renderer(self.world.client, list(self.cameras.values()),
                                  self.world.render_backend, seed=base)
         self.injectors = {c: FaultInjector(base + i) for i, c in enumerate(self.cameras)}
-        self.markers = None if scenario.markers is None else WorldMarkers(self.world.client,
-                                                                          scenario.markers)
+        self.markers = None if scenario.markers is None else WorldMarkers(
+            self.world.client, scenario.markers, self.world.config.cube.size_mm)
         self._fresh()
 
     def marker_poses(self) -> MarkerPoses | None:

@@ -186,7 +186,7 @@ class MarkerSpec(_Model):
     tool_size_mm: float = Field(50.0, gt=0)
     target_size_mm: float = Field(60.0, gt=0)
     tool_offset_mm: Vec3 = (70.0, 0.0, 62.5)
-    target_offset_mm: Vec3 = (70.0, 0.0, -59.0)
+    target_offset_mm: Vec3 = (70.0, 0.0, 0.0)
 
     @model_validator(mode="after")
     def _distinct(self) -> MarkerSpec:

@@ -1,5 +1,5 @@
 # The rendered cell tracked by fiducials: the Puma's tool carries an AprilTag (36h11, id 0) on a
-# flag, and a plate with an AprilTag (id 1) lies on the table beside the target cube. Sensor
+# flag, and a plate with an AprilTag (id 1) stands beside the target cube, level with its top. Sensor
 # units find both by their markers (cv2.aruco, sub-pixel corners, the centre where the
 # diagonals cross), not by colour or motion. Three undistorted views about 1 m away, 640x480.
 name: apriltag
@@ -22,8 +22,11 @@ markers:
   target_id: 1
   tool_size_mm: 50.0
   target_size_mm: 60.0
-  tool_offset_mm: [70.0, 0.0, 62.5]    # from the peg tip: beside the tool sphere's centre
-  target_offset_mm: [70.0, 0.0, -59.0] # from the hole centre: on the table, 1 mm up
+  # The tool marker level with the tool sphere's centre, the target's on a stand level with the
+  # cube's top: the goal offset is 87.5 mm (as in the pybullet scenario), and the flag at the goal
+  # is high enough above the plate not to hide it from views up to 51 degrees of elevation.
+  tool_offset_mm: [70.0, 0.0, 62.5]   # from the peg tip
+  target_offset_mm: [70.0, 0.0, 0.0]  # from the hole centre
 tracking:
   tool: marker
   target: marker
@@ -34,7 +37,7 @@ contracts:
 servo:
   # d_rel: the tool marker's centre goes this far above the target marker's, which leaves the
   # peg tip 25 mm above the hole (the scenario check computes it from the markers' offsets).
-  goal_offset_mm: [0.0, 0.0, 146.5]
+  goal_offset_mm: [0.0, 0.0, 87.5]
   test_moves_mm: [[0.0, 0.0, 50.0], [50.0, 0.0, 0.0], [0.0, 50.0, 0.0]]
   criterion: {estimate_mm: 1.0}
 insert_peg: true
