@@ -1,7 +1,8 @@
 # The rendered cell tracked by fiducials: the Puma's tool carries an AprilTag (36h11, id 0) on a
 # flag, and a plate with an AprilTag (id 1) stands beside the target cube, level with its top. Sensor
 # units find both by their markers (cv2.aruco, sub-pixel corners, the centre where the
-# diagonals cross), not by colour or motion. Three undistorted views about 1 m away, 640x480.
+# diagonals cross), not by colour or motion. Three undistorted views about 1 m away, 640x480,
+# below 48 degrees of elevation over the target's plate.
 name: apriltag
 backend: pybullet
 seed: 3
@@ -12,10 +13,10 @@ robot:
   workspace_max_mm: [850.0, 450.0, 650.0]
 target:
   position_mm: [550.0, 100.0, 60.0]   # the hole centre on the cube's top face (x, y place the cube)
-cameras:
-  - {id: cam0, eye_mm: [1044.5, -511.7, 797.1], look_at_mm: [590.0, 30.0, 90.0]}
-  - {id: cam1, eye_mm: [1358.4, 165.5, 792.6], look_at_mm: [590.0, 30.0, 90.0]}
-  - {id: cam2, eye_mm: [907.8, 580.5, 796.0], look_at_mm: [590.0, 30.0, 90.0]}
+cameras:   # fov 36: the tool's start box with its test moves and the goal fill the middle of each view
+  - {id: cam0, eye_mm: [1091.8, -613.8, 816.4], look_at_mm: [560.0, 20.0, 170.0], fov_deg: 36.0}
+  - {id: cam1, eye_mm: [1436.4, 174.5, 816.6], look_at_mm: [560.0, 20.0, 170.0], fov_deg: 36.0}
+  - {id: cam2, eye_mm: [954.0, 702.4, 785.7], look_at_mm: [560.0, 20.0, 170.0], fov_deg: 36.0}
 markers:
   dictionary: apriltag_36h11
   tool_id: 0
