@@ -99,6 +99,15 @@ NOT_RUN: dict[str, str] = {
     "netfusion up RUN/scenario.yaml": "needs an experiment's run folder; `netfusion up FILE` is run "
                                       "by tests/agents/cell/test_cell.py (up_runs)",
     "python bench/bench_pybullet_cell.py": "a benchmark of the rendered cell (bench/README.md)",
+    "netfusion up apriltag": "a whole rendered cell tracked by markers; tests/agents/vision/test_fiducial.py "
+                             "tracks the scenario's rendered views",
+    "netfusion experiment --scenario apriltag --runs 64 --json out.json": "64 whole rendered cells: "
+                                                                        "the README's measured figures",
+    "python bench/bench_fiducial.py --worlds 6": "a benchmark on rendered views (bench/README.md)",
+    "python bench/bench_target_selection.py --worlds 12": "a benchmark on rendered views (bench/README.md)",
+    "python bench/bench_target_selection.py --name cam0:347,268": "renders and surveys the apriltag "
+        "scenario; tests/agents/vision/test_target_select.py finds its hole the same way",
+    "python bench/bench_target_selection.py --box cam0:327,248,368,289": "as --name, with a box",
     "python -m tests.agents.cell.test_fault_matrix --runs N": "every cell of the fault matrix N times (the "
                                                               "README's table); the suite runs four of them",
     "NETFUSION_FULL_MATRIX=1 python -m pytest tests/agents/cell/test_fault_matrix.py":
