@@ -53,7 +53,7 @@ def frame(backend: PybulletBackend, cam: str) -> np.ndarray:
 def measure(worlds: int, seed: int) -> dict[str, list]:
     base = load_scenario("apriltag")
     rng = np.random.default_rng(seed)
-    rows: dict[str, list] = {k: [] for k in ("diag", "mean", "sigma", "quality", "lost", "ms",
+    rows: dict[str, list] = {k: [] for k in ("diag", "mean", "sigma", "quality", "lost", "ms", "where",
                                              *OTHER_REFINEMENTS)}
     others = {name: FiducialTracker(base.markers.dictionary, 0) for name in OTHER_REFINEMENTS}
     for name, tracker in others.items():
@@ -87,6 +87,7 @@ def measure(worlds: int, seed: int) -> dict[str, list]:
                             continue
                         corners = tracker.last_corners
                         rows["diag"].append(np.subtract(track.position_px, truth))
+                        rows["where"].append(f"{cam} pose {pose} id {marker_id}")
                         rows["mean"].append(corners.mean(axis=0) - truth)
                         rows["sigma"].append(track.noise_px)
                         rows["quality"].append(track.quality)
@@ -124,6 +125,8 @@ def main() -> None:
     for name in OTHER_REFINEMENTS:
         print(summary(f"diagonals, {name}", rows[name]))
     e = np.asarray(rows["diag"])
+    for k in np.argsort(-np.hypot(e[:, 0], e[:, 1]))[:3]:
+        print(f"  largest: {np.hypot(*e[k]):.3f} px at {rows['where'][k]}, quality {rows['quality'][k]:.2f}")
     sigma = np.asarray(rows["sigma"])
     nees = ((e / sigma[:, None]) ** 2).sum(axis=1)
     print(f"stated sigma: median {np.median(sigma):.3f} px; 2D NEES {nees.mean():.2f} (2 when "

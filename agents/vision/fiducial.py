@@ -22,7 +22,7 @@ from agents.vision.tracking import (
     search_windows,
     validate_image,
 )
-from sim.fiducials import aruco_dictionary
+from sim.fiducials import aruco_dictionary, marker_cells
 
 REFINEMENT = cv2.aruco.CORNER_REFINE_CONTOUR
 """Sub-pixel corners where the lines fitted to the marker's four edges meet. Measured on 128
@@ -64,6 +64,42 @@ def stated_centre_error(quality: float) -> float:
     return e0 + e1 * (1.0 - quality)
 
 
+RING_TEXELS = 4
+"""Texels per cell of the marker's rectified image, in which its border and quiet zone are read."""
+RING_TOLERANCE = 0.4
+"""Share of the border-to-quiet-zone contrast a ring cell may stray from its ring's median.
+Measured in rendered views: a clean marker of 2 px cells, blurred, strays by up to 0.24 (its quiet
+zone mixed with the dark table); a border cell a third covered by the tool's flag, by 0.45."""
+
+
+def hidden_cells(grey: np.ndarray, corners: np.ndarray, cells: int) -> int:
+    """How many cells of the marker's black border ring, and of the white ring just outside it,
+    do not read as they should: a border cell lighter than the border's median by more than
+    RING_TOLERANCE of the two rings' contrast, or a quiet-zone cell that much darker than its
+    ring's. Something in front of the marker, which a detector may still decode, puts its
+    corners on the occluder's edge. Cells outside the image are not counted."""
+    s, n = RING_TEXELS, cells + 2
+    square = np.array([[s, s], [(n - 1) * s, s], [(n - 1) * s, (n - 1) * s], [s, (n - 1) * s]],
+                      dtype=np.float32)
+    H = cv2.getPerspectiveTransform(np.asarray(corners, dtype=np.float32), square)
+    flat = cv2.warpPerspective(grey.astype(np.float32), H, (n * s, n * s), flags=cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+    # Each cell's middle (the half away from its edges: blur mixes the edges with neighbours).
+    middle = flat.reshape(n, s, n, s)[:, s // 4: s - s // 4, :, s // 4: s - s // 4]
+    known = middle.min(axis=(1, 3)) >= 0
+    value = middle.mean(axis=(1, 3))
+    ring = np.zeros((n, n), dtype=bool)
+    ring[[0, -1], :] = ring[:, [0, -1]] = True
+    border = np.zeros((n, n), dtype=bool)
+    border[[1, -2], 1:-1] = border[1:-1, [1, -2]] = True
+    quiet, black = ring & known, border & known
+    if not quiet.any() or not black.any():
+        return 0
+    dark, light = np.median(value[black]), np.median(value[quiet])
+    margin = RING_TOLERANCE * (light - dark)
+    return int(np.sum(value[black] > dark + margin) + np.sum(value[quiet] < light - margin))
+
+
 def aruco_detector(dictionary: str) -> cv2.aruco.ArucoDetector:
     """A detector of an OpenCV dictionary by name ('apriltag_36h11', '4x4_50', ...) whose
     corners are refined to sub-pixel by fitting lines to the marker's contour (REFINEMENT)."""
@@ -76,13 +112,14 @@ class FiducialTracker:
     """One marker id in growing windows around the prediction (the whole frame without one).
 
     quality is `quad_quality`; noise_px and bias_px are `stated_centre_error`'s (all of it
-    repeats). LOST when no marker of the id is found, or it touches the image border (a cut
-    marker has no centre)."""
+    repeats). LOST when no marker of the id is found, it touches the image border (a cut marker
+    has no centre), or something hides part of its border or quiet zone (`hidden_cells`)."""
 
     def __init__(self, dictionary: str, marker_id: int, window_px: int = 96) -> None:
         if window_px < 8:
             raise ValueError(f"window must be at least 8 px, got {window_px}")
         self.detector = aruco_detector(dictionary)
+        self.cells = marker_cells(aruco_dictionary(dictionary))
         self.marker_id, self.window_px = int(marker_id), window_px
         self._side_px = 0.0
         self.last_corners: np.ndarray | None = None
@@ -106,7 +143,7 @@ class FiducialTracker:
                                   f"marker {self.marker_id} touches the image border")
             if at_window:
                 continue
-            return self._track(corners + np.array([x0, y0], dtype=float))
+            return self._track(grey, corners + np.array([x0, y0], dtype=float))
         return result
 
     def _find(self, grey: np.ndarray) -> np.ndarray | None:
@@ -117,8 +154,12 @@ class FiducialTracker:
         # Two markers of one id: neither can be told to be the one meant.
         return hits[0].astype(float) if len(hits) == 1 else None
 
-    def _track(self, corners: np.ndarray) -> Track:
+    def _track(self, grey: np.ndarray, corners: np.ndarray) -> Track:
         self.last_corners = corners
+        hidden = hidden_cells(grey, corners, self.cells)
+        if hidden:
+            return Track.lost(TrackCode.QUALITY_DROP, f"marker {self.marker_id} is partly hidden "
+                              f"({hidden} cells of its border or quiet zone)")
         quality = quad_quality(corners)
         self._side_px = float(np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1).max())
         try:

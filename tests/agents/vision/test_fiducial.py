@@ -67,6 +67,18 @@ def test_a_marker_cut_by_the_image_border_is_lost() -> None:
     assert not track.ok
 
 
+def test_a_marker_partly_hidden_is_lost_not_trusted() -> None:
+    """A light card over a corner of the black border: the marker may still decode, but its
+    corner would sit on the card's edge."""
+    quad = np.array([[250.0, 180.0], [330.0, 190.0], [325.0, 262.0], [242.0, 250.0]])
+    clean = _drawn(3, quad, noise=1.0)
+    assert FiducialTracker("apriltag_36h11", 3).update(clean).ok
+    covered = clean.copy()
+    covered[176:186, 244:256] = 235  # decodes still: the corner's own cells are covered
+    track = FiducialTracker("apriltag_36h11", 3).update(covered)
+    assert not track.ok and track.code is TrackCode.QUALITY_DROP, track
+
+
 def test_the_scenario_picks_marker_trackers() -> None:
     from sim.scenario import load_scenario
 
