@@ -31,11 +31,11 @@ rendered marker views (bench/bench_fiducial.py; centre against its true projecti
 median 0.098 but 95th percentile 0.887, worst 1.39 (a corner drawn to a neighbouring cell's
 edge); no refinement 0.31 and 0.67; APRILTAG 0.61 and 0.72. Blur moves the fitted edges of a
 black square outwards alike, which shifts the corners (median 0.73 px) but not the centre."""
-CENTRE_ERROR_PX = (0.045, 0.041)
-"""(e0, e1) of the centre's 1-sigma per axis, e0 + e1 (1 - quality): fitted to the errors of 191
-rendered marker views against their true projections (bench/bench_fiducial.py: RMS per axis
-0.057 px where quality >= 0.8, 0.084 px below 0.6). In a rendered still scene the error repeats
-from frame to frame, so all of it is stated as bias: averaging frames does not shrink it."""
+CENTRE_SIGMA_PX = 0.075
+"""The centre's stated 1-sigma per axis: the RMS per axis of its error against the true projection
+in 184 rendered marker views (bench/bench_fiducial.py; 0.057 px below quality 0.6, 0.078 above
+0.8: the foreshortening does not predict it). In a rendered still scene the error repeats from
+frame to frame, so all of it is stated as bias: averaging frames does not shrink it."""
 
 
 def diagonal_centre(corners: np.ndarray) -> tuple[float, float]:
@@ -58,18 +58,16 @@ def quad_quality(corners: np.ndarray) -> float:
     return float(sides.min() / sides.max()) if sides.max() > 0 else 0.0
 
 
-def stated_centre_error(quality: float) -> float:
-    """The centre's stated 1-sigma per axis (CENTRE_ERROR_PX) at a quality."""
-    e0, e1 = CENTRE_ERROR_PX
-    return e0 + e1 * (1.0 - quality)
-
-
 RING_TEXELS = 4
 """Texels per cell of the marker's rectified image, in which its border and quiet zone are read."""
 RING_TOLERANCE = 0.4
 """Share of the border-to-quiet-zone contrast a ring cell may stray from its ring's median.
 Measured in rendered views: a clean marker of 2 px cells, blurred, strays by up to 0.24 (its quiet
 zone mixed with the dark table); a border cell a third covered by the tool's flag, by 0.45."""
+
+RING_MIN_CELL_PX = 3.0
+"""Cells narrower than this in the image (along the marker's shortest side) blur their rings into
+each other (a clean marker of 2 px cells strayed by 0.39): the rings are not read there."""
 
 
 def hidden_cells(grey: np.ndarray, corners: np.ndarray, cells: int) -> int:
@@ -111,9 +109,10 @@ def aruco_detector(dictionary: str) -> cv2.aruco.ArucoDetector:
 class FiducialTracker:
     """One marker id in growing windows around the prediction (the whole frame without one).
 
-    quality is `quad_quality`; noise_px and bias_px are `stated_centre_error`'s (all of it
-    repeats). LOST when no marker of the id is found, it touches the image border (a cut marker
-    has no centre), or something hides part of its border or quiet zone (`hidden_cells`)."""
+    quality is `quad_quality`; noise_px and bias_px are CENTRE_SIGMA_PX (all of it repeats).
+    LOST when no marker of the id is found, it touches the image border (a cut marker has no
+    centre), or something hides part of its border or quiet zone (`hidden_cells`, read where
+    its cells are RING_MIN_CELL_PX wide or more)."""
 
     def __init__(self, dictionary: str, marker_id: int, window_px: int = 96) -> None:
         if window_px < 8:
@@ -156,15 +155,16 @@ class FiducialTracker:
 
     def _track(self, grey: np.ndarray, corners: np.ndarray) -> Track:
         self.last_corners = corners
-        hidden = hidden_cells(grey, corners, self.cells)
+        sides = np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)
+        readable = sides.min() >= RING_MIN_CELL_PX * self.cells
+        hidden = hidden_cells(grey, corners, self.cells) if readable else 0
         if hidden:
             return Track.lost(TrackCode.QUALITY_DROP, f"marker {self.marker_id} is partly hidden "
                               f"({hidden} cells of its border or quiet zone)")
         quality = quad_quality(corners)
-        self._side_px = float(np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1).max())
+        self._side_px = float(sides.max())
         try:
             centre = diagonal_centre(corners)
         except ValueError:
             return Track.lost(TrackCode.LOW_SCORE, f"marker {self.marker_id} is degenerate")
-        sigma = stated_centre_error(quality)
-        return Track(centre, quality, "ok", noise_px=sigma, bias_px=sigma)
+        return Track(centre, quality, "ok", noise_px=CENTRE_SIGMA_PX, bias_px=CENTRE_SIGMA_PX)
