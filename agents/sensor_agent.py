@@ -38,7 +38,7 @@ from agents.vision.frames import (
     stated_noise_px,
 )
 from agents.vision.tracking import ImageInputError, PositionNoise, Track
-from agents.vision.view_tracker import ViewTracker, colour_spec
+from agents.vision.view_tracker import view_tracker
 from protocol import (
     AcceptProposal,
     CallForProposals,
@@ -58,7 +58,7 @@ from protocol.base import ProtocolError
 from protocol.contract_net import Failure, FailureCode
 from protocol.faults import effective
 from sim.feature_faults import FeatureFault, apply_fault
-from sim.scenario import CameraSpec, TrackingSpec
+from sim.scenario import CameraSpec, MarkerSpec, TrackingSpec
 
 MIN_NOISE_SAMPLES = 10  # frames before the unit reports its noise (the fusion's R follows it)
 RECENT = 10  # frames that judge whether the unit sees tool and target now
@@ -70,10 +70,12 @@ class SensorAgent:
     """Moves messages between Zenoh and one camera's frames, tracker and contract state."""
 
     def __init__(self, io: AgentIO, spec: CameraSpec, tracking: TrackingSpec | None = None,
-                 source: str | None = None, stall_s: float | None = None) -> None:
+                 source: str | None = None, stall_s: float | None = None,
+                 markers: MarkerSpec | None = None) -> None:
         """`tracking` None: the unit gets feature frames; else it tracks in images from `source`
-        (a URL, device, file or 'zenoh'; None: the camera spec's, by default the sim's frames)."""
-        self.io, self.spec, self.tracking = io, spec, tracking
+        (a URL, device, file or 'zenoh'; None: the camera spec's, by default the sim's frames), by
+        the `markers` where `tracking` says so."""
+        self.io, self.spec, self.tracking, self.markers = io, spec, tracking, markers
         self.source_text = source if source is not None else spec.source
         self.stall_s = STALL_S if stall_s is None else stall_s
         self.source: FrameSource | None = None
@@ -87,9 +89,7 @@ class SensorAgent:
         self.lock = threading.Lock()
         self.jobs: DropOldest[tuple[Request, MeasureRequest]] = DropOldest(MAX_JOBS)
         self.worker = threading.Thread(target=self._work, name="measure", daemon=True)
-        self.tracker = None if tracking is None else ViewTracker(
-            colour_spec(tracking.target_colour), tracking.window_px
-        )
+        self.tracker = None if tracking is None else view_tracker(tracking, markers)
         self.bad_frames = 0
         self.world_id: str | None = None  # of the last frame: a new one means a reset scene
         self.resets = 0
@@ -152,7 +152,7 @@ class SensorAgent:
             self.frames.clear()  # in place: a measurement waiting on it gets the new world's
             self.noise = PositionNoise()
             if self.tracking is not None:
-                self.tracker = ViewTracker(colour_spec(self.tracking.target_colour), self.tracking.window_px)
+                self.tracker = view_tracker(self.tracking, self.markers)
             self.io.log.info("world %s: tracking starts afresh", world_id)
         self.world_id = world_id
 
@@ -386,12 +386,13 @@ def run_sensor(
     tracking: TrackingSpec | None = None,
     source: str | None = None,
     stall_s: float | None = None,
+    markers: MarkerSpec | None = None,
 ) -> int:
     """Serve one camera until `stop` is set; with `tracking` the unit tracks in images from
     `source` (None: the camera spec's)."""
     with open_session(net) as session:
         io = AgentIO(session, net.keys, "sensor", unit_id)
-        agent = SensorAgent(io, spec, tracking, source, stall_s)
+        agent = SensorAgent(io, spec, tracking, source, stall_s, markers)
         agent.start()
         try:
             stop.wait()

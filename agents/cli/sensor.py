@@ -53,4 +53,5 @@ def run(args: argparse.Namespace) -> int:
         tracking=scenario.tracking if rendered else None,
         source=args.source,
         stall_s=args.stall_s,
+        markers=scenario.markers,
     )
