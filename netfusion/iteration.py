@@ -23,6 +23,7 @@ class Iteration:
     estimate_mm: np.ndarray  # (...,) estimated remaining distance |D xi|
     sigma_mm: np.ndarray  # (...,) its 1-sigma, sqrt(trace(D P D^T))
     image_motion_px: np.ndarray  # (...,) largest tool motion over the used views in the last move
+    nis: np.ndarray | None = None  # (..., J) each view's NIS in this update (for the live view)
 
 
 def learn(
@@ -90,4 +91,5 @@ def iterate(
         estimate_mm=np.linalg.norm(remaining, axis=-1),
         sigma_mm=sigma,
         image_motion_px=motion_px,
+        nis=report.nis,
     )

@@ -204,6 +204,7 @@ class FusionServo:
         self._corrections = 0
         self._done: Done | None = None
         self.used: tuple[str, ...] = ()
+        self.nis: dict[str, float] = {}  # each view's NIS at the last fusion (read-only)
         self._pinhole: dict[str, np.ndarray] = {}  # fixed pinhole images of the goal offset
         # How well the goal is known (mm^2): zero without an offset, None until it is placed.
         self._goal_cov: np.ndarray | None = None if np.any(self._goal_xi) else np.zeros((3, 3))
@@ -305,6 +306,7 @@ class FusionServo:
         )
         self._filter, self._views, self._unfused_xi = it.filter, it.views, np.zeros(3)
         self.used = tuple(i for i, u in zip(self._ids, it.used, strict=True) if u)
+        self.nis = {i: float(n) for i, n in zip(self._ids, np.ravel(it.nis), strict=True)}
         self._record(it, was_correction)
         return self._decide(it.command_mm)
 

@@ -32,6 +32,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "montecarlo": ("montecarlo", "reproduce the paper's simulation tables (vectorised, no network)"),
     "secure": ("secure", "write a secure profile: per-role credentials, access control, TLS"),
     "experiment": ("experiment", "repeat the whole task N times from a seed: end points, views, table"),
+    "view": ("view", "watch a running cell live in Foxglove: a WebSocket server on port 8765"),
 }
 
 

@@ -102,10 +102,10 @@ def fault_message(keys: Keys, stamper: Stamper, target: str, fault: str, items: 
         raise ConfigError(f"bad fault: {e.reason} (faults: {KINDS})") from None
 
 
-def confirmed(session: zenoh.Session, keys: Keys, sender: str, key: str,
-              msg: CameraFault | SensorFault, wait_s: float) -> int:
-    """Ask the target to apply the fault and print its answer (the exchange is published as a
-    QueryLog, so a recording holds it); the exit code says applied, refused or untaken."""
+def ask_fault(session: zenoh.Session, keys: Keys, sender: str, key: str,
+              msg: CameraFault | SensorFault, wait_s: float) -> list[tuple[str, FaultAck]]:
+    """The confirmed exchange: ask the target until one answers or `wait_s` passes; every
+    (replying key, FaultAck). Each ask is published as a QueryLog under the sender's id."""
     from agents.io.runtime import AgentIO
 
     io = AgentIO(session, keys, "inject", sender)
@@ -120,6 +120,14 @@ def confirmed(session: zenoh.Session, keys: Keys, sender: str, key: str,
             time.sleep(ASK_AGAIN_S)
     finally:
         io.close()
+    return answers
+
+
+def confirmed(session: zenoh.Session, keys: Keys, sender: str, key: str,
+              msg: CameraFault | SensorFault, wait_s: float) -> int:
+    """Ask the target to apply the fault and print its answer (the exchange is published as a
+    QueryLog, so a recording holds it); the exit code says applied, refused or untaken."""
+    answers = ask_fault(session, keys, sender, key, msg, wait_s)
     if not answers:
         print(f"netfusion inject: no process took {msg.fault} on {key} within {wait_s:g} s")
         return EXIT_UNTAKEN
