@@ -188,13 +188,17 @@ def run_cell(
     on_telemetry: Callable[[Telemetry], None] | None = None,
     during: Callable[[Cell, Watcher], None] | None = None,
     task_id: str | None = None,
+    before_manager: Callable[[Cell, set[str], str], None] | None = None,
 ) -> CellOutcome:
     """Start router, recorder, sim, one sensor unit per camera and the manager (its task
     `task_id`, else the manager's default); wait for the task's result; end every process (the
-    recorder last, so the recording is complete)."""
+    recorder last, so the recording is complete). `before_manager(cell, alive keys, scenario
+    file)` may start more processes of the cell (the live view) before the task begins."""
     watcher = Watcher(on_telemetry)
     with _StandingCell(scenario, run_dir, port=port, root=root, record=record,
                        watch=(watcher.sample, watcher.presence, watcher.alive)) as cell:
+        if before_manager is not None:
+            before_manager(cell.cell, watcher.alive, cell.scenario_file)
         cell.start_manager(["--scenario", cell.scenario_file, *(["--task", task_id] if task_id else [])])
         if during is not None:
             during(cell.cell, watcher)

@@ -51,6 +51,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--check", action="store_true", help="re-run the fusion offline instead of publishing"
     )
+    parser.add_argument(
+        "--live", action="store_true",
+        help="serve the replay in Foxglove: a private router and `netfusion view` on --live-port",
+    )
+    parser.add_argument("--live-port", type=int, default=8765, metavar="PORT",
+                        help="the live view's WebSocket port on 127.0.0.1 (default 8765)")
     add_network_arguments(parser)
 
 
@@ -87,8 +93,15 @@ def run(args: argparse.Namespace) -> int:
     if not args.file.is_file():
         print(f"netfusion replay: no recording at {args.file}", file=sys.stderr)
         return EXIT_USAGE
+    if args.live:
+        from agents.live.launch import live_replay
+
+        return live_replay(args, _publish)
+    return _publish(args, network_from_args(args))
+
+
+def _publish(args: argparse.Namespace, net) -> int:
     speed = None if args.as_fast_as_possible else args.speed
-    net = network_from_args(args)
     # Without --root the recording goes back under the keys it was recorded on.
     target_root = net.root if args.root or args.source_root else None
     stop = install_signal_handlers()

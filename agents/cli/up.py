@@ -43,6 +43,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-record", action="store_true", help="do not record to MCAP")
     parser.add_argument("--timeout", type=float, metavar="S", help="give up after S seconds")
     parser.add_argument("--quiet", action="store_true", help="no progress line")
+    parser.add_argument("--live", action="store_true",
+                        help="also start `netfusion view`: watch the cell in Foxglove while it runs")
+    parser.add_argument("--live-port", type=int, default=8765, metavar="PORT",
+                        help="the live view's WebSocket port on 127.0.0.1 (default 8765)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -89,6 +93,12 @@ def _claim(
         return entry(set())
 
 
+def _live(port: int):
+    from agents.live.launch import start_view
+
+    return start_view(port)
+
+
 def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.ExitStack) -> int:
     from tqdm import tqdm
 
@@ -121,6 +131,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.
             record=not args.no_record,
             timeout_s=args.timeout,
             on_telemetry=show,
+            before_manager=_live(args.live_port) if args.live else None,
         )
     finally:
         bar.close()

@@ -43,6 +43,7 @@ from agents.live.interest import (
     Interest,
     camera_topic,
 )
+from netfusion.errors import ConfigError
 from protocol import Keys, Stamper
 
 QUEUE = 1024
@@ -135,14 +136,19 @@ class LiveServer:
             self._camera_channels(cam)
         tls = {} if self.where.cert is None else {
             "tls_cert": self.where.cert.read_bytes(), "tls_key": self.where.key.read_bytes()}
-        self.server = foxglove.start_server(
-            name=self.name, host=self.where.host, port=self.where.port, context=self.context,
-            capabilities=[foxglove.Capability.Services], supported_encodings=["json"],
-            server_listener=_Listener(self._on_interest), services=self._services(),
-            message_backlog_size=self.backlog, **tls)
+        try:
+            self.server = foxglove.start_server(
+                name=self.name, host=self.where.host, port=self.where.port, context=self.context,
+                capabilities=[foxglove.Capability.Services], supported_encodings=["json"],
+                server_listener=_Listener(self._on_interest), services=self._services(),
+                message_backlog_size=self.backlog, **tls)
+        except RuntimeError as e:  # the SDK's FoxgloveError: a port in use, a bad certificate
+            raise ConfigError(f"cannot serve on {self.where.url}: {e}") from None
         k = self.keys
         for key in (f"{k.root}/manager/**", k.sim_truth(), k.log_all()):
             self._subs.append(self.session.declare_subscriber(key, self._on_sample))
+        # Presence, declared last: whoever sees it knows the view is subscribed.
+        self._subs.append(self.session.liveliness().declare_token(k.alive("view", self.viewer_id)))
         self.worker = threading.Thread(target=self._work, name="live-bridge", daemon=True)
         self.worker.start()
         return self
