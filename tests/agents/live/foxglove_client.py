@@ -8,7 +8,6 @@ import itertools
 import json
 import struct
 import threading
-import time
 from collections import defaultdict
 from typing import Any
 
@@ -125,11 +124,3 @@ class FoxgloveClient:
             raise RuntimeError(failed()[0].get("message", "call failed"))
         return json.loads(self._responses[call])
 
-
-def wait_until(condition, timeout_s: float, poll_s: float = 0.02) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(poll_s)
-    return True
