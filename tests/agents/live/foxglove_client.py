@@ -38,7 +38,8 @@ class FoxgloveClient:
         self._closed = False
 
     def __enter__(self) -> FoxgloveClient:
-        self.ws = connect(self.url, subprotocols=[SUBPROTOCOL], max_size=None, open_timeout=10)
+        self._connection = connect(self.url, subprotocols=[SUBPROTOCOL], max_size=None, open_timeout=10)
+        self.ws = self._connection.__enter__()
         self.reader = threading.Thread(target=self._read, daemon=True)
         self.reader.start()
         return self
@@ -46,7 +47,7 @@ class FoxgloveClient:
     def __exit__(self, *exc: object) -> None:
         self._closed = True
         self.reading.set()
-        self.ws.close()
+        self._connection.__exit__(None, None, None)
         self.reader.join(5)
 
     def _read(self) -> None:
