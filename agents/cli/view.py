@@ -18,12 +18,14 @@ import sys
 from pathlib import Path
 
 from agents.cli import EXIT_OK
+from netfusion.errors import ConfigError
 
 DEFAULT_PORT = 8765
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from agents.io.zenoh_session import add_network_arguments, add_wait_argument
+    from agents.live.server import BACKLOG
 
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = (__doc__ or "").split("\n", 1)[1]
@@ -34,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="secure profile folder (netfusion secure init --tls): serve wss://")
     parser.add_argument("--scenario", metavar="FILE|NAME",
                         help="the cell's scenario: its cameras and tracking window")
+    parser.add_argument("--backlog", type=int, default=BACKLOG, metavar="N",
+                        help="messages buffered per client at most; a client that stops reading loses "
+                        f"its oldest (default {BACKLOG})")
     parser.add_argument("--id", default="view", help="agent id, the sender of its fault calls (default view)")
     add_wait_argument(parser)
     add_network_arguments(parser)
@@ -43,6 +48,8 @@ def run(args: argparse.Namespace) -> int:
     from agents.live.access import listening
 
     where = listening(args.host, args.port, args.secure)  # exit 2 before anything opens
+    if args.backlog < 1:
+        raise ConfigError(f"--backlog {args.backlog}: at least 1 message")
     cameras: tuple[str, ...] = ()
     window_px = None
     if args.scenario:
@@ -58,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
     net = network_from_args(args)
     stop = install_signal_handlers()
     with open_session(net) as session, LiveServer(
-        session, net.keys, where, viewer_id=args.id, cameras=cameras, window_px=window_px
+        session, net.keys, where, viewer_id=args.id, cameras=cameras, window_px=window_px,
+        backlog=args.backlog,
     ) as live:
         url = where.url.rsplit(":", 1)[0] + f":{live.port}"
         print(f"netfusion view: serving {url} for the cell at {net.where()}, root {net.root!r}", flush=True)
