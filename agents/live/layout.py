@@ -9,6 +9,7 @@ table, the events, and the fault calls.
 
 from __future__ import annotations
 
+import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -50,9 +51,10 @@ def layout(cameras: Sequence[str]) -> fl.Layout:
         fl.TabItem(title="faults", content=fl.SplitContainer(direction="column", items=[
             fl.SplitItem(content=fl.ServiceCallPanel(title="inject", config=fl.ServiceCallConfig(
                 service_name=INJECT, button_text="inject",
-                request_payload=f'{{"target": "{cameras[0]}", "fault": "noisy", "params": {{"sigma_px": 5}}}}'))),
+                request_payload=json.dumps({"target": cameras[0], "fault": "noisy",
+                                            "params": {"sigma_px": 5}})))),
             fl.SplitItem(content=fl.ServiceCallPanel(title="clear", config=fl.ServiceCallConfig(
-                service_name=CLEAR, button_text="clear", request_payload=f'{{"target": "{cameras[0]}"}}'))),
+                service_name=CLEAR, button_text="clear", request_payload=json.dumps({"target": cameras[0]})))),
         ])),
     ])
     bottom = fl.SplitContainer(direction="row", items=[
