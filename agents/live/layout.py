@@ -54,7 +54,8 @@ def layout(cameras: Sequence[str]) -> fl.Layout:
                 request_payload=json.dumps({"target": cameras[0], "fault": "noisy",
                                             "params": {"sigma_px": 5}})))),
             fl.SplitItem(content=fl.ServiceCallPanel(title="clear", config=fl.ServiceCallConfig(
-                service_name=CLEAR, button_text="clear", request_payload=json.dumps({"target": cameras[0]})))),
+                service_name=CLEAR, button_text="clear",
+                request_payload=json.dumps({"target": cameras[0]})))),
         ])),
     ])
     bottom = fl.SplitContainer(direction="row", items=[
