@@ -47,6 +47,8 @@ from protocol import (
     ResetCommand,
     ResetResult,
     TaskCode,
+    TaskControl,
+    TaskControlAck,
     TaskResult,
     TaskStart,
     Telemetry,
@@ -118,6 +120,7 @@ class ManagerAgent:
         # It outlives a task: the units of a cell stay while its tasks follow each other.
         self.presence: LatestByKey[str, bool] = LatestByKey(MAX_PRESENCE)
         self.alive: set[str] = set()
+        self.paused = threading.Event()  # set by a TaskControl: no new move until cleared
         self.begin(task_id)
 
     def begin(self, task_id: str) -> None:
@@ -166,6 +169,19 @@ class ManagerAgent:
             )
         )
         self.io.declare(self.io.session.liveliness().declare_token(k.alive("manager", self.io.id)))
+        self.io.serve(k.manager_control(self.io.id), TaskControl, self._on_control)
+
+    def _on_control(self, request, msg: TaskControl) -> None:
+        (self.paused.set if msg.action == "pause" else self.paused.clear)()
+        self.io.reply(request, TaskControlAck, manager_id=self.io.id, task_id=self.task_id,
+                      paused=self.paused.is_set(), iteration=self.servo.iteration)
+
+    def _hold(self) -> float:
+        """Wait while paused (or until stopped); how long that was."""
+        t0 = time.monotonic()
+        while self.paused.is_set() and not self.stop.wait(0.05):
+            pass
+        return time.monotonic() - t0
 
     def _on_presence(self, sample: zenoh.Sample) -> None:
         unit = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -464,6 +480,9 @@ class ManagerAgent:
         # that churns in and out (awarded, failing, cancelled) must not keep it waiting forever.
         stalled_since: float | None = None
         while not self.stop.is_set():
+            if self.paused.is_set():
+                deadline += self._hold()  # a paused task's deadline waits with it
+                continue
             if time.monotonic() > deadline:
                 why = f"task deadline of {self.terms.task_deadline_s:g} s passed"
                 return self._end(False, TaskCode.DEADLINE, why)

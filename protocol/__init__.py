@@ -71,6 +71,8 @@ from protocol.telemetry import (
     QueryLog,
     QueryReply,
     TaskCode,
+    TaskControl,
+    TaskControlAck,
     TaskResult,
     Telemetry,
 )
@@ -131,6 +133,8 @@ __all__ = [
     "SensorFault",
     "Stamper",
     "TaskCode",
+    "TaskControl",
+    "TaskControlAck",
     "TaskResult",
     "TaskStart",
     "Telemetry",

@@ -28,6 +28,7 @@ LAYOUT: dict[str, str] = {
     "manager_result": "manager/{id}/result",
     "manager_task": "manager/{id}/task",
     "manager_fusion": "manager/{id}/fusion",
+    "manager_control": "manager/{id}/control",
     "log": "log/{id}/{topic}",
 }
 
@@ -148,6 +149,10 @@ class Keys:
 
     def manager_fusion(self, id: str) -> str:
         return self._fill("manager_fusion", id=id)
+
+    def manager_control(self, id: str) -> str:
+        """Where manager `id` takes pause and resume (a queryable)."""
+        return self._fill("manager_control", id=id)
 
     def log(self, id: str, topic: str) -> str:
         """Where querier `id` republishes its queries on `topic` (e.g. 'cfp', 'measure')."""

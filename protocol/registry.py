@@ -26,7 +26,7 @@ from protocol.robot import (
     ResetResult,
     Truth,
 )
-from protocol.telemetry import QueryLog, TaskResult, Telemetry
+from protocol.telemetry import QueryLog, TaskControl, TaskControlAck, TaskResult, Telemetry
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     UnitDescription,
@@ -57,6 +57,8 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     QueryLog,
     TaskStart,
     FusionStep,
+    TaskControl,
+    TaskControlAck,
 )
 
 

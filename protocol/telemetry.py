@@ -134,6 +134,25 @@ class TaskResult(Message):
     """The task's events that did not fit in `events` (the oldest)."""
 
 
+class TaskControl(Message):
+    """Pause or resume a manager's task, asked on `manager/<id>/control`: a paused manager
+    finishes the move under way, then makes no other until resumed (its deadline waits too)."""
+
+    kind: Literal["task_control"] = "task_control"
+    manager_id: Ident
+    action: Literal["pause", "resume"]
+
+
+class TaskControlAck(Message):
+    """The manager's answer to a TaskControl: whether its task is paused now."""
+
+    kind: Literal["task_control_ack"] = "task_control_ack"
+    manager_id: Ident
+    task_id: Ident
+    paused: bool
+    iteration: NonNegInt
+
+
 class QueryReply(Record):
     """One reply to a query: the replying key, whether it was an ok reply, and its payload."""
 

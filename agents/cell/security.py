@@ -57,6 +57,7 @@ def _grants(keys: Keys) -> dict[str, list[tuple[dict[str, list[str]], list[str]]
     return {
         "manager": [
             (_ASK, sensor_services + robot),
+            (_SERVE, [f"{r}/manager/*/control"]),
             (_PUBLISH, [f"{r}/manager/**", f"{r}/log/**"]),
             (_TOKEN, [f"{r}/alive/manager/*"]),
             (_WATCH, [f"{r}/alive/sensor/*"]),
@@ -82,8 +83,8 @@ def _grants(keys: Keys) -> dict[str, list[tuple[dict[str, list[str]], list[str]]
         # A fault is a confirmed exchange (the target answers applied or refused); the asker
         # publishes the exchange as a QueryLog so that the recording holds it.
         "inject": [
-            (_ASK, [f"{r}/cam/*/fault", f"{r}/sensor/*/fault"]),
-            (_PUBLISH, [f"{r}/log/*/fault"]),
+            (_ASK, [f"{r}/cam/*/fault", f"{r}/sensor/*/fault", f"{r}/manager/*/control"]),
+            (_PUBLISH, [f"{r}/log/*/fault", f"{r}/log/*/control"]),
         ],
     }
 

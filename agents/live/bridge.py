@@ -49,6 +49,7 @@ from protocol import (
     QueryLog,
     ResetResult,
     SensorFault,
+    TaskControlAck,
     TaskResult,
     TaskStart,
     Telemetry,
@@ -221,6 +222,9 @@ class LiveModel:
             case QueryLog() if ids.get("topic") == "fault":
                 if watched(EVENTS):
                     out.append(Emit(EVENTS, self._fault_log(msg, ids["id"], now_ns)))
+            case QueryLog() if ids.get("topic") == "control":
+                if watched(EVENTS):
+                    out.append(Emit(EVENTS, self._control_log(msg, ids["id"], now_ns)))
             case QueryLog() if ids.get("topic") in ("move", "reset"):
                 for reply in msg.replies:
                     got = _payload_message(reply.payload, (MoveResult, ResetResult)) if reply.ok else None
@@ -330,6 +334,16 @@ class LiveModel:
         unit = f" {e.unit_id}" if e.unit_id else ""
         code = f" [{e.code}]" if e.code else ""
         return _log(now_ns, level, manager, f"iteration {e.iteration}: {e.kind}{unit}{code}: {e.detail}")
+
+    @staticmethod
+    def _control_log(msg: QueryLog, asker: str, now_ns: int) -> Log:
+        acks = [a for r in msg.replies if r.ok and (a := _payload_message(r.payload, TaskControlAck))]
+        if not acks:
+            return _log(now_ns, LogLevel.Warning, asker, f"task control: no manager answered on {msg.key}")
+        a = acks[0]
+        state = "paused" if a.paused else "running"
+        return _log(now_ns, LogLevel.Info, asker, f"task {a.task_id} of {a.manager_id} {state} at iteration "
+                    f"{a.iteration}")
 
     @staticmethod
     def _fault_log(msg: QueryLog, asker: str, now_ns: int) -> Log:

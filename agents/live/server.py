@@ -44,7 +44,7 @@ from agents.live.interest import (
     camera_topic,
 )
 from netfusion.errors import ConfigError
-from protocol import Keys, Stamper
+from protocol import Keys, Stamper, TaskControlAck
 
 QUEUE = 1024
 """Messages (not frames) waiting for the worker at most; the oldest go first."""
@@ -260,6 +260,23 @@ class LiveServer:
 
             return handle
 
+        def ask_control(key: str, msg: Any, wait_s: float):
+            from agents.io.runtime import AgentIO
+
+            io = AgentIO(self.session, self.keys, "view", self.viewer_id)
+            try:
+                return io.ask(key, msg, TaskControlAck, timeout_s=wait_s, topic="control")
+            finally:
+                io.close()
+
+        def controller(action: str) -> Callable[[Any], bytes]:
+            def handle(request: Any) -> bytes:
+                with self._calls:
+                    return services.control(request.payload, action=action, keys=self.keys,
+                                            stamper=self._stamper, ask=ask_control)
+
+            return handle
+
         def schema(name: str, request: dict[str, Any]) -> foxglove.ServiceSchema:
             def message(title: str, body: dict[str, Any]) -> foxglove.MessageSchema:
                 return foxglove.MessageSchema(encoding="json", schema=foxglove.Schema(
@@ -273,4 +290,7 @@ class LiveServer:
                              handler=handler(False)),
             foxglove.Service(name=services.CLEAR, schema=schema("netfusion.Clear", services.CLEAR_REQUEST),
                              handler=handler(True)),
+            *[foxglove.Service(name=name, handler=controller(action),
+                               schema=schema(f"netfusion.{action.title()}", services.CONTROL_REQUEST))
+              for name, action in ((services.PAUSE, "pause"), (services.RESUME, "resume"))],
         ]

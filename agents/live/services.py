@@ -1,4 +1,4 @@
-"""Calls the viewer offers: inject a fault, clear it. JSON in, JSON out.
+"""Calls the viewer offers: inject a fault, clear it, pause and resume the task. JSON in, JSON out.
 
 A call runs the same confirmed exchange as `netfusion inject` (`fault_message`, then
 `ask_fault`): the parameters are checked against the fault registry before anything is sent,
@@ -15,9 +15,11 @@ from typing import Any
 from agents.cli import EXIT_FAILED, EXIT_OK, EXIT_UNTAKEN
 from agents.cli.inject import fault_message
 from netfusion.errors import ConfigError
-from protocol import FaultAck, Keys, Stamper
+from protocol import FaultAck, Keys, ProtocolError, Stamper, TaskControl, TaskControlAck
 
 INJECT, CLEAR = "/netfusion/inject", "/netfusion/clear"
+PAUSE, RESUME = "/netfusion/pause", "/netfusion/resume"
+DEFAULT_MANAGER = "manager"
 DEFAULT_WAIT_S = 5.0
 MAX_WAIT_S = 30.0
 
@@ -36,6 +38,11 @@ CLEAR_REQUEST: dict[str, Any] = {
     "type": "object",
     "properties": {k: INJECT_REQUEST["properties"][k] for k in ("target", "level", "wait_s")},
     "required": ["target"],
+}
+CONTROL_REQUEST: dict[str, Any] = {
+    "type": "object",
+    "properties": {"manager": {"type": "string", "description": f"manager id (default {DEFAULT_MANAGER})"},
+                   "wait_s": INJECT_REQUEST["properties"]["wait_s"]},
 }
 RESPONSE: dict[str, Any] = {
     "type": "object",
@@ -92,4 +99,32 @@ def call(payload: bytes, *, clear: bool, keys: Keys, stamper: Stamper, ask: Ask)
     return json.dumps({
         "exit_code": code,
         "answers": [ack.model_dump(mode="json", include=shown) for _, ack in answers],
+    }).encode()
+
+
+AskControl = Callable[[str, TaskControl, float], list[tuple[str, TaskControlAck]]]
+
+
+def control(payload: bytes, *, action: str, keys: Keys, stamper: Stamper, ask: AskControl) -> bytes:
+    """Pause or resume a manager's task: the manager answers whether it is paused now (a
+    paused manager ends the move under way, then waits). Exit code 4: no manager answered."""
+    try:
+        req = json.loads(payload or b"{}")
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ServiceError(f"request is not JSON: {e}") from None
+    if not isinstance(req, dict):
+        raise ServiceError("request must be a JSON object")
+    manager, wait = req.get("manager", DEFAULT_MANAGER), req.get("wait_s", DEFAULT_WAIT_S)
+    if not isinstance(wait, int | float) or not 0 < wait <= MAX_WAIT_S:
+        raise ServiceError(f"'wait_s' is a number in (0, {MAX_WAIT_S:g}]")
+    try:
+        key = keys.manager_control(manager)
+        msg = stamper.make(TaskControl, manager_id=manager, action=action)
+    except (ProtocolError, ValueError) as e:
+        raise ServiceError(f"bad request: {e}") from None
+    answers = ask(key, msg, float(wait))
+    return json.dumps({
+        "exit_code": EXIT_OK if answers else EXIT_UNTAKEN,
+        "answers": [ack.model_dump(mode="json", include={"manager_id", "task_id", "paused", "iteration"})
+                    for _, ack in answers],
     }).encode()

@@ -99,6 +99,8 @@ SAMPLES: dict[type[p.Message], dict[str, Any]] = {
         executed_mm=(50.0, 0.0, 0.0), decision="correction", command_mm=(1.0, 2.0, 3.0),
         xi=(0.1, 0.2, 0.3),
     ),
+    p.TaskControl: dict(manager_id="mgr", action="pause"),
+    p.TaskControlAck: dict(manager_id="mgr", task_id="task-1", paused=True, iteration=3),
     p.QueryLog: dict(
         key="nf/sensor/*/cfp", request={"kind": "cfp", "seq": 1},
         replies=[{"key": "nf/sensor/unit-1/cfp", "ok": True, "payload": {"kind": "refuse"}}],

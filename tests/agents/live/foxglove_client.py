@@ -38,7 +38,8 @@ class FoxgloveClient:
         self._closed = False
 
     def __enter__(self) -> FoxgloveClient:
-        self._connection = connect(self.url, subprotocols=[SUBPROTOCOL], max_size=None, open_timeout=10)
+        self._connection = connect(self.url, subprotocols=[SUBPROTOCOL], max_size=None, open_timeout=10,
+                                   ping_interval=None)  # a viewer that stops reading sends no pings
         self.ws = self._connection.__enter__()
         self.reader = threading.Thread(target=self._read, daemon=True)
         self.reader.start()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 import uuid
 from pathlib import Path
 
@@ -18,6 +19,15 @@ from agents.io.zenoh_session import NetworkConfig, open_session, wait_connected
 from protocol import Inform, QueryLog, decode, decode_as
 from sim.scenario import load_scenario
 from tests.agents.live.foxglove_client import FoxgloveClient
+
+
+def wait_until(condition, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
 
 pytestmark = pytest.mark.cell
 
@@ -99,6 +109,23 @@ def test_a_viewer_sees_each_frame_with_the_units_measurement_and_injects_a_fault
             cleared = viewer.call("/netfusion/clear", {"target": CAMERA})
             assert cleared["exit_code"] == 0 and cleared["answers"][0]["fault"] == "clear"
             assert viewer.wait_for(lambda: logged(f"applied clear {{}} at {CAMERA}"), 10.0)
+            # Pause: the manager ends the move under way and measures no more until resumed.
+            paused = viewer.call("/netfusion/pause", {})
+            assert paused["exit_code"] == 0 and paused["answers"][0]["paused"] is True, paused
+            assert viewer.wait_for(lambda: logged("paused at iteration"), 10.0)
+            heard = [len(informs), time.monotonic()]
+
+            def quiet_for(seconds: float) -> bool:
+                if len(informs) != heard[0]:
+                    heard[:] = [len(informs), time.monotonic()]
+                return time.monotonic() - heard[1] >= seconds
+
+            assert wait_until(lambda: quiet_for(1.0), 10.0), "the paused manager kept measuring"
+            held = len(informs)
+            resumed = viewer.call("/netfusion/resume", {})
+            assert resumed["answers"][0]["paused"] is False
+            assert resumed["answers"][0]["iteration"] <= paused["answers"][0]["iteration"] + 1
+            assert wait_until(lambda: len(informs) > held, 10.0), "the resumed manager did not measure"
             sub.undeclare()
         assert up.wait(120) in (0, 1)  # the task's outcome is not this test's matter
         outcome = json.loads((tmp_path / "out.json").read_text())
