@@ -1,10 +1,18 @@
-"""`netfusion up --live` on the kinematic cell, watched by a real WebSocket client."""
+"""`netfusion up --live` on the kinematic cell, watched by real WebSocket clients: Python
+`websockets`, and the npm client `@foxglove/ws-protocol` where node and that package are
+installed (`npm install` in tests/agents/live/node)."""
 
 from __future__ import annotations
 
+import base64
+import contextlib
 import json
+import shutil
+import subprocess
+import threading
 import time
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -20,6 +28,14 @@ from protocol import Inform, QueryLog, decode, decode_as
 from sim.scenario import load_scenario
 from tests.agents.live.foxglove_client import FoxgloveClient
 
+pytestmark = pytest.mark.cell
+
+CAMERA = "cam-xz"
+IMAGE, NOTES = f"/cam/{CAMERA}/image", f"/cam/{CAMERA}/annotations"
+NODE_CLIENT = Path(__file__).with_name("node")
+NOISY = {"target": CAMERA, "fault": "noisy", "params": {"sigma_px": 2.0}}
+NOISY_LOGGED = f"applied noisy {{'sigma_px': 2.0}} at {CAMERA}"
+
 
 def wait_until(condition, timeout_s: float) -> bool:
     deadline = time.monotonic() + timeout_s
@@ -29,18 +45,10 @@ def wait_until(condition, timeout_s: float) -> bool:
         time.sleep(0.02)
     return True
 
-pytestmark = pytest.mark.cell
-
-CAMERA = "cam-xz"
-
-
-def _stamp(ts) -> int:
-    return ts.seconds * 1_000_000_000 + ts.nanos
-
 
 def _slow_default(tmp_path: Path) -> Path:
     """The default scenario with the manager paced at 250 ms a move: the task lasts long enough
-    (about 18 moves) for the client to watch it and call a fault mid-task."""
+    (about 18 moves) for a client to watch it and call a fault mid-task."""
     data = load_scenario("default").model_dump(mode="json")
     data["contracts"]["min_move_interval_ms"] = 250.0
     path = tmp_path / "slow.yaml"
@@ -48,87 +56,152 @@ def _slow_default(tmp_path: Path) -> Path:
     return path
 
 
-def test_a_viewer_sees_each_frame_with_the_units_measurement_and_injects_a_fault(tmp_path: Path) -> None:
+class LiveCell:
+    """A running `netfusion up --live`, and the unit's measurements of CAMERA heard over Zenoh
+    (the manager's measure log) by capture stamp."""
+
+    def __init__(self, live_port: int) -> None:
+        self.url = f"ws://127.0.0.1:{live_port}"
+        self.informs: dict[int, Inform] = {}
+
+    def on_measure(self, sample: zenoh.Sample) -> None:
+        log = decode_as(sample.payload.to_bytes(), QueryLog)
+        for reply in log.replies:
+            msg = decode(json.dumps(reply.payload).encode()) if reply.ok else None
+            if isinstance(msg, Inform) and msg.camera_id == CAMERA:
+                self.informs[msg.capture_ns] = msg
+
+    def matched(self, images: list[bytes], notes: list[bytes]) -> dict[int, ImageAnnotations]:
+        """The annotations of frames the client received, by stamp, that the unit measured."""
+        stamps = set()
+        for payload in images:
+            img = CompressedImage()
+            img.ParseFromString(payload)
+            stamps.add(img.timestamp.seconds * 1_000_000_000 + img.timestamp.nanos)
+        out = {}
+        for payload in notes:
+            a = ImageAnnotations()
+            a.ParseFromString(payload)
+            ts = a.circles[0].timestamp
+            ns = ts.seconds * 1_000_000_000 + ts.nanos
+            if ns in stamps and ns in self.informs:
+                out[ns] = a
+        return out
+
+    def check_matches(self, matched: dict[int, ImageAnnotations]) -> None:
+        for ns, a in matched.items():
+            tool, target = a.circles[0].position, a.circles[1].position
+            assert (tool.x, tool.y) == self.informs[ns].tool_px
+            assert (target.x, target.y) == self.informs[ns].target_px
+
+
+def logged(payloads: list[bytes], text: str) -> bool:
+    for payload in payloads:
+        log = Log()
+        log.ParseFromString(payload)
+        if text in log.message:
+            return True
+    return False
+
+
+@contextlib.contextmanager
+def live_cell(tmp_path: Path, *, finish: bool = True) -> Iterator[LiveCell]:
+    """With `finish`, the task runs to its end and the view must then end cleanly (exit 0);
+    without, the cell is stopped as soon as the test is done."""
     router_port, live_port, root = free_tcp_port(), free_tcp_port(), f"nf-{uuid.uuid4().hex[:8]}"
     up = spawn(["up", str(_slow_default(tmp_path)), "--live", "--live-port", str(live_port),
                 "--port", str(router_port), "--root", root, "--run-dir", str(tmp_path / "run"),
                 "--json", str(tmp_path / "out.json"), "--quiet"], log_path=tmp_path / "up.log")
     endpoint = f"tcp/127.0.0.1:{router_port}"
-    informs: dict[int, Inform] = {}
-
-    def on_measure(sample: zenoh.Sample) -> None:
-        log = decode_as(sample.payload.to_bytes(), QueryLog)
-        for reply in log.replies:
-            msg = decode(json.dumps(reply.payload).encode()) if reply.ok else None
-            if isinstance(msg, Inform) and msg.camera_id == CAMERA:
-                informs[msg.capture_ns] = msg
-
+    cell = LiveCell(live_port)
     try:
         wait_listening("127.0.0.1", live_port, 60.0, up)
         net = NetworkConfig(connect=[endpoint], listen=[endpoint], root=root)
-        with open_session(net) as session, FoxgloveClient(f"ws://127.0.0.1:{live_port}") as viewer:
+        with open_session(net) as session:
             assert wait_connected(session, 10.0)
-            sub = session.declare_subscriber(net.keys.log("manager", "measure"), on_measure)
-            image, notes = f"/cam/{CAMERA}/image", f"/cam/{CAMERA}/annotations"
-            viewer.subscribe([image, notes, "/events"])
-
-            def stamps(topic: str, cls) -> dict[int, object]:
-                out = {}
-                for _, payload in list(viewer.received[topic]):
-                    msg = cls()
-                    msg.ParseFromString(payload)
-                    out[_stamp(msg.timestamp if cls is CompressedImage else msg.circles[0].timestamp)] = msg
-                return out
-
-            def matched() -> list[int]:
-                frames, marks = stamps(image, CompressedImage), stamps(notes, ImageAnnotations)
-                return sorted(set(frames) & set(marks) & set(informs))
-
-            # 1-2: frames whose annotation is the unit's measurement of that same frame
-            assert viewer.wait_for(lambda: len(matched()) >= 3, 60.0), "no frame with its measurement"
-            marks = stamps(notes, ImageAnnotations)
-            for ns in matched():
-                tool, target = marks[ns].circles[0].position, marks[ns].circles[1].position
-                assert (tool.x, tool.y) == informs[ns].tool_px
-                assert (target.x, target.y) == informs[ns].target_px
-            # 3: the inject service's fault shows in the events
-            answer = viewer.call("/netfusion/inject", {"target": CAMERA, "fault": "noisy",
-                                                       "params": {"sigma_px": 2.0}})
-            assert answer["exit_code"] == 0, answer
-            assert answer["answers"][0]["code"] == "applied"
-
-            def logged(text: str) -> bool:
-                for _, payload in list(viewer.received["/events"]):
-                    log = Log()
-                    log.ParseFromString(payload)
-                    if text in log.message:
-                        return True
-                return False
-
-            assert viewer.wait_for(lambda: logged(f"applied noisy {{'sigma_px': 2.0}} at {CAMERA}"), 10.0)
-            cleared = viewer.call("/netfusion/clear", {"target": CAMERA})
-            assert cleared["exit_code"] == 0 and cleared["answers"][0]["fault"] == "clear"
-            assert viewer.wait_for(lambda: logged(f"applied clear {{}} at {CAMERA}"), 10.0)
-            # Pause: the manager ends the move under way and measures no more until resumed.
-            paused = viewer.call("/netfusion/pause", {})
-            assert paused["exit_code"] == 0 and paused["answers"][0]["paused"] is True, paused
-            assert viewer.wait_for(lambda: logged("paused at iteration"), 10.0)
-            heard = [len(informs), time.monotonic()]
-
-            def quiet_for(seconds: float) -> bool:
-                if len(informs) != heard[0]:
-                    heard[:] = [len(informs), time.monotonic()]
-                return time.monotonic() - heard[1] >= seconds
-
-            assert wait_until(lambda: quiet_for(1.0), 10.0), "the paused manager kept measuring"
-            held = len(informs)
-            resumed = viewer.call("/netfusion/resume", {})
-            assert resumed["answers"][0]["paused"] is False
-            assert resumed["answers"][0]["iteration"] <= paused["answers"][0]["iteration"] + 1
-            assert wait_until(lambda: len(informs) > held, 10.0), "the resumed manager did not measure"
-            sub.undeclare()
-        assert up.wait(120) in (0, 1)  # the task's outcome is not this test's matter
+            sub = session.declare_subscriber(net.keys.log("manager", "measure"), cell.on_measure)
+            try:
+                yield cell
+            finally:
+                sub.undeclare()
+        if not finish:
+            return
+        assert up.wait(120) in (0, 1)  # the task's outcome is not these tests' matter
         outcome = json.loads((tmp_path / "out.json").read_text())
         assert outcome["exit_codes"].get("view") == 0, outcome["exit_codes"]
     finally:
         terminate(up, 10.0)
+
+
+def test_a_viewer_sees_each_frame_with_the_units_measurement_and_injects_a_fault(tmp_path: Path) -> None:
+    with live_cell(tmp_path) as cell, FoxgloveClient(cell.url) as viewer:
+        viewer.subscribe([IMAGE, NOTES, "/events"])
+
+        def matched() -> dict[int, ImageAnnotations]:
+            return cell.matched([p for _, p in list(viewer.received[IMAGE])],
+                                [p for _, p in list(viewer.received[NOTES])])
+
+        def events() -> list[bytes]:
+            return [p for _, p in list(viewer.received["/events"])]
+
+        # 1-2: frames whose annotation is the unit's measurement of that same frame
+        assert viewer.wait_for(lambda: len(matched()) >= 3, 60.0), "no frame with its measurement"
+        cell.check_matches(matched())
+        # 3: the inject service's fault shows in the events
+        answer = viewer.call("/netfusion/inject", NOISY)
+        assert answer["exit_code"] == 0 and answer["answers"][0]["code"] == "applied", answer
+        assert viewer.wait_for(lambda: logged(events(), NOISY_LOGGED), 10.0)
+        cleared = viewer.call("/netfusion/clear", {"target": CAMERA})
+        assert cleared["exit_code"] == 0 and cleared["answers"][0]["fault"] == "clear"
+        assert viewer.wait_for(lambda: logged(events(), f"applied clear {{}} at {CAMERA}"), 10.0)
+        # Pause: the manager ends the move under way and measures no more until resumed.
+        paused = viewer.call("/netfusion/pause", {})
+        assert paused["exit_code"] == 0 and paused["answers"][0]["paused"] is True, paused
+        assert viewer.wait_for(lambda: logged(events(), "paused at iteration"), 10.0)
+        heard = [len(cell.informs), time.monotonic()]
+
+        def quiet_for(seconds: float) -> bool:
+            if len(cell.informs) != heard[0]:
+                heard[:] = [len(cell.informs), time.monotonic()]
+            return time.monotonic() - heard[1] >= seconds
+
+        assert wait_until(lambda: quiet_for(1.0), 10.0), "the paused manager kept measuring"
+        held = len(cell.informs)
+        resumed = viewer.call("/netfusion/resume", {})
+        assert resumed["answers"][0]["paused"] is False
+        assert resumed["answers"][0]["iteration"] <= paused["answers"][0]["iteration"] + 1
+        assert wait_until(lambda: len(cell.informs) > held, 10.0), "the resumed manager did not measure"
+
+
+@pytest.mark.skipif(shutil.which("node") is None or not (NODE_CLIENT / "node_modules" / "@foxglove").is_dir(),
+                    reason="needs node and `npm install` in tests/agents/live/node")
+def test_the_npm_ws_protocol_client_sees_the_same_and_injects_a_fault(tmp_path: Path) -> None:
+    with live_cell(tmp_path, finish=False) as cell:
+        argv = ["node", str(NODE_CLIENT / "client.js"), cell.url, CAMERA, "3", json.dumps(NOISY)]
+        node = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True, cwd=NODE_CLIENT)
+        seen: dict[str, list] = {IMAGE: [], NOTES: [], "/events": [], "response": []}
+
+        def read() -> None:
+            for line in node.stdout:
+                item = json.loads(line)
+                if item["kind"] == "message":
+                    seen[item["topic"]].append(base64.b64decode(item["data"]))
+                else:
+                    seen["response"].append(item)
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        try:
+            def matched() -> dict[int, ImageAnnotations]:
+                return cell.matched(list(seen[IMAGE]), list(seen[NOTES]))
+
+            assert wait_until(lambda: len(matched()) >= 3, 60.0), "no frame with its measurement"
+            cell.check_matches(matched())
+            assert wait_until(lambda: seen["response"], 20.0), "the inject call got no answer"
+            answer = seen["response"][0]
+            assert answer["kind"] == "response", answer
+            assert json.loads(answer["data"])["answers"][0]["code"] == "applied"
+            assert wait_until(lambda: logged(list(seen["/events"]), NOISY_LOGGED), 10.0)
+        finally:
+            terminate(node, 5.0)
+            reader.join(5.0)
