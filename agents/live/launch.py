@@ -60,13 +60,25 @@ def served_url(processes: Processes) -> str | None:
     return None
 
 
+def recorded_root(path) -> str | None:
+    """The key root of a recording's first message under a root (what a replay without --root
+    publishes under, so the view must listen there)."""
+    from recordings import read_records
+
+    for rec in read_records(path):
+        root, sep, _ = rec.topic.partition("/")
+        if sep:
+            return root
+    return None
+
+
 def live_replay(args, publish: Callable[..., int]) -> int:
     """`netfusion replay --live`: a private router, the view on it, then the replay into it at
     the recording's pace (`publish(args, net)`); both end with the replay."""
     from agents.cell.launcher import Cell
     from agents.io.zenoh_session import open_session
 
-    root = args.root or args.source_root or "nf"
+    root = args.root or args.source_root or recorded_root(args.file) or "nf"
     with Cell({}, root=root) as cell:
         token = Keys(root).alive(VIEW, VIEW)
         seen: set[str] = set()

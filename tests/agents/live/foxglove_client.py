@@ -29,7 +29,8 @@ class FoxgloveClient:
         self.received: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
         self.counts: dict[str, int] = defaultdict(int)
         self.failures: list[dict[str, Any]] = []
-        self._subs: dict[int, str] = {}
+        self._subs: dict[int, str] = {}  # the active subscriptions
+        self._topic_of: dict[int, str] = {}  # every subscription ever: late messages still count
         self._ids = itertools.count(1)
         self._responses: dict[int, bytes] = {}
         self._changed = threading.Condition()
@@ -65,7 +66,7 @@ class FoxgloveClient:
                     self._control(json.loads(frame))
                 elif frame[0] == MESSAGE_DATA:
                     sub, log_time = struct.unpack_from("<IQ", frame, 1)
-                    topic = self._subs.get(sub)
+                    topic = self._topic_of.get(sub)
                     if topic is not None:
                         self.counts[topic] += 1
                         if self.keep:
@@ -100,7 +101,7 @@ class FoxgloveClient:
         with self._changed:
             for t in topics:
                 sub = next(self._ids)
-                self._subs[sub] = t
+                self._subs[sub] = self._topic_of[sub] = t
                 subs.append({"id": sub, "channelId": self.channels[t]["id"]})
         self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
 

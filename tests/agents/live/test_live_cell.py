@@ -19,8 +19,10 @@ import pytest
 import yaml
 import zenoh
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.Log_pb2 import Log
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from agents.cell.launcher import free_tcp_port, spawn, terminate, wait_listening
 from agents.io.zenoh_session import NetworkConfig, open_session, wait_connected
@@ -171,6 +173,37 @@ def test_a_viewer_sees_each_frame_with_the_units_measurement_and_injects_a_fault
         assert resumed["answers"][0]["paused"] is False
         assert resumed["answers"][0]["iteration"] <= paused["answers"][0]["iteration"] + 1
         assert wait_until(lambda: len(cell.informs) > held, 10.0), "the resumed manager did not measure"
+    _replay_decodes(tmp_path / "run" / "recording.mcap", tmp_path)
+
+
+PROTOBUF = {"foxglove.CompressedImage": CompressedImage, "foxglove.ImageAnnotations": ImageAnnotations,
+            "foxglove.Log": Log, "foxglove.FrameTransforms": FrameTransforms,
+            "foxglove.SceneUpdate": SceneUpdate}
+
+
+def _replay_decodes(recording: Path, tmp_path: Path) -> None:
+    """`replay --live` serves the cell's recording; Foxglove's own schemas decode every message
+    the view sends (protobuf channels), the rest is JSON."""
+    live_port = free_tcp_port()
+    replay = spawn(["replay", "--live", "--live-port", str(live_port), "--speed", "4", str(recording)],
+                   log_path=tmp_path / "replay.log")
+    try:
+        wait_listening("127.0.0.1", live_port, 60.0, replay)
+        with FoxgloveClient(f"ws://127.0.0.1:{live_port}") as viewer:
+            assert viewer.wait_for(lambda: {IMAGE, "/filter", "/events"} <= set(viewer.channels), 20.0)
+            viewer.subscribe(sorted(viewer.channels))
+            assert replay.wait(60) == 0
+            got = {t: list(items) for t, items in viewer.received.items()}
+        assert got.get(IMAGE) and got.get("/filter") and got.get("/tf"), {t: len(v) for t, v in got.items()}
+        for topic, items in got.items():
+            channel = viewer.channels[topic]
+            for _, payload in items:
+                if channel["encoding"] == "json":
+                    assert isinstance(json.loads(payload), dict)
+                else:
+                    PROTOBUF[channel["schemaName"]]().ParseFromString(payload)  # raises if not
+    finally:
+        terminate(replay, 10.0)
 
 
 @pytest.mark.skipif(shutil.which("node") is None or not (NODE_CLIENT / "node_modules" / "@foxglove").is_dir(),
