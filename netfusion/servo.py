@@ -233,6 +233,19 @@ class FusionServo:
         """The cameras whose goal offset is projected with a pinhole fit (the rest: parallel)."""
         return tuple(self._pinhole)
 
+    def goal_offset_px(self) -> dict[str, tuple[float, float]]:
+        """Each view's image of the goal offset (the goal's image is the target's plus it, eq. 4):
+        the pinhole fit's where one placed the goal, else the parallel model's F_j xi_goal."""
+        if not self._ids:
+            return {}
+        parallel = parallel_offset(self._views.fit.projections, self._goal_xi)
+        out = {}
+        for j, cam in enumerate(self._ids):
+            image = np.asarray(self._pinhole.get(cam, parallel[j]), dtype=float)
+            if np.all(np.isfinite(image)):
+                out[cam] = (float(image[0]), float(image[1]))
+        return out
+
     @property
     def estimate(self) -> FilterState | None:
         return self._filter

@@ -260,8 +260,13 @@ class LiveModel:
         topic = camera_topic(inform.camera_id, ANNOTATIONS)
         if not watched(topic):
             return []
+        goal = None
+        if self.mirrors and inform.target_px is not None:
+            offset = list(self.mirrors.values())[-1].servo.goal_offset_px().get(inform.camera_id)
+            if offset is not None:
+                goal = (inform.target_px[0] + offset[0], inform.target_px[1] + offset[1])
         # The search window is a tracker's: a kinematic world's units track nothing.
-        return [Emit(topic, scene.annotations(inform, window_px=self.window_px))]
+        return [Emit(topic, scene.annotations(inform, goal_px=goal, window_px=self.window_px))]
 
     def _fusion(self, msg: FusionStep, watched: Callable[[str], bool], now_ns: int) -> list[Emit]:
         mirror = self.mirrors.get((msg.manager_id, msg.task_id))

@@ -147,13 +147,14 @@ def test_the_mirror_holds_the_managers_filter_and_places_the_estimated_goal() ->
     mirror, fed those steps alone, holds the same xi bit for bit, each view's NIS, and the goal
     at odometry plus D xi."""
     cams = paper_pinholes()
-    config = ServoConfig()
+    config = ServoConfig(goal_offset_mm=(0.0, 0.0, 25.0))  # the peg above the hole
     servo = FusionServo(config)
     stamper = Stamper("manager")
     model = LiveModel(KEYS)
     start = stamper.make(TaskStart, manager_id="manager", task_id="t1", servo=config.model_dump(mode="json"))
     model.take(KEYS.manager_task("manager"), encode(start), everything, NOW)
     tool, target = np.array([40.0, -30.0, 60.0]), np.zeros(3)
+    goal = target + np.asarray(config.goal_offset_mm)
     executed = None
     filters = []
     for step in range(40):
@@ -181,8 +182,18 @@ def test_the_mirror_holds_the_managers_filter_and_places_the_estimated_goal() ->
     centre, cov = model.estimate()
     assert np.array_equal(centre, tool + fusion.correction(servo.estimate.xi, D, 1.0))
     assert np.allclose(cov, D @ servo.estimate.P @ D.T)
-    assert np.linalg.norm(centre - target) < 5.0  # the estimated goal is where the goal is
-    truth = Stamper("sim").make(Truth, tcp_mm=tuple(tool), target_mm=(0, 0, 0), goal_mm=(0, 0, 0),
+    assert np.linalg.norm(centre - goal) < 5.0  # the estimated goal is where the goal is
+    # The goal's image in a view: the target's plus the servo's image of the offset (eq. 4),
+    # within the parallel model's perspective error (about 4 %) of the true projection.
+    inform = _inform(camera_id="xz", tool_px=tuple(cams["xz"].project(tool)),
+                     target_px=tuple(cams["xz"].project(target)))
+    [note] = model.take(KEYS.log("manager", "measure"),
+                        _query_log(KEYS.sensor_measure("unit-cam0"), {}, [inform]), everything, NOW)
+    drawn = decoded(ImageAnnotations, note).circles[2].position
+    offset = servo.goal_offset_px()["xz"]
+    assert (drawn.x, drawn.y) == (inform.target_px[0] + offset[0], inform.target_px[1] + offset[1])
+    assert np.hypot(drawn.x - cams["xz"].project(goal)[0], drawn.y - cams["xz"].project(goal)[1]) < 1.0
+    truth = Stamper("sim").make(Truth, tcp_mm=tuple(tool), target_mm=(0, 0, 0), goal_mm=tuple(goal),
                                 peg_inserted=False)
     emits = model.take(KEYS.sim_truth(), encode(truth), everything, NOW)
     tf = decoded(FrameTransforms, next(e for e in emits if e.topic == TF))
