@@ -7,7 +7,8 @@
 Open Foxglove, "Open connection", Foxglove WebSocket, the URL printed (the shipped layout:
 agents/live/netfusion.layout.json). Channels: /cam/<id>/image and /cam/<id>/annotations per
 camera, /tf, /scene, /filter, /contracts, /events, /bridge (what was encoded, skipped, dropped).
-Services: /netfusion/inject and /netfusion/clear, the confirmed exchange of `netfusion inject`.
+Services: /netfusion/inject and /netfusion/clear (the confirmed exchange of `netfusion inject`),
+/netfusion/pause and /netfusion/resume (the manager ends the move under way, then waits).
 Beyond loopback the view listens only with a secure profile holding TLS (else exit 2).
 """
 

@@ -58,6 +58,8 @@ from protocol import (
     decode_image_frame,
 )
 
+MAX_MIRRORS = 4
+"""Tasks whose filter the view mirrors at once (several managers may run side by side)."""
 WARNING_KINDS = frozenset({
     EventKind.FAILURE, EventKind.TIMEOUT, EventKind.INNOVATION, EventKind.CANCEL, EventKind.LEAVE,
     EventKind.FAULT, EventKind.NO_CONTRACTORS, EventKind.LATE})
@@ -235,6 +237,8 @@ class LiveModel:
                 out += self._tf(now_ns, watched) + self._scene(now_ns, watched)
             case TaskStart():
                 self.mirrors[(msg.manager_id, msg.task_id)] = ServoMirror(msg)
+                while len(self.mirrors) > MAX_MIRRORS:  # a cell of many tasks: the newest only
+                    del self.mirrors[next(iter(self.mirrors))]
                 if watched(EVENTS):
                     out.append(Emit(EVENTS, _log(now_ns, LogLevel.Info, msg.manager_id,
                                                  f"task {msg.task_id} started")))
