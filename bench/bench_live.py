@@ -53,14 +53,26 @@ def intervals_by_task(recording: Path) -> dict[str, list[float]]:
     return {task: [(b - a) / 1e6 for a, b in itertools.pairwise(t)] for task, t in times.items()}
 
 
-class Viewer:
-    """The one viewer, switched between modes at task ends."""
+def cpu_s(pid: int) -> float:
+    """User plus system CPU seconds a process has used so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
-    def __init__(self) -> None:
+
+class Viewer:
+    """The one viewer, switched between modes at task ends; the view process's CPU per mode."""
+
+    def __init__(self, view_pid: int) -> None:
         self.client: FoxgloveClient | None = None
         self.mode = "none"
+        self.view_pid = view_pid
+        self.cpu: dict[str, float] = defaultdict(float)
+        self._cpu_at = cpu_s(view_pid)
 
     def switch(self, mode: str) -> None:
+        now = cpu_s(self.view_pid)
+        self.cpu[self.mode] += now - self._cpu_at
+        self._cpu_at = now
         c = self.client
         if c is None:
             return
@@ -88,13 +100,13 @@ def main() -> int:
     modes = [MODES[i % 3] for i in range(len(tasks))]
     router_port, live_port, root = free_tcp_port(), free_tcp_port(), f"bench-{os.getpid()}"
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if args.hog else None
-    viewer = Viewer()
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp) / "run"
         view = spawn(["view", "--connect", f"tcp/127.0.0.1:{router_port}", "--root", root,
                       "--port", str(live_port), "--scenario", args.scenario, "--wait", "inf",
                       "--backlog", str(args.backlog)],
                      log_path=Path(tmp) / "view.log")
+        viewer = Viewer(view.pid)
         try:
             def on_task(i: int, outcome, truth) -> None:
                 if i + 1 < len(tasks):
@@ -110,7 +122,7 @@ def main() -> int:
                 client.wait_for(lambda: len(client.channels) >= 12, 30.0)
                 viewer.client = client
                 cell.join()
-                viewer.switch("none")  # read what is left, then count what arrived at all
+                viewer.switch("none")  # closes the last CPU account; read what is left, then count
                 settled = -1
                 while settled != sum(client.counts.values()):
                     settled = sum(client.counts.values())
@@ -140,7 +152,8 @@ def main() -> int:
             continue
         med = statistics.median(xs)
         print(f"  viewer {mode:5s}: {len(xs):3d} iterations, median {med:7.1f} ms, "
-              f"mean {statistics.fmean(xs):7.1f} ms ({(med / base - 1) * 100:+.1f} % against none)")
+              f"mean {statistics.fmean(xs):7.1f} ms ({(med / base - 1) * 100:+.1f} % against none); "
+              f"the view's CPU {viewer.cpu[mode] * 1000 / max(len(xs), 1):.1f} ms per iteration")
     sent = sum(stats.get("encoded", {}).values())
     got = sum(viewer.client.counts.values()) if viewer.client else 0
     print(f"  view: sent {sent} messages to the one viewer, which received {got} (lost in its buffer: "

@@ -77,6 +77,8 @@ RUN: dict[str, str] = {
 SECURE_CELL = ("a secure cell, one process per role with its role's file: tests/agents/cell/test_security.py "
                "runs these commands (agents.cell.security.cell_commands) with user/password and with "
                "mutual TLS; here `secure init` writes the files they name")
+LIVE_CELL = ("the live view: tests/agents/live/test_live_cell.py runs `up --live` on the kinematic "
+             "cell with real WebSocket clients, then `replay --live` of its recording")
 NOT_RUN: dict[str, str] = {
     "pip install -e .": "installs the package: what CI (and the user) does before any test runs",
     "pip install -e '.[test]'": "installs the test dependencies: CI does it before the tests run",
@@ -106,6 +108,13 @@ NOT_RUN: dict[str, str] = {
     "netfusion inject CAMERA FAULT '[NAME=VALUE' '...]'": "a synopsis; its instances above run",
     "netfusion inject unit-cam-xz dead --level sensor": "a sensor-level fault ends a contract: "
         "tests/agents/cell/test_faults_runtime.py (test_sensor_fault_injected_mid_task) injects it mid-task",
+    "netfusion up pybullet --live": LIVE_CELL,
+    "netfusion replay --live FILE": LIVE_CELL,
+    "netfusion view": LIVE_CELL,
+    "netfusion secure init --tls": "names the flag a live view beyond loopback needs; the verb runs above",
+    "python -m agents.live.layout CAM...": "writes a layout; tests/agents/live/test_layout.py checks "
+                                           "the shipped one is the builder's",
+    "python bench/bench_live.py --rounds 3 '[--hog]'": "a benchmark of the rendered cell with a viewer",
     "netfusion router --zenoh-config DIR/router.json5": SECURE_CELL,
     "netfusion sim --zenoh-config DIR/sim.json5 --scenario S": SECURE_CELL,
     "netfusion sensor CAM --zenoh-config DIR/sensor.json5 --scenario S": SECURE_CELL,

@@ -137,7 +137,7 @@ def live_cell(tmp_path: Path, *, finish: bool = True) -> Iterator[LiveCell]:
 
 def test_a_viewer_sees_each_frame_with_the_units_measurement_and_injects_a_fault(tmp_path: Path) -> None:
     with live_cell(tmp_path) as cell, FoxgloveClient(cell.url) as viewer:
-        viewer.subscribe([IMAGE, NOTES, "/events"])
+        viewer.subscribe([IMAGE, NOTES, "/events", "/bridge"])
 
         def matched() -> dict[int, ImageAnnotations]:
             return cell.matched([p for _, p in list(viewer.received[IMAGE])],
@@ -173,6 +173,14 @@ def test_a_viewer_sees_each_frame_with_the_units_measurement_and_injects_a_fault
         assert resumed["answers"][0]["paused"] is False
         assert resumed["answers"][0]["iteration"] <= paused["answers"][0]["iteration"] + 1
         assert wait_until(lambda: len(cell.informs) > held, 10.0), "the resumed manager did not measure"
+        # Subscription-driven: the unwatched cameras' channels were never encoded, only skipped.
+        assert viewer.wait_for(lambda: len(viewer.received["/bridge"]) >= 2, 10.0)
+        stats = json.loads(viewer.received["/bridge"][-1][1])
+        assert stats["encoded"][IMAGE] > 0 and stats["encoded"][NOTES] > 0
+        for other in ("cam-xy", "cam-yz"):
+            assert f"/cam/{other}/image" not in stats["encoded"] | stats["skipped_unwatched"]  # not decoded
+            assert f"/cam/{other}/annotations" not in stats["encoded"]
+            assert stats["skipped_unwatched"][f"/cam/{other}/annotations"] > 0
     _replay_decodes(tmp_path / "run" / "recording.mcap", tmp_path)
 
 
