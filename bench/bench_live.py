@@ -67,15 +67,20 @@ class Viewer:
         self.mode = "none"
         self.view_pid = view_pid
         self.cpu: dict[str, float] = defaultdict(float)
-        self._cpu_at = cpu_s(view_pid)
+        self._cpu_at = 0.0
+
+    def connected(self, client: FoxgloveClient) -> None:
+        """The CPU accounts start here: the view's start-up is no mode's."""
+        self._cpu_at = cpu_s(self.view_pid)
+        self.client = client
 
     def switch(self, mode: str) -> None:
-        now = cpu_s(self.view_pid)
-        self.cpu[self.mode] += now - self._cpu_at
-        self._cpu_at = now
         c = self.client
         if c is None:
             return
+        now = cpu_s(self.view_pid)
+        self.cpu[self.mode] += now - self._cpu_at
+        self._cpu_at = now
         if mode == "all":
             c.reading.set()
             c.subscribe(sorted(c.channels))
@@ -120,7 +125,7 @@ def main() -> int:
             wait_listening("127.0.0.1", live_port, 60.0, view)
             with FoxgloveClient(f"ws://127.0.0.1:{live_port}", keep=False) as client:
                 client.wait_for(lambda: len(client.channels) >= 12, 30.0)
-                viewer.client = client
+                viewer.connected(client)
                 cell.join()
                 viewer.switch("none")  # closes the last CPU account; read what is left, then count
                 settled = -1

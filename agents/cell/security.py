@@ -27,7 +27,7 @@ from netfusion.errors import ConfigError
 from protocol.base import ProtocolError
 from protocol.keys import Keys
 
-ROLES: tuple[str, ...] = ("manager", "sensor", "sim", "recorder", "inject")
+ROLES: tuple[str, ...] = ("manager", "sensor", "sim", "recorder", "inject", "view")
 """One Zenoh identity (user name, and certificate common name with mutual TLS) per role."""
 
 ROUTER_FILE = "router.json5"
@@ -85,6 +85,13 @@ def _grants(keys: Keys) -> dict[str, list[tuple[dict[str, list[str]], list[str]]
         "inject": [
             (_ASK, [f"{r}/cam/*/fault", f"{r}/sensor/*/fault", f"{r}/manager/*/control"]),
             (_PUBLISH, [f"{r}/log/*/fault", f"{r}/log/*/control"]),
+        ],
+        # The live view watches everything and asks what inject asks (faults, pause and resume).
+        "view": [
+            (_SUBSCRIBE, [f"{r}/**"]),
+            (_ASK, [f"{r}/cam/*/fault", f"{r}/sensor/*/fault", f"{r}/manager/*/control"]),
+            (_PUBLISH, [f"{r}/log/*/fault", f"{r}/log/*/control"]),
+            (_TOKEN, [f"{r}/alive/view/*"]),
         ],
     }
 

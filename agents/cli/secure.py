@@ -5,7 +5,7 @@
     netfusion manager --zenoh-config profile/manager.json5 --scenario ...
 
 Writes a router configuration (credentials dictionary, deny-by-default access control, TLS
-certificate) and one client configuration per role (manager, sensor, sim, recorder, inject),
+certificate) and one client configuration per role (manager, sensor, sim, recorder, inject, view),
 each with its own user and password; with --tls a fresh certificate authority signs the
 router's certificate, and with --mutual every role also gets a client certificate whose common
 name is its role. Copy each role's file (and the CA and its own key pair) to its machine only.
