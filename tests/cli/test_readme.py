@@ -114,7 +114,7 @@ NOT_RUN: dict[str, str] = {
     "netfusion secure init --tls": "names the flag a live view beyond loopback needs; the verb runs above",
     "python -m agents.live.layout CAM...": "writes a layout; tests/agents/live/test_layout.py checks "
                                            "the shipped one is the builder's",
-    "python bench/bench_live.py --rounds 3 '[--hog]'": "a benchmark of the rendered cell with a viewer",
+    "python bench/bench_live.py --rounds N '[--hog]'": "a benchmark of the rendered cell with a viewer",
     "netfusion router --zenoh-config DIR/router.json5": SECURE_CELL,
     "netfusion sim --zenoh-config DIR/sim.json5 --scenario S": SECURE_CELL,
     "netfusion sensor CAM --zenoh-config DIR/sensor.json5 --scenario S": SECURE_CELL,
