@@ -111,7 +111,7 @@ NOT_RUN: dict[str, str] = {
     "netfusion up pybullet --live": LIVE_CELL,
     "netfusion replay --live FILE": LIVE_CELL,
     "netfusion view": LIVE_CELL,
-    "netfusion secure init --tls": "names the flag a live view beyond loopback needs; the verb runs above",
+    "netfusion secure init PROFILE --tls": "names the flag a live view beyond loopback needs; the verb runs above",
     "python -m agents.live.layout CAM...": "writes a layout; tests/agents/live/test_layout.py checks "
                                            "the shipped one is the builder's",
     "python bench/bench_live.py --rounds N '[--hog]'": "a benchmark of the rendered cell with a viewer",
