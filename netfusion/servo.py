@@ -218,6 +218,7 @@ class FusionServo:
         self._corrections = 0
         self._done: Done | None = None
         self.used: tuple[str, ...] = ()
+        self.nis: dict[str, float] = {}  # each view's NIS at the last fusion (read-only)
         self._pinhole: dict[str, np.ndarray] = {}  # pinhole images of the goal offset, per camera
         # How well the goal is known (mm^2): zero without an offset, None until it is placed.
         self._goal_cov: np.ndarray | None = None if np.any(self._goal_xi) else np.zeros((3, 3))
@@ -245,6 +246,19 @@ class FusionServo:
     def pinhole_offset(self) -> tuple[str, ...]:
         """The cameras whose goal offset is projected with a pinhole fit (the rest: parallel)."""
         return tuple(self._pinhole)
+
+    def goal_offset_px(self) -> dict[str, tuple[float, float]]:
+        """Each view's image of the goal offset (the goal's image is the target's plus it, eq. 4):
+        the pinhole fit's where one placed the goal, else the parallel model's F_j xi_goal."""
+        if not self._ids:
+            return {}
+        parallel = parallel_offset(self._views.fit.projections, self._goal_xi)
+        out = {}
+        for j, cam in enumerate(self._ids):
+            image = np.asarray(self._pinhole.get(cam, parallel[j]), dtype=float)
+            if np.all(np.isfinite(image)):
+                out[cam] = (float(image[0]), float(image[1]))
+        return out
 
     @property
     def estimate(self) -> FilterState | None:
@@ -321,6 +335,7 @@ class FusionServo:
         )
         self._filter, self._views, self._unfused_xi = it.filter, it.views, np.zeros(3)
         self.used = tuple(i for i, u in zip(self._ids, it.used, strict=True) if u)
+        self.nis = {i: float(n) for i, n in zip(self._ids, np.ravel(it.nis), strict=True)}
         self._record(it, was_correction)
         return self._decide(it.command_mm)
 

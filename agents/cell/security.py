@@ -30,10 +30,11 @@ from protocol.base import ProtocolError
 from protocol.key_rules import RULES, key_expr
 from protocol.keys import Keys, check_id, default_unit_id
 
-ROLES: tuple[str, ...] = ("manager", "sensor", "sim", "recorder", "inject", "watch")
+ROLES: tuple[str, ...] = ("manager", "sensor", "sim", "recorder", "inject", "watch", "view")
 """One Zenoh identity (user name, and certificate common name with mutual TLS) per role; with
 units named, each unit has its own identity instead of the shared `sensor` one. `watch` hears
-truth, telemetry, results and presence: whoever watches the cell's task (`netfusion up`)."""
+truth, telemetry, results and presence: whoever watches the cell's task (`netfusion up`);
+`view`, the live view, hears everything and asks what inject asks (faults, pause and resume)."""
 
 ROUTER_FILE = "router.json5"
 CREDENTIALS_FILE = "credentials.txt"
@@ -57,7 +58,7 @@ _FLOWS: dict[str, dict[str, list[str]]] = {
         "egress": ["liveliness_token", "reply"],
     },
 }
-_TOKENS = ("manager", "sensor", "sim", "recorder")
+_TOKENS = ("manager", "sensor", "sim", "recorder", "view")
 """Roles whose agents declare a liveliness token (alive/<role>/<id>)."""
 _WATCHES: dict[str, tuple[str, ...]] = {
     "manager": ("sensor",),  # who can bid
@@ -65,6 +66,7 @@ _WATCHES: dict[str, tuple[str, ...]] = {
     "sim": ("manager",),  # the robot obeys the manager that is alive (see the sim agent)
     "recorder": ("**",),
     "watch": ("**",),
+    "view": ("**",),
 }
 
 
@@ -101,7 +103,7 @@ def _grants(keys: Keys, identity: str) -> dict[str, list[str]]:
             grant("hear", key_expr(keys, name))
         if role in rule.readers:  # a unit hears its own fault key only
             grant("subscribe", key_expr(keys, name, **(own if rule.own else {})))
-    if role == "recorder":
+    if role in ("recorder", "view"):
         grant("subscribe", keys.everything())
     if role in _TOKENS:
         grant("token", keys.alive(role, unit) if unit else f"{keys.root}/alive/{role}/*")

@@ -7,7 +7,7 @@
 
 Writes a router configuration (credentials dictionary, deny-by-default access control generated
 from the cell's key rules, size limits, TLS certificate) and one client configuration per
-identity: one per role (manager, sim, recorder, inject, watch) and one per sensor unit (the units
+identity: one per role (manager, sim, recorder, inject, watch, view) and one per sensor unit (the units
 of --scenario's cameras and every --unit; with none, one `sensor` identity that every unit
 shares), each with its own user and password; with --tls a fresh certificate authority signs
 the router's certificate, and with --mutual every identity also gets a client certificate whose

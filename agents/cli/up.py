@@ -57,6 +57,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "per role and per sensor unit, deny-by-default access control); other verbs join the "
         "cell with --zenoh-config RUN/profile/ROLE.json5",
     )
+    parser.add_argument("--live", action="store_true",
+                        help="also start `netfusion view`: watch the cell in Foxglove while it runs")
+    parser.add_argument("--live-port", type=int, default=8765, metavar="PORT",
+                        help="the live view's WebSocket port on 127.0.0.1 (default 8765)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -119,6 +123,12 @@ def _over_http(scenario: Scenario) -> tuple[Scenario, list[str]]:
     return served, ["--http-cameras", str(port)]
 
 
+def _live(port: int):
+    from agents.live.launch import start_view
+
+    return start_view(port)
+
+
 def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.ExitStack) -> int:
     from tqdm import tqdm
 
@@ -156,6 +166,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.
             on_telemetry=show,
             sim_args=sim_args,
             secure=args.secure,
+            before_manager=_live(args.live_port) if args.live else None,
         )
     finally:
         bar.close()
