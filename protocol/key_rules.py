@@ -67,9 +67,9 @@ RULES: dict[str, KeyRule] = {
     "cam_features": KeyRule(_k("feature_frame"), ("sim",), readers=("sensor",), max_bytes=SMALL),
     # A fault is asked (the target answers applied or refused); one put is heard on the open
     # profile only (the router lets nobody put it).
-    "cam_fault": KeyRule(_k("camera_fault"), ("inject", "view"), queried=True, replies=_k("fault_ack"),
+    "cam_fault": KeyRule(_k("camera_fault"), ("inject",), queried=True, replies=_k("fault_ack"),
                          replier="sim", readers=("sim",), max_per_s=50.0),
-    "sensor_fault": KeyRule(_k("sensor_fault"), ("inject", "view"), queried=True, replies=_k("fault_ack"),
+    "sensor_fault": KeyRule(_k("sensor_fault"), ("inject",), queried=True, replies=_k("fault_ack"),
                             replier="sensor", readers=("sensor",), own="replier", max_per_s=50.0),
     "sensor_describe": KeyRule((), ("manager",), queried=True, replies=_k("unit_description"),
                                replier="sensor", own="replier"),
@@ -91,11 +91,12 @@ RULES: dict[str, KeyRule] = {
     "manager_result": KeyRule(_k("task_result"), ("manager",), readers=("watch",), own="sender"),
     "manager_task": KeyRule(_k("task_start"), ("manager",), readers=("watch",), own="sender"),
     "manager_fusion": KeyRule(_k("fusion_step"), ("manager",), readers=("watch",), own="sender"),
-    # Pause and resume, asked by inject or the live view, answered by the manager named.
-    "manager_control": KeyRule(_k("task_control"), ("inject", "view"), queried=True,
+    # Pause and resume, asked by inject (the live view's identity acts as inject too), answered
+    # by the manager named.
+    "manager_control": KeyRule(_k("task_control"), ("inject",), queried=True,
                                replies=_k("task_control_ack"), replier="manager", own="replier",
                                max_per_s=50.0),
-    "log": KeyRule(_k("query_log"), ("manager", "inject", "view"), readers=("watch",),
+    "log": KeyRule(_k("query_log"), ("manager", "inject"), readers=("watch",),
                    own="sender", max_per_s=5 * PACE),
 }
 """Every message key of the layout (`alive` carries liveliness tokens, not messages)."""

@@ -82,10 +82,16 @@ def role_of(identity: str) -> tuple[str, str | None]:
     return identity, None
 
 
+ACTS_AS: dict[str, tuple[str, ...]] = {"view": ("inject",)}
+"""Roles an identity acts in besides its own: the live view asks what inject asks (faults,
+pause and resume), so every key keeps one speaking role."""
+
+
 def _grants(keys: Keys, identity: str) -> dict[str, list[str]]:
     """What one identity may do (flow name -> key expressions), derived from the key rules:
     the speaking side of a key named after its speaker is that one agent's key only."""
     role, unit = role_of(identity)
+    acting = (role, *ACTS_AS.get(role, ()))
     own = {} if unit is None else {"id": unit}
     grants: dict[str, list[str]] = {}
 
@@ -95,7 +101,7 @@ def _grants(keys: Keys, identity: str) -> dict[str, list[str]]:
             grants[flow].append(expr)
 
     for name, rule in RULES.items():
-        if role in rule.senders:
+        if set(acting) & set(rule.senders):
             grant("ask" if rule.queried else "publish",
                   key_expr(keys, name, **(own if rule.own == "sender" else {})))
         if role == rule.replier:

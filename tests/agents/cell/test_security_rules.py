@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from agents.cell.security import ProfileOptions, access_control, identities, unit_identity
+from agents.cell.security import ACTS_AS, ProfileOptions, access_control, identities, unit_identity
 from protocol.key_rules import RULES, key_expr
 from protocol.keys import Keys
 
@@ -40,10 +40,11 @@ def test_only_the_key_rules_speakers_may_speak() -> None:
     acl = access_control(K, units=UNITS)
     for identity in identities(ProfileOptions(units=UNITS)):
         role = "sensor" if identity.startswith("sensor.") else identity
+        acting = {role, *ACTS_AS.get(role, ())}
         for message, side in (("put", False), ("query", True)):
             for expr in allowed(acl, identity, message):
                 name = next(n for n in RULES if key_expr(K, n) == expr)
-                assert role in RULES[name].senders and RULES[name].queried == side, (identity, expr)
+                assert acting & set(RULES[name].senders) and RULES[name].queried == side, (identity, expr)
     assert allowed(acl, "manager", "query") >= {K.robot_move(), K.sensor_cfp_all()}
     assert allowed(acl, "sim", "put") == {K.pattern("cam_frame"), K.pattern("cam_features"),
                                           K.sim_truth()}
