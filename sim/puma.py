@@ -42,6 +42,26 @@ class PumaSpec:
     base_height: float = 0.02
     """Height of the fixed base plate; link 1's column starts above it."""
 
+    home_q: tuple[float, ...] = (0.0, np.pi / 4, -np.pi, 0.0, -np.pi / 4, 0.0)
+    """Elbow-up posture with the peg pointing down; every start pose is reached from here."""
+    grounded_links: tuple[int, ...] = (-1, 0, 1)
+    """The base plate and the column stand on the table by construction."""
+
+    name = "puma"
+    n_joints = 6
+    tcp_link = "tcp"
+
+    def forward_kinematics(self, q: np.ndarray) -> np.ndarray:
+        """The TCP pose (sim.arm.ArmModel); see the module's `forward_kinematics`."""
+        return forward_kinematics(self, q)
+
+    def urdf_text(self) -> str:
+        return puma_urdf(self)
+
+    def reach_refusal(self, lo_mm: tuple[float, float, float],
+                      hi_mm: tuple[float, float, float] | None = None) -> str:
+        return reach_refusal(lo_mm, hi_mm, self)
+
     def __post_init__(self) -> None:
         rows = (self.d, self.a, self.alpha, self.lower_deg, self.upper_deg, self.masses_kg,
                 self.max_torque_nm)
@@ -219,23 +239,14 @@ def reach_refusal(lo_mm: tuple[float, float, float], hi_mm: tuple[float, float, 
     limits and the sim's path from its home posture are not looked at.
     """
     spec = spec or PumaSpec()
-    lo = np.asarray(lo_mm, dtype=float) * 1e-3
-    hi = lo if hi_mm is None else np.asarray(hi_mm, dtype=float) * 1e-3
-    lift = np.array([0.0, 0.0, spec.tool_length])
-    w_lo, w_hi = lo + lift, hi + lift
-    shoulder = np.array([0.0, 0.0, spec.d[0]])
     offset = spec.d[2]
     near_d, far_d = wrist_reach_m(spec)
-    nearest = np.clip(shoulder, w_lo, w_hi) - shoulder
-    corners = np.array([[x, y, z] for x in (w_lo[0], w_hi[0]) for y in (w_lo[1], w_hi[1])
-                        for z in (w_lo[2], w_hi[2])]) - shoulder
-    farthest = float(np.max(np.linalg.norm(corners, axis=1)))
-    horizontal = float(np.linalg.norm(np.clip(np.zeros(2), w_lo[:2], w_hi[:2])))
+    nearest, farthest, horizontal = wrist_box(lo_mm, hi_mm, spec.tool_length, spec.d[0])
     if horizontal < offset:
         return (f"too close to the arm's base axis: the wrist would be {horizontal / 1e-3:.0f} mm "
                 f"from it, the shoulder's offset is {offset / 1e-3:.0f} mm")
     reach = np.sqrt(np.array([near_d, far_d]) ** 2 + offset**2) / 1e-3
-    near = float(np.linalg.norm(nearest)) / 1e-3
+    near = nearest / 1e-3
     if near < reach[0]:
         return (f"too close to the shoulder: the wrist would be {near:.0f} mm from it, "
                 f"the arm reaches {reach[0]:.0f}..{reach[1]:.0f} mm")
@@ -243,3 +254,21 @@ def reach_refusal(lo_mm: tuple[float, float, float], hi_mm: tuple[float, float, 
         return (f"out of the arm's reach: the wrist would be {farthest / 1e-3:.0f} mm "
                 f"from the shoulder, the arm reaches {reach[0]:.0f}..{reach[1]:.0f} mm")
     return ""
+
+
+def wrist_box(lo_mm: tuple[float, float, float], hi_mm: tuple[float, float, float] | None,
+              lift_m: float, shoulder_z_m: float) -> tuple[float, float, float]:
+    """For peg-down tips in the box [lo_mm, hi_mm] (a point when hi_mm is None), the wrist
+    lift_m above each: its nearest and farthest distance (m) from a shoulder on the base axis
+    at shoulder_z_m, and its least distance from the base axis."""
+    lo = np.asarray(lo_mm, dtype=float) * 1e-3
+    hi = lo if hi_mm is None else np.asarray(hi_mm, dtype=float) * 1e-3
+    lift = np.array([0.0, 0.0, lift_m])
+    w_lo, w_hi = lo + lift, hi + lift
+    shoulder = np.array([0.0, 0.0, shoulder_z_m])
+    nearest = float(np.linalg.norm(np.clip(shoulder, w_lo, w_hi) - shoulder))
+    corners = np.array([[x, y, z] for x in (w_lo[0], w_hi[0]) for y in (w_lo[1], w_hi[1])
+                        for z in (w_lo[2], w_hi[2])]) - shoulder
+    farthest = float(np.max(np.linalg.norm(corners, axis=1)))
+    horizontal = float(np.linalg.norm(np.clip(np.zeros(2), w_lo[:2], w_hi[:2])))
+    return nearest, farthest, horizontal

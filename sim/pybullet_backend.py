@@ -38,6 +38,7 @@ def world_config(scenario: Scenario, seed: int | None = None) -> WorldConfig:
         envelope=SafetyEnvelope(r.max_step_mm, r.workspace_min_mm, r.workspace_max_mm,
                                 r.max_rate_hz),
         renderer=render.renderer,
+        arm=r.arm,
     )
 
 

@@ -86,6 +86,9 @@ class CameraSpec(_Model):
 
 
 class RobotSpec(_Model):
+    arm: Literal["puma", "panda"] = Field(
+        "puma", description="the rendered cell's arm (sim.arm): a Puma 560 or a Franka Panda"
+    )
     start_mm: Vec3 = (150.0, 250.0, 0.0)
     max_step_mm: float = Field(250.0, gt=0, description="longest single move the robot accepts")
     workspace_min_mm: Vec3 = (-600.0, -600.0, -400.0)
@@ -273,7 +276,7 @@ def refusals(s: Scenario) -> list[tuple[str, str]]:
 
 def _robot_refusals(s: Scenario) -> list[tuple[str, str]]:
     """The start and the goal (jittered where the scenario randomises them) must lie inside the
-    workspace, and for the PyBullet Puma within its reach."""
+    workspace, and for the PyBullet arm within its reach."""
     r, render = s.robot, s.render
     lo, hi = np.asarray(r.workspace_min_mm), np.asarray(r.workspace_max_mm)
     rendered = s.backend == "pybullet"
@@ -295,9 +298,9 @@ def _robot_refusals(s: Scenario) -> list[tuple[str, str]]:
             span = f"{_mm(centre)} mm" if not j.any() else f"{_mm(a)}..{_mm(b)} mm (jittered)"
             out.append((field, f"{what} {span} lies outside the workspace {_mm(lo)}..{_mm(hi)} mm"))
         elif rendered:
-            from sim.puma import reach_refusal  # numpy only: the arm of the PyBullet world
+            from sim.arm import arm_model  # numpy only: the arm of the PyBullet world
 
-            why = reach_refusal(tuple(a), tuple(b))
+            why = arm_model(r.arm).reach_refusal(tuple(a), tuple(b))
             if why:
                 out.append((field, f"{what} {_mm(centre)} mm: {why}"))
     if rendered and s.insert_peg and goal[2] - goal_j[2] - s.insert_depth_mm < lo[2]:

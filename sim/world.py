@@ -15,9 +15,11 @@ import numpy as np
 import pybullet as p
 
 from protocol.robot import InsertCode
+from sim.arm import ArmModel, ArmName, arm_model
 from sim.contract import InsertAnswer, MoveAnswer, t3
 from sim.envelope import SafetyEnvelope, limits_refused
-from sim.puma import N_JOINTS, TCP_LINK, PumaSpec, forward_kinematics, puma_urdf
+from sim.panda import PandaSpec
+from sim.puma import PumaSpec
 from sim.render import Backend, attach_renderer
 
 TARGET_RGBA = (0.1, 0.25, 0.9, 1.0)
@@ -26,8 +28,8 @@ RIM_RGBA = (0.95, 0.85, 0.1, 1.0)
 """A frame of yellow around the hole opening, so the hole centre is the centroid of yellow."""
 TABLE_RGBA = (0.35, 0.3, 0.25, 1.0)
 
-HOME_Q = (0.0, np.pi / 4, -np.pi, 0.0, -np.pi / 4, 0.0)
-"""Elbow-up posture with the peg pointing down; every start pose is reached from here."""
+HOME_Q = PumaSpec().home_q
+"""The Puma's home posture (every arm has its own: `ArmModel.home_q`)."""
 PEG_DOWN = p.getQuaternionFromEuler((np.pi, 0.0, 0.0))
 MM = 1e-3
 CONTACT_TOLERANCE_MM = 0.05
@@ -75,6 +77,9 @@ class WorldConfig:
     seed: int | None = None
     cube: CubeSpec = field(default_factory=CubeSpec)
     puma: PumaSpec = field(default_factory=PumaSpec)
+    arm: ArmName = "puma"
+    """Which arm the cell has: the Puma (`puma`) or the Franka Panda (`panda`)."""
+    panda: PandaSpec = field(default_factory=PandaSpec)
     envelope: SafetyEnvelope = DEFAULT_ENVELOPE
     ik_step_mm: float = 5.0
     time_step_s: float = 1 / 240
@@ -95,7 +100,13 @@ class WorldConfig:
     gravity: float = 9.81
     renderer: Literal["auto", "egl", "tiny"] = "auto"
 
+    @property
+    def kinematics(self) -> ArmModel:
+        """The model of the cell's arm."""
+        return self.panda if self.arm == "panda" else self.puma
+
     def __post_init__(self) -> None:
+        arm_model(self.arm)  # a known arm
         _vec3(self.start_tcp_mm, "start_tcp_mm")
         _vec3((*self.target_xy_mm, 0.0), "target_xy_mm")
         positive = ("ik_step_mm", "time_step_s", "position_gain", "settle_steps",
@@ -138,6 +149,7 @@ class PybulletWorld:
 
     def __init__(self, config: WorldConfig | None = None) -> None:
         self.config = config or WorldConfig()
+        self.kin = self.config.kinematics
         self.client = p.connect(p.DIRECT)
         try:
             self.render_backend: Backend = attach_renderer(self.client, self.config.renderer)
@@ -172,19 +184,19 @@ class PybulletWorld:
         self.arm = self._load_arm()
         self.tcp_link = next(i for i in range(p.getNumJoints(self.arm, physicsClientId=cid))
                              if p.getJointInfo(self.arm, i, physicsClientId=cid)[12].decode()
-                             == TCP_LINK)
+                             == self.kin.tcp_link)
         self.target = self._build_target()
 
     def _load_arm(self) -> int:
         with tempfile.TemporaryDirectory() as tmp:
-            path = os.path.join(tmp, "puma560.urdf")
+            path = os.path.join(tmp, f"{self.kin.name}.urdf")
             with open(path, "w", encoding="utf-8") as f:
-                f.write(puma_urdf(self.config.puma))
+                f.write(self.kin.urdf_text())
             # Implicit cylinders: the default convex hull of a URDF cylinder is a coarse polygon.
             flags = p.URDF_USE_INERTIA_FROM_FILE | p.URDF_USE_IMPLICIT_CYLINDER
             arm = p.loadURDF(path, useFixedBase=True, flags=flags, physicsClientId=self.client)
-        for link in range(-1, 2):
-            # The base plate and the column stand on the table by construction.
+        for link in self.kin.grounded_links:
+            # The base stands on the table by construction.
             p.setCollisionFilterPair(arm, self.table, link, -1, 0, physicsClientId=self.client)
         return arm
 
@@ -225,13 +237,13 @@ class PybulletWorld:
         orn = p.getQuaternionFromEuler((0, 0, yaw))
         p.resetBasePositionAndOrientation(self.target, (*self._target_xy_m, floor_half), orn,
                                           physicsClientId=cid)
-        self._set_joints(np.asarray(HOME_Q))
+        self._set_joints(np.asarray(self.kin.home_q))
         if not cfg.envelope.contains(start):
             raise ValueError(f"start TCP {start.round(1).tolist()} mm is outside the workspace")
         self._teleport_to(start * MM)
 
     def _set_joints(self, q: np.ndarray) -> None:
-        for i in range(N_JOINTS):
+        for i in range(self.kin.n_joints):
             p.resetJointState(self.arm, i, q[i], 0.0, physicsClientId=self.client)
         self._command(q)
 
@@ -247,13 +259,13 @@ class PybulletWorld:
                 if np.linalg.norm(self._tcp_m() - waypoint) < 1e-7:
                     break
         q = self.joint_angles()
-        if (np.linalg.norm(self._tcp_m() - goal_m) > 1e-5 or np.any(q < self.config.puma.lower_rad)
-                or np.any(q > self.config.puma.upper_rad)):
+        if (np.linalg.norm(self._tcp_m() - goal_m) > 1e-5 or np.any(q < self.kin.lower_rad)
+                or np.any(q > self.kin.upper_rad)):
             raise ValueError(f"start TCP {(goal_m / MM).round(1).tolist()} mm is not reachable")
         self._settle(q)
 
     def joint_angles(self) -> np.ndarray:
-        return np.array([s[0] for s in p.getJointStates(self.arm, range(N_JOINTS),
+        return np.array([s[0] for s in p.getJointStates(self.arm, range(self.kin.n_joints),
                                                         physicsClientId=self.client)])
 
     def _tcp_m(self) -> np.ndarray:
@@ -267,7 +279,7 @@ class PybulletWorld:
 
     def tcp_fk_mm(self) -> tuple[float, float, float]:
         """TCP from the numpy DH model and the measured joint angles (what a controller knows)."""
-        return t3(forward_kinematics(self.config.puma, self.joint_angles())[:3, 3] / MM)
+        return t3(self.kin.forward_kinematics(self.joint_angles())[:3, 3] / MM)
 
     def hole_mm(self) -> tuple[float, float, float]:
         """Ground truth centre of the hole opening (on the cube's top surface)."""
@@ -277,7 +289,7 @@ class PybulletWorld:
     def outline_mm(self, part: Literal["tool", "target"]) -> np.ndarray:
         """Corner points (N x 3) of the tool (cube and peg tip) or of the target cube."""
         if part == "tool":
-            spec = self.config.puma
+            spec = self.kin
             c, r, pl = spec.tool_diameter / 2, spec.peg_radius, spec.peg_length
             local = [(x, y, z) for x in (-c, c) for y in (-c, c) for z in (-pl, -pl - 2 * c)]
             local += [(x, y, 0.0) for x, y in ((r, 0), (-r, 0), (0, r), (0, -r))]
@@ -299,13 +311,13 @@ class PybulletWorld:
         q = p.calculateInverseKinematics(self.arm, self.tcp_link, goal_m, PEG_DOWN,
                                          maxNumIterations=100, residualThreshold=1e-6,
                                          physicsClientId=self.client)
-        return np.asarray(q[:N_JOINTS])
+        return np.asarray(q[:self.kin.n_joints])
 
     def _command(self, q: np.ndarray) -> None:
         cfg = self.config
-        p.setJointMotorControlArray(self.arm, range(N_JOINTS), p.POSITION_CONTROL,
-                                    targetPositions=q, forces=cfg.puma.max_torque_nm,
-                                    positionGains=[cfg.position_gain] * N_JOINTS,
+        p.setJointMotorControlArray(self.arm, range(self.kin.n_joints), p.POSITION_CONTROL,
+                                    targetPositions=q, forces=self.kin.max_torque_nm,
+                                    positionGains=[cfg.position_gain] * self.kin.n_joints,
                                     physicsClientId=self.client)
 
     def _settle(self, q: np.ndarray, steps: int | None = None) -> bool:
@@ -318,7 +330,7 @@ class PybulletWorld:
         return False
 
     def _within_limits(self, q: np.ndarray) -> bool:
-        spec = self.config.puma
+        spec = self.kin
         return bool(np.all(q >= spec.lower_rad) and np.all(q <= spec.upper_rad))
 
     def move(self, displacement_mm: object) -> MoveAnswer:
@@ -366,7 +378,7 @@ class PybulletWorld:
     def _gravity_torques(self) -> list[float]:
         """Joint torques that hold the arm against gravity where it is (inverse dynamics)."""
         q = self.joint_angles().tolist()
-        zero = [0.0] * N_JOINTS
+        zero = [0.0] * self.kin.n_joints
         return list(p.calculateInverseDynamics(self.arm, q, zero, zero, physicsClientId=self.client))
 
     def _push_limits(self, q: np.ndarray, push_n: float) -> tuple[np.ndarray, np.ndarray]:
@@ -375,28 +387,28 @@ class PybulletWorld:
         work tau . u = F_z at equilibrium, so limits m with sum m |u| <= push_n bound F_z; the
         share is the least-norm one (m ~ |u|), each joint keeping insert_hold_torque_nm.
         Also u itself (rad per metre of descent)."""
-        zero = [0.0] * N_JOINTS
+        zero = [0.0] * self.kin.n_joints
         lin, ang = p.calculateJacobian(self.arm, self.tcp_link, [0.0, 0.0, 0.0], q.tolist(), zero,
                                        zero, physicsClientId=self.client)
         u = np.linalg.lstsq(np.vstack([lin, ang]), [0, 0, -1, 0, 0, 0], rcond=None)[0]
         share = push_n * np.abs(u) / float(u @ u)
         limits = np.minimum(np.maximum(share, self.config.insert_hold_torque_nm),
-                            self.config.puma.max_torque_nm)
+                            self.kin.max_torque_nm)
         return limits, u
 
     def _compliant_target(self, q: np.ndarray, qdot: np.ndarray, limits: np.ndarray) -> None:
         """Drive the joints along q at rates qdot with force-limited motors (gravity is
         _compliant_step's): the rates keep the descent's speed steady between waypoints."""
-        p.setJointMotorControlArray(self.arm, range(N_JOINTS), p.POSITION_CONTROL,
+        p.setJointMotorControlArray(self.arm, range(self.kin.n_joints), p.POSITION_CONTROL,
                                     targetPositions=q, targetVelocities=qdot, forces=limits,
-                                    positionGains=[self.config.position_gain] * N_JOINTS,
-                                    velocityGains=[1.0] * N_JOINTS,
+                                    positionGains=[self.config.position_gain] * self.kin.n_joints,
+                                    velocityGains=[1.0] * self.kin.n_joints,
                                     physicsClientId=self.client)
 
     def _compliant_step(self) -> float:
         """One physics step with gravity compensated (joint torques last one step); the contact
         force it measured."""
-        p.setJointMotorControlArray(self.arm, range(N_JOINTS), p.TORQUE_CONTROL,
+        p.setJointMotorControlArray(self.arm, range(self.kin.n_joints), p.TORQUE_CONTROL,
                                     forces=self._gravity_torques(), physicsClientId=self.client)
         p.stepSimulation(physicsClientId=self.client)
         return self._contact_force()
@@ -451,7 +463,7 @@ class PybulletWorld:
             if arrived:
                 break
         # Ease off where the peg is (still measuring), then hold it there with the full motors.
-        self._compliant_target(self.joint_angles(), np.zeros(N_JOINTS), limits)
+        self._compliant_target(self.joint_angles(), np.zeros(self.kin.n_joints), limits)
         for _ in range(cfg.insert_relax_steps):
             force = self._compliant_step()
             steps += 1
@@ -473,7 +485,7 @@ class PybulletWorld:
         lateral = float(np.linalg.norm(rel))
         # The whole peg section must be within the opening; an edge resting on the rim can
         # dent the top by a fraction of a millimetre without being in the hole.
-        clearance = self.config.cube.hole_radius_mm - self.config.puma.peg_radius / MM
+        clearance = self.config.cube.hole_radius_mm - self.kin.peg_radius / MM
         inside = bool(np.all(np.abs(local) <= clearance + CONTACT_TOLERANCE_MM))
         if by_force is None:
             code = InsertCode.REFUSED
