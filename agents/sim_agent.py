@@ -35,8 +35,9 @@ from protocol.faults import effective, fault_params
 from protocol.image_codec import encode_image_frame
 from protocol.measurement import ImageFrame
 from sim.contract import EncodedFrame, Features, Observation, World
-from sim.kinematic import KinematicWorld
+from sim.ledger import AnswerLedger
 from sim.scenario import Scenario, refusals
+from sim.worlds import make_world
 
 ANSWER_MIN_KEEP_S = 30.0
 """Executed moves' replies are kept at least this long (and twice the move deadline) for
@@ -74,9 +75,9 @@ class SimAgent:
         self.jobs: DropOldest[tuple[Callable[[Request, Any], None], Request, Any]] = DropOldest(MAX_JOBS)
         self.frame_seq = dict.fromkeys(world.camera_ids, 0)
         self.corrections = 0
-        # Executed moves' replies by command id, with the monotonic time they were made.
-        self.answered: dict[str, tuple[float, dict[str, Any]]] = {}
-        self.keep_answers_s = max(ANSWER_MIN_KEEP_S, 2 * world.scenario.contracts.move_timeout_ms / 1000)
+        # Executed commands' replies by command id, kept for the retries of the same command.
+        self.answered: AnswerLedger[dict[str, Any]] = AnswerLedger(
+            max(ANSWER_MIN_KEEP_S, 2 * world.scenario.contracts.move_timeout_ms / 1000))
         self.last_command = ""  # the last command the robot executed: ground truth names it
         self.world_id = world.truth().world_id  # stamped on every frame: a new one is a reset
         self._script(0)
@@ -118,12 +119,12 @@ class SimAgent:
 
     def on_move(self, query: Request, cmd: MoveCommand) -> None:
         now = time.monotonic()
-        self._forget_answers(now)
+        self.answered.forget(now)
         kept = self.answered.get(cmd.command_id)
         if kept is not None:
             # A retry whose first reply was lost (a router restart): moves are relative, so
             # executing it again would move the robot twice. Answer what was done.
-            self.io.reply(query, MoveResult, **kept[1])
+            self.io.reply(query, MoveResult, **kept)
             return
         with self.lock:
             ex = self.world.move(cmd.displacement_mm, now_s=now)
@@ -139,21 +140,13 @@ class SimAgent:
                       executed_mm=ex.executed_mm, tcp_mm=ex.tcp_mm, settled_ns=steady_ns(),
                       world_id=world_id, refusal=ex.refusal, retry_after_s=ex.retry_after_s)
         if ex.accepted:  # a refused move did nothing: sending it again is safe
-            self.answered[cmd.command_id] = (time.monotonic(), answer)
+            self.answered.keep(cmd.command_id, answer, time.monotonic())
         self.io.reply(query, MoveResult, **answer)
         query.close()  # the manager's move ends here, not after the frames below
         # Truth before frames: the frames lead to the measurements and the servo's verdict, so
         # an evaluator that takes the truth current at the verdict gets this move's.
         self.publish_truth()
         self.publish_frames()
-
-    def _forget_answers(self, now: float) -> None:
-        """Drop executed moves' replies older than the retry window (insertion order is age)."""
-        while self.answered:
-            first = next(iter(self.answered))
-            if now - self.answered[first][0] < self.keep_answers_s:
-                break
-            del self.answered[first]
 
     def _script(self, corrections: int) -> None:
         """Apply the scenario's scripted faults due after this many corrections."""
@@ -188,7 +181,7 @@ class SimAgent:
         world id. A set-up a fresh cell would refuse changes nothing (LIMITS)."""
         kept = self.answered.get(cmd.command_id)
         if kept is not None:  # a retry whose reply was lost: a second reset would be a new world
-            self.io.reply(query, ResetResult, **kept[1])
+            self.io.reply(query, ResetResult, **kept)
             return
         reason = reset_refusal(self.world.scenario, cmd)
         refusal = ResetRefusal.LIMITS if reason else None
@@ -205,7 +198,7 @@ class SimAgent:
         answer = dict(command_id=cmd.command_id, accepted=refusal is None, reason=reason,
                       world_id=truth.world_id, tcp_mm=truth.tool_mm, settled_ns=settled_ns,
                       refusal=refusal)
-        self.answered[cmd.command_id] = (time.monotonic(), answer)
+        self.answered.keep(cmd.command_id, answer, time.monotonic())
         # Frames before the answer: the units hear of the fresh world (and judge anew what they
         # see) before the manager that asked can call on them.
         self.publish_truth()
@@ -289,15 +282,6 @@ class SimAgent:
             command_id=command,
             world_id=t.world_id,
         )
-
-
-def make_world(scenario: Scenario) -> World:
-    """The scenario's backend (PyBullet is imported only when a scenario asks for it)."""
-    if scenario.backend == "pybullet":
-        from sim.pybullet_backend import PybulletBackend
-
-        return PybulletBackend(scenario)
-    return KinematicWorld(scenario)
 
 
 def run_sim(

@@ -16,6 +16,11 @@ class MoveRefusal(StrEnum):
     `retry_after_s`."""
     LIMITS = "limits"
     """The step or its end point breaks the safety envelope: sending it again cannot help."""
+    STOPPED = "stopped"
+    """The robot was stopped: it takes no motion until it is reset."""
+    LINK = "link"
+    """The adapter lost its connection to the robot: the command may or may not have run, so
+    the robot's position is unknown until it is reset."""
 
 
 class InsertCode(StrEnum):

@@ -26,14 +26,24 @@ caller serialises the calls (the sim agent runs them all on one thread).
   keeps its height (the rendered world takes x and y). The caller checks the set-up against the
   scenario's envelope first; a start the arm still cannot be put at raises ValueError, and
   the world is then fresh at its previous set-up. Its answer is the fresh world's truth.
+- `envelope`: the robot's limits (`sim.envelope.SafetyEnvelope`: longest step, workspace box
+  of the TCP, command rate), checked by the world itself on every command.
+- `state()`: the robot's own state (`RobotState`): its odometry TCP, joint angles, whether it
+  is stopped or its link is lost, under its world id. What a controller knows, not ground truth.
+- `stop(reason)`: halt now and stay halted: every later move is refused (STOPPED) and every
+  insertion too (REFUSED), until `reset()`. Idempotent; answers the state.
 - `close()`: release what the world holds; it is not used afterwards.
+
+A robot adapter is a `World` whose moves reach a real arm; `sim.conformance` checks one. A
+lost connection to the arm is no exception either: its commands are refused with the LINK
+code (the command may have run: the position is unknown) and `state().linked` is False.
 """
 
 from __future__ import annotations
 
 import uuid
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -41,6 +51,9 @@ from numpy.typing import ArrayLike
 from protocol.faults import FaultLevel
 from protocol.robot import InsertCode, MoveRefusal
 from sim.scenario import Scenario
+
+if TYPE_CHECKING:  # sim.envelope builds its answers from this module
+    from sim.envelope import SafetyEnvelope
 
 Vec3 = tuple[float, float, float]
 
@@ -125,12 +138,28 @@ class GroundTruth:
     peg_inserted: bool
 
 
+@dataclass(frozen=True)
+class RobotState:
+    """The robot's own account of itself (odometry, not ground truth)."""
+
+    world_id: str
+    tcp_mm: Vec3
+    joints_rad: tuple[float, ...]
+    """Measured joint angles; () for a robot without joints (the kinematic point)."""
+    stopped: bool = False
+    reason: str = ""
+    """Why it is stopped or unlinked ('' when it takes commands)."""
+    linked: bool = True
+    """False once the adapter lost its connection to the robot."""
+
+
 @runtime_checkable
 class World(Protocol):
     """The one contract of a world; see the module docstring for each call's meaning."""
 
     scenario: Scenario
     fault_level: FaultLevel
+    envelope: SafetyEnvelope
 
     @property
     def camera_ids(self) -> tuple[str, ...]: ...
@@ -147,5 +176,9 @@ class World(Protocol):
 
     def reset(self, *, seed: int | None = None, start_mm: Vec3 | None = None,
               target_mm: Vec3 | None = None) -> GroundTruth: ...
+
+    def state(self) -> RobotState: ...
+
+    def stop(self, reason: str = "stopped") -> RobotState: ...
 
     def close(self) -> None: ...

@@ -8,8 +8,8 @@ from numbers import Real
 import numpy as np
 from numpy.typing import ArrayLike
 
-from protocol.robot import MoveRefusal
-from sim.contract import MoveAnswer, t3
+from protocol.robot import InsertCode, MoveRefusal
+from sim.contract import InsertAnswer, MoveAnswer, t3
 
 
 @dataclass(frozen=True)
@@ -90,6 +90,18 @@ def rate_refused(envelope: SafetyEnvelope, tcp_mm: ArrayLike, since_last_s: floa
 def limits_refused(reason: str, tcp_mm: ArrayLike) -> MoveAnswer:
     """The refusal of a move that breaks the step or the box: it did nothing."""
     return MoveAnswer(False, reason, (0.0, 0.0, 0.0), t3(tcp_mm), MoveRefusal.LIMITS)
+
+
+def stopped_refused(why: str, tcp_mm: ArrayLike) -> MoveAnswer:
+    """The refusal of a move by a stopped robot: it did nothing."""
+    return MoveAnswer(False, f"refused: the robot is stopped ({why}); reset it", (0.0, 0.0, 0.0),
+                      t3(tcp_mm), MoveRefusal.STOPPED)
+
+
+def stopped_insert(why: str, tcp_mm: ArrayLike, lateral_mm: float) -> InsertAnswer:
+    """The refusal of an insertion by a stopped robot: nothing moved."""
+    return InsertAnswer(InsertCode.REFUSED, f"refused: the robot is stopped ({why}); reset it",
+                        0.0, t3(tcp_mm), lateral_mm)
 
 
 def _finite3(value: object) -> bool:

@@ -9,8 +9,8 @@ import numpy as np
 from netfusion.cameras import PinholeCamera
 from protocol.faults import FaultLevel
 from protocol.robot import InsertCode
-from sim.contract import Features, GroundTruth, InsertAnswer, MoveAnswer, Vec3, new_world_id, t3
-from sim.envelope import SafetyEnvelope, limits_refused, rate_refused
+from sim.contract import Features, GroundTruth, InsertAnswer, MoveAnswer, RobotState, Vec3, new_world_id, t3
+from sim.envelope import SafetyEnvelope, limits_refused, rate_refused, stopped_insert, stopped_refused
 from sim.feature_faults import FeatureFault, apply_fault
 from sim.scenario import CameraSpec, Scenario
 
@@ -65,7 +65,17 @@ class KinematicWorld:
         self.peg_inserted = False
         self.world_id = new_world_id()
         self._last_move_s = -np.inf
+        self.stopped = ""  # why the robot was stopped ('' while it takes commands)
         return self.truth()
+
+    def state(self) -> RobotState:
+        """The point robot's odometry is exact: where it was commanded to."""
+        return RobotState(self.world_id, t3(self.tcp), (), bool(self.stopped), self.stopped)
+
+    def stop(self, reason: str = "stopped") -> RobotState:
+        """Halt until the next reset (a kinematic move is instantaneous: none is under way)."""
+        self.stopped = self.stopped or reason or "stopped"
+        return self.state()
 
     def close(self) -> None:
         """Nothing to release."""
@@ -75,6 +85,8 @@ class KinematicWorld:
                            self.peg_inserted)
 
     def move(self, displacement_mm: object, *, now_s: float) -> MoveAnswer:
+        if self.stopped:
+            return stopped_refused(self.stopped, self.tcp)
         too_soon = rate_refused(self.envelope, self.tcp, now_s - self._last_move_s)
         if too_soon is not None:
             return too_soon
@@ -92,6 +104,8 @@ class KinematicWorld:
         and the tool stays where it is."""
         offset = float(np.linalg.norm(self.tcp[:2] - self.target[:2]))
         self.peg_inserted = False
+        if self.stopped:
+            return stopped_insert(self.stopped, self.tcp, offset)
         refusal = self.envelope.insert_refusal(self.tcp, depth_mm, max_force_n)
         if refusal:
             return InsertAnswer(InsertCode.REFUSED, refusal, 0.0, t3(self.tcp), offset)

@@ -12,8 +12,17 @@ import cv2
 import numpy as np
 
 from protocol.faults import FaultLevel
-from sim.contract import EncodedFrame, GroundTruth, InsertAnswer, MoveAnswer, Vec3, new_world_id, t3
-from sim.envelope import SafetyEnvelope, rate_refused
+from sim.contract import (
+    EncodedFrame,
+    GroundTruth,
+    InsertAnswer,
+    MoveAnswer,
+    RobotState,
+    Vec3,
+    new_world_id,
+    t3,
+)
+from sim.envelope import SafetyEnvelope, rate_refused, stopped_insert, stopped_refused
 from sim.image_faults import FaultInjector, ImageFault
 from sim.render import CameraConfig, Renderer, projected_box
 from sim.scenario import CameraSpec, Scenario
@@ -81,6 +90,19 @@ class PybulletBackend:
         self.world_id = new_world_id()
         self.peg_inserted = False
         self._last_move_s = -np.inf
+        self.stopped = ""  # why the robot was stopped ('' while it takes commands)
+
+    def state(self) -> RobotState:
+        """The arm's odometry: its forward kinematics of the measured joint angles."""
+        q = tuple(float(x) for x in self.world.joint_angles())
+        return RobotState(self.world_id, self.world.tcp_fk_mm(), q, bool(self.stopped),
+                          self.stopped)
+
+    def stop(self, reason: str = "stopped") -> RobotState:
+        """Halt until the next reset; the arm holds where it is (a move is atomic here: none
+        is under way between calls)."""
+        self.stopped = self.stopped or reason or "stopped"
+        return self.state()
 
     def reset(self, *, seed: int | None = None, start_mm: Vec3 | None = None,
               target_mm: Vec3 | None = None) -> GroundTruth:
@@ -133,6 +155,8 @@ class PybulletBackend:
 
     def move(self, displacement_mm: object, *, now_s: float) -> MoveAnswer:
         """Check the envelope's rate, then move (the world checks step and box)."""
+        if self.stopped:
+            return stopped_refused(self.stopped, self.world.tcp_fk_mm())
         started = time.perf_counter()
         too_soon = rate_refused(self.envelope, self.world.tcp_fk_mm(), now_s - self._last_move_s)
         if too_soon is not None:
@@ -145,6 +169,9 @@ class PybulletBackend:
 
     def insert(self, *, depth_mm: float, max_force_n: float) -> InsertAnswer:
         """The force-guarded downward move of the world."""
+        if self.stopped:
+            lateral = float(np.linalg.norm(self.tcp[:2] - self.target[:2]))
+            return stopped_insert(self.stopped, self.world.tcp_fk_mm(), lateral)
         out = self.world.insert(depth_mm, max_force_n)
         self.peg_inserted = out.inserted
         return out
