@@ -34,6 +34,9 @@ class ArmModel(Protocol):
     tool_diameter: float
     peg_radius: float
     peg_length: float
+    insert_speed_mm_s: float
+    """The guarded descent's speed: the first contact's force grows with it and with the arm's
+    effective mass at the tip."""
 
     @property
     def lower_rad(self) -> ArrayLike: ...

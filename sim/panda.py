@@ -49,6 +49,10 @@ class PandaSpec:
     """The shank the closed fingers hold: the fingers stand this far off the hand's axis."""
     grounded_links: tuple[int, ...] = (-1, 0)
     """The base and link 1 stand on the table by construction."""
+    insert_speed_mm_s: float = 1.0
+    """The guarded descent's speed. At the Puma's 2 mm/s the peg met the hole's floor with up
+    to 30.1 N at a 20 N guard (mean 24.1 over 16 experiment runs); replaying the same runs'
+    moves at 1 mm/s: at most 21.8 N (mean 18.2)."""
 
     def __post_init__(self) -> None:
         rows = (self.a, self.d, self.alpha, self.lower_rad, self.upper_rad, self.max_torque_nm,

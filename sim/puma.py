@@ -46,6 +46,8 @@ class PumaSpec:
     """Elbow-up posture with the peg pointing down; every start pose is reached from here."""
     grounded_links: tuple[int, ...] = (-1, 0, 1)
     """The base plate and the column stand on the table by construction."""
+    insert_speed_mm_s: float = 2.0
+    """The guarded descent's speed: peaks of 17-21 N at a 20 N guard (README)."""
 
     name = "puma"
     n_joints = 6

@@ -85,9 +85,10 @@ class WorldConfig:
     time_step_s: float = 1 / 240
     position_gain: float = 0.5
     settle_steps: int = 120
-    insert_speed_mm_s: float = 2.0
-    """Speed of the guarded descent: the force of the first contact's physics step grows with
-    it (measured on the shipped cell's cube: at most 23 N at 2 mm/s, 32 N at 3, 38 N at 4)."""
+    insert_speed_mm_s: float | None = None
+    """Speed of the guarded descent (None: the arm's own, `ArmModel.insert_speed_mm_s`): the
+    force of the first contact's physics step grows with it (measured on the shipped cell's
+    cube with the Puma: at most 23 N at 2 mm/s, 32 N at 3, 38 N at 4)."""
     insert_push_factor: float = 1.5
     """The motors of the descent can push down with at most this many times the guard: enough
     to pass the guard and stop, too little to ram."""
@@ -105,12 +106,18 @@ class WorldConfig:
         """The model of the cell's arm."""
         return self.panda if self.arm == "panda" else self.puma
 
+    @property
+    def descent_speed_mm_s(self) -> float:
+        """The guarded descent's speed: the config's, else the arm's."""
+        own = self.insert_speed_mm_s
+        return self.kinematics.insert_speed_mm_s if own is None else own
+
     def __post_init__(self) -> None:
         arm_model(self.arm)  # a known arm
         _vec3(self.start_tcp_mm, "start_tcp_mm")
         _vec3((*self.target_xy_mm, 0.0), "target_xy_mm")
         positive = ("ik_step_mm", "time_step_s", "position_gain", "settle_steps",
-                    "insert_speed_mm_s", "insert_push_factor", "insert_hold_torque_nm",
+                    "descent_speed_mm_s", "insert_push_factor", "insert_hold_torque_nm",
                     "insert_stall_mm", "insert_relax_steps")
         for name in positive:
             if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
@@ -414,7 +421,7 @@ class PybulletWorld:
         return self._contact_force()
 
     def insert(self, max_depth_mm: float, max_force_n: float) -> InsertAnswer:
-        """Force-guarded move straight down by up to max_depth_mm at insert_speed_mm_s: a
+        """Force-guarded move straight down by up to max_depth_mm at descent_speed_mm_s: a
         compliant descent (gravity-compensated, force-limited motors) that stops at the first
         physics step whose contact force exceeds max_force_n, or once, in contact, the tip is
         held back from its setpoint. The force is measured at every physics step, the stop's
@@ -426,7 +433,7 @@ class PybulletWorld:
             return self._insert_answer(refusal, None, 0.0, 0)
         # A waypoint every WAYPOINT_STEPS physics steps: a new setpoint, an IK solution and
         # the motor limits of that posture; the force is measured at every physics step.
-        step_mm = cfg.insert_speed_mm_s * cfg.time_step_s * WAYPOINT_STEPS
+        step_mm = cfg.descent_speed_mm_s * cfg.time_step_s * WAYPOINT_STEPS
         n = int(np.ceil(max_depth_mm / step_mm))
         push_n = cfg.insert_push_factor * max_force_n
         peak, peak_step, steps, stop = 0.0, 0, 0, "reached max depth"
@@ -441,7 +448,7 @@ class PybulletWorld:
                 break
             limits, rates = self._push_limits(q, push_n)
             descending = k * step_mm < max_depth_mm
-            self._compliant_target(q, rates * cfg.insert_speed_mm_s * MM * descending, limits)
+            self._compliant_target(q, rates * cfg.descent_speed_mm_s * MM * descending, limits)
             for _ in range(WAYPOINT_STEPS):
                 force = self._compliant_step()
                 steps += 1
