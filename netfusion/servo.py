@@ -43,12 +43,13 @@ from netfusion.views import Views
 
 Vec3 = tuple[float, float, float]
 
-SERVO_VERSION = 3
+SERVO_VERSION = 4
 """The decisions' version: a recording is re-run (`replay --check`) only by the same one.
 2: the goal offset's pinhole images from the target placed by weighted least squares.
 3: the goal placed anew after test moves made again at the goal while its error keeps a claim
 off; tool samples thinned by spread, not age; the innovation test allows for the parallel
-offset's perspective error."""
+offset's perspective error.
+4: a view's pinhole fit counts only where it explains its tool samples within the view's noise."""
 
 class ServoConfig(BaseModel):
     """Everything the servo needs; defaults follow the paper, with netfusion's estimator."""
