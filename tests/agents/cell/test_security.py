@@ -195,7 +195,10 @@ def put_fault(session: zenoh.Session, keys: Keys) -> None:
         SensorFault, unit_id="unit-cam-yz", fault="dead", params={})))
 
 
-@pytest.fixture(params=["usrpwd", "mutual-tls"])
+# Mutual TLS is the profile `netfusion up --secure` writes: tests/agents/cell/test_attacks.py
+# runs a cell on it against the same intruders and more, so this hand-started cell takes the
+# password profile only.
+@pytest.fixture(params=["usrpwd"])
 def profile(request: pytest.FixtureRequest, tmp_path: Path, key_root: str) -> Profile:
     tls = request.param == "mutual-tls"
     opts = ProfileOptions(root=key_root, port=free_tcp_port(), tls=tls, mutual=tls)
