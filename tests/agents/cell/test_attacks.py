@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 import re
-import time
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +34,7 @@ from protocol.codec import encode
 from protocol.keys import Keys
 from sim.scenario import load_scenario
 from tests.agents.cell.test_security import edited, open_client, strip_identity
+from tests.conftest import wait_until
 
 pytestmark = pytest.mark.cell
 
@@ -109,7 +109,8 @@ def test_forgeries_are_refused_and_logged(tmp_path: Path, key_root: str,
             except zenoh.ZError:
                 pass
         # wait for the contracts, so that a cancel or an award would matter
-        assert watcher.done.wait(0) or _wait(lambda: bool(watcher.contractors), 60.0)
+        if not watcher.done.is_set():
+            wait_until(lambda: bool(watcher.contractors), 60.0, "the first contract")
         stolen = f"sensor.{OTHER}"  # unit-cam-xz's own files, speaking as unit-cam-yz
         for identity in ("recorder", stolen):
             with open_client(profile.role(identity)) as session:
@@ -159,11 +160,3 @@ def test_forgeries_are_refused_and_logged(tmp_path: Path, key_root: str,
     print(f"secure cell under attack: task in {out.wall_time_s:.1f} s, {out.iterations} "
           f"iterations; router logged {len(refused)} refusals")
 
-
-def _wait(predicate: Any, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.02)
-    return True

@@ -29,6 +29,7 @@ from agents.io.zenoh_session import NetworkConfig, open_session, wait_connected
 from protocol import Inform, QueryLog, decode, decode_as
 from sim.scenario import load_scenario
 from tests.agents.live.foxglove_client import FoxgloveClient
+from tests.conftest import wait_until
 
 pytestmark = pytest.mark.cell
 
@@ -37,15 +38,6 @@ IMAGE, NOTES = f"/cam/{CAMERA}/image", f"/cam/{CAMERA}/annotations"
 NODE_CLIENT = Path(__file__).with_name("node")
 NOISY = {"target": CAMERA, "fault": "noisy", "params": {"sigma_px": 2.0}}
 NOISY_LOGGED = f"applied noisy {{'sigma_px': 2.0}} at {CAMERA}"
-
-
-def wait_until(condition, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.02)
-    return True
 
 
 def _slow_default(tmp_path: Path) -> Path:
@@ -167,12 +159,12 @@ def test_a_viewer_sees_each_frame_with_the_units_measurement_and_injects_a_fault
                 heard[:] = [len(cell.informs), time.monotonic()]
             return time.monotonic() - heard[1] >= seconds
 
-        assert wait_until(lambda: quiet_for(1.0), 10.0), "the paused manager kept measuring"
+        wait_until(lambda: quiet_for(1.0), 10.0, "the paused manager to stop measuring")
         held = len(cell.informs)
         resumed = viewer.call("/netfusion/resume", {})
         assert resumed["answers"][0]["paused"] is False
         assert resumed["answers"][0]["iteration"] <= paused["answers"][0]["iteration"] + 1
-        assert wait_until(lambda: len(cell.informs) > held, 10.0), "the resumed manager did not measure"
+        wait_until(lambda: len(cell.informs) > held, 10.0, "the resumed manager to measure")
         # Subscription-driven: the unwatched cameras' channels were never encoded, only skipped.
         assert viewer.wait_for(lambda: len(viewer.received["/bridge"]) >= 2, 10.0)
         stats = json.loads(viewer.received["/bridge"][-1][1])
@@ -236,13 +228,14 @@ def test_the_npm_ws_protocol_client_sees_the_same_and_injects_a_fault(tmp_path: 
             def matched() -> dict[int, ImageAnnotations]:
                 return cell.matched(list(seen[IMAGE]), list(seen[NOTES]))
 
-            assert wait_until(lambda: len(matched()) >= 3, 60.0), "no frame with its measurement"
+            wait_until(lambda: len(matched()) >= 3, 60.0, "frames with their unit's measurement")
             cell.check_matches(matched())
-            assert wait_until(lambda: seen["response"], 20.0), "the inject call got no answer"
+            wait_until(lambda: seen["response"], 20.0, "the inject call's answer")
             answer = seen["response"][0]
             assert answer["kind"] == "response", answer
             assert json.loads(answer["data"])["answers"][0]["code"] == "applied"
-            assert wait_until(lambda: logged(list(seen["/events"]), NOISY_LOGGED), 10.0)
+            wait_until(lambda: logged(list(seen["/events"]), NOISY_LOGGED), 10.0,
+                       "the applied fault in /events")
         finally:
             terminate(node, 5.0)
             reader.join(5.0)
