@@ -43,13 +43,15 @@ from netfusion.views import Views
 
 Vec3 = tuple[float, float, float]
 
-SERVO_VERSION = 4
+SERVO_VERSION = 5
 """The decisions' version: a recording is re-run (`replay --check`) only by the same one.
 2: the goal offset's pinhole images from the target placed by weighted least squares.
 3: the goal placed anew after test moves made again at the goal while its error keeps a claim
 off; tool samples thinned by spread, not age; the innovation test allows for the parallel
 offset's perspective error.
-4: a view's pinhole fit counts only where it explains its tool samples within the view's noise."""
+4: a view's pinhole fit counts only where it explains its tool samples within the view's noise.
+5: a set of test moves at the goal is made again only where the last one cut the goal's stated
+error by `goal_retest_gain`."""
 
 class ServoConfig(BaseModel):
     """Everything the servo needs; defaults follow the paper, with netfusion's estimator."""
@@ -106,6 +108,17 @@ class ServoConfig(BaseModel):
         2, ge=0, description="times the test moves are made again at the goal while its own stated "
         "error keeps the criterion from a claim (within max_retests): each set gives every view's "
         "pinhole fit three tool samples more, spread about the goal, and the goal is placed anew"
+    )
+    filter_share: float = Field(
+        0.3, ge=0, description="where the goal's own error keeps the criterion from a claim, the "
+        "filter's spread must be within this share of it, or within the criterion's bound, for "
+        "the servo to end: the stated error is then at most 1 - sqrt(1 + share^2) above the "
+        "goal's (4.4 % at 0.3), and measuring on could not lower it noticeably"
+    )
+    goal_retest_gain: float = Field(
+        0.1, ge=0, lt=1, description="share by which a set of test moves at the goal must have cut "
+        "the goal's stated error for another set to be made: one that barely helped says the "
+        "views' fits are limited by bias, not by too few samples, and more sets only cost moves"
     )
     verify_min_views: int = Field(
         3, ge=3, description="views that must pass the innovation test for a claim to be verified: "
@@ -211,6 +224,7 @@ class FusionServo:
         self._retests = 0
         self._goal_retests = 0
         self._placed_after = -1  # the retest count at the last placement of the goal
+        self._retest_goal_sigma = np.inf  # the goal's stated error when the last goal retest began
         self._unfused_xi = np.zeros(3)
         self._travelled_mm = np.zeros(3)  # odometry since the start
         self._test_site_mm = np.zeros(3)  # where the last test moves began
@@ -429,16 +443,21 @@ class FusionServo:
         # alone meets it (the claim is then unverified).
         goal_bound = self.config.goal_share_limit * (c.estimate_mm or np.inf)
         goal_dominates = self._goal_cov is not None and np.sqrt(np.trace(self._goal_cov)) >= goal_bound
-        if fires(h.total_sigma_mm) or (goal_dominates and fires(h.sigma_mm)):
+        if fires(h.total_sigma_mm) or (goal_dominates and fires(self._filter_sigma_against_goal())):
             if self._test_moves_too_far():
                 # A goal offset is projected into the images with the test moves' projections,
                 # which perspective makes wrong far from where they were made: test here.
                 return self._retest("test moves again where the goal is")
+            goal_sigma = np.sqrt(np.trace(self._goal_cov)) if goal_dominates else np.inf
             if (goal_dominates and self._goal_retests < self.config.goal_retests
-                    and self._retests < self.config.max_retests):
+                    and self._retests < self.config.max_retests
+                    and goal_sigma < (1.0 - self.config.goal_retest_gain) * self._retest_goal_sigma):
                 # What keeps the claim off is how well the views' fits place the goal, not the
                 # filter: more spread samples teach the fits, where more frames here would not.
+                # Only while the last set paid: a set that left the goal's error as it was met
+                # a bias of the views, which more samples of the same views do not remove.
                 self._goal_retests += 1
+                self._retest_goal_sigma = goal_sigma
                 return self._retest("test moves again to place the goal better")
             return self._claim(f"criterion {c.name} fired")
         if self._corrections >= c.max_iterations:
@@ -448,6 +467,18 @@ class FusionServo:
         d = tuple(float(x) for x in command_mm)
         self._pending = Move(displacement_mm=d, kind="correction", iteration=self._corrections)
         return self._pending
+
+    def _filter_sigma_against_goal(self) -> list[float]:
+        """The filter's spread in units of the criterion's bound or `filter_share` of the goal's
+        error, whichever is larger: where the goal is known worse than the bound, measuring
+        until the filter alone meets the bound lowers the stated error by a few per cent at a
+        cost of tens of frames."""
+        bound = self.config.criterion.estimate_mm
+        goal_sigma = 0.0 if self._goal_cov is None else float(np.sqrt(np.trace(self._goal_cov)))
+        if bound is None:
+            return self._history.sigma_mm
+        scale = bound / max(bound, self.config.filter_share * goal_sigma)
+        return [scale * s for s in self._history.sigma_mm]
 
     def _goal_offset_px(self) -> np.ndarray | None:
         """The goal offset's image per view where a pinhole fit gives it, nan where the parallel

@@ -13,6 +13,7 @@ from sim.contract import Features, GroundTruth, InsertAnswer, MoveAnswer, RobotS
 from sim.envelope import SafetyEnvelope, limits_refused, rate_refused, stopped_insert, stopped_refused
 from sim.feature_faults import FeatureFault, apply_fault
 from sim.scenario import CameraSpec, Scenario
+from sim.search import spiral_offsets
 
 CLEARANCE_MM = 2.0
 """How far off the hole's axis the kinematic peg still enters (the PyBullet peg's clearance)."""
@@ -113,7 +114,23 @@ class KinematicWorld:
             self.peg_inserted = True
             return InsertAnswer(InsertCode.INSERTED, f"peg inserted ({offset:.2f} mm off the hole axis)",
                                 float(depth_mm), t3(self.tcp), offset)
-        return InsertAnswer(InsertCode.BLOCKED, f"peg hit the top: {offset:.2f} mm off the hole axis",
+        # The spiral search, as the rendered arm makes it: the first try over the opening wins.
+        search = self.scenario.insert_search
+        tries = spiral_offsets(search.radius_mm, search.pitch_mm)
+        for k, (dx, dy) in enumerate(tries, start=1):
+            at = self.tcp[:2] + np.array([dx, dy])
+            lateral = float(np.linalg.norm(at - self.target[:2]))
+            if lateral <= CLEARANCE_MM:
+                self.tcp = np.array([at[0], at[1], self.tcp[2]])
+                self.peg_inserted = True
+                return InsertAnswer(
+                    InsertCode.INSERTED,
+                    f"peg inserted ({lateral:.2f} mm off the hole axis; found by the spiral search at "
+                    f"try {k} of {len(tries)}, ({dx:+.1f}, {dy:+.1f}) mm from where the descent began)",
+                    float(depth_mm), t3(self.tcp), lateral)
+        searched = f"; the spiral search found no hole in {len(tries)} tries" if len(tries) else ""
+        return InsertAnswer(InsertCode.BLOCKED,
+                            f"peg hit the top: {offset:.2f} mm off the hole axis{searched}",
                             0.0, t3(self.tcp), offset)
 
     def set_fault(self, camera_id: str, kind: str, params: dict[str, float]) -> None:

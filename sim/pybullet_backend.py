@@ -184,7 +184,8 @@ class PybulletBackend:
         if self.stopped:
             lateral = float(np.linalg.norm(self.tcp[:2] - self.target[:2]))
             return stopped_insert(self.stopped, self.world.tcp_fk_mm(), lateral)
-        out = self.world.insert(depth_mm, max_force_n)
+        out = self.world.insert(depth_mm, max_force_n, self.scenario.insert_search,
+                                self.scenario.render.hover_mm)
         self.peg_inserted = out.inserted
         return out
 

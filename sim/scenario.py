@@ -20,6 +20,7 @@ from netfusion.fusion import test_move_matrix
 from netfusion.servo import ServoConfig
 from protocol.faults import FAULTS, FaultError, FaultKind, FaultLevel, fault_params
 from sim.rigs import RandomViews
+from sim.search import SpiralSearch
 
 Vec3 = tuple[float, float, float]
 
@@ -248,6 +249,10 @@ class Scenario(_Model):
     insert_peg: bool = Field(False, description="finish with a force-guarded insertion")
     insert_depth_mm: float = Field(80.0, gt=0)
     insert_force_n: float = Field(20.0, gt=0)
+    insert_search: SpiralSearch = Field(
+        default_factory=SpiralSearch,
+        description="the spiral search of an insertion blocked on the top around the hole",
+    )
     reveal_move_mm: float = Field(30.0, gt=0, description="up-and-back move that shows the tool")
 
     def frames_for(self, phase: str) -> int:

@@ -21,6 +21,7 @@ from sim.envelope import SafetyEnvelope, limits_refused
 from sim.panda import PandaSpec
 from sim.puma import PumaSpec
 from sim.render import Backend, attach_renderer
+from sim.search import SpiralSearch, spiral_offsets
 
 TARGET_RGBA = (0.1, 0.25, 0.9, 1.0)
 """Target cube: saturated blue."""
@@ -420,34 +421,82 @@ class PybulletWorld:
         p.stepSimulation(physicsClientId=self.client)
         return self._contact_force()
 
-    def insert(self, max_depth_mm: float, max_force_n: float) -> InsertAnswer:
+    def insert(self, max_depth_mm: float, max_force_n: float,
+               search: SpiralSearch | None = None, surface_mm: float | None = None) -> InsertAnswer:
         """Force-guarded move straight down by up to max_depth_mm at descent_speed_mm_s: a
         compliant descent (gravity-compensated, force-limited motors) that stops at the first
         physics step whose contact force exceeds max_force_n, or once, in contact, the tip is
         held back from its setpoint. The force is measured at every physics step, the stop's
-        relaxation included; the peak and its step are reported."""
+        relaxation included; the peak and its step are reported.
+
+        With a `search`, where the first descent is blocked on the top around the hole (before
+        `surface_mm`, the descent at which the peg meets the top, plus found_mm), the spiral
+        search: lifted `lift_mm` above that contact, stepped sideways to each try
+        (`sim.search.spiral_offsets`) and lowered, guarded alike, until a descent goes
+        `found_mm` deeper than the first contact; from there the descent goes on to the full
+        depth. Only the robot's own heights decide: the hole is where the peg sinks."""
         cfg = self.config
         start = np.asarray(self.tcp_mm())
         refusal = cfg.envelope.insert_refusal(start, max_depth_mm, max_force_n)
         if refusal:
             return self._insert_answer(refusal, None, 0.0, 0)
+        push_n = cfg.insert_push_factor * max_force_n
+        stop, peak, peak_step, steps = self._descend(start, max_depth_mm, max_force_n, push_n, 0)
+        blocked = stop.startswith(("stopped: contact", "stopped: blocked"))
+        contact = np.asarray(self.tcp_mm())
+        on_top = surface_mm is not None and start[2] - contact[2] < surface_mm + (
+            0.0 if search is None else search.found_mm)
+        if blocked and on_top and search is not None and search.radius_mm > 0:
+            tries = spiral_offsets(search.radius_mm, search.pitch_mm)
+            for k, (dx, dy) in enumerate(tries, start=1):
+                above = np.array([start[0] + dx, start[1] + dy, contact[2] + search.lift_mm])
+                if self._step_towards(np.asarray(self.tcp_mm()) * MM + (0, 0, search.lift_mm * MM)) \
+                        or self._step_towards(above * MM):
+                    stop = f"{stop}; the spiral search stopped at try {k}: joint limit or contact"
+                    break
+                # A quarter more than found_mm: a descent that ends a little short of its
+                # setpoint (the settle's tolerance) still shows the sink.
+                stop, peak, peak_step, steps = self._descend(
+                    above, search.lift_mm + 1.25 * search.found_mm, max_force_n, push_n, steps,
+                    peak, peak_step)
+                here = np.asarray(self.tcp_mm())
+                if contact[2] - here[2] >= search.found_mm:
+                    left = here[2] - (start[2] - max_depth_mm)
+                    stop, peak, peak_step, steps = self._descend(
+                        here, left, max_force_n, push_n, steps, peak, peak_step
+                    ) if left > 0 else ("reached max depth", peak, peak_step, steps)
+                    stop = (f"{stop}; found by the spiral search at try {k} of {len(tries)}, "
+                            f"({dx:+.1f}, {dy:+.1f}) mm from where the descent began")
+                    break
+            else:
+                stop = (f"{stop}; the spiral search found no hole in {len(tries)} tries "
+                        f"to {search.radius_mm:g} mm")
+            blocked = stop.startswith(("stopped: contact", "stopped: blocked"))
+        self._command(self.joint_angles())
+        return self._insert_answer(stop, blocked, peak, peak_step)
+
+    def _descend(self, start: np.ndarray, depth_mm: float, max_force_n: float, push_n: float,
+                 steps: int, peak: float = 0.0, peak_step: int = 0) -> tuple[str, float, int, int]:
+        """One guarded descent from `start` by up to depth_mm, then the ease-off where it
+        stopped: (why it stopped, peak force, its physics step, physics steps so far)."""
+        cfg = self.config
         # A waypoint every WAYPOINT_STEPS physics steps: a new setpoint, an IK solution and
         # the motor limits of that posture; the force is measured at every physics step.
         step_mm = cfg.descent_speed_mm_s * cfg.time_step_s * WAYPOINT_STEPS
-        n = int(np.ceil(max_depth_mm / step_mm))
-        push_n = cfg.insert_push_factor * max_force_n
-        peak, peak_step, steps, stop = 0.0, 0, 0, "reached max depth"
+        n = max(1, int(np.ceil(depth_mm / step_mm)))
+        stop = "reached max depth"
         limits, _ = self._push_limits(self.joint_angles(), push_n)
-        goal_m = (start - (0.0, 0.0, max_depth_mm)) * MM
-        arrived = False
+        goal_m = (start - (0.0, 0.0, depth_mm)) * MM
+        force = 0.0
         # The setpoint descends for n waypoints, then waits there for the arm to arrive.
         for k in range(1, n + cfg.settle_steps // WAYPOINT_STEPS + 1):
-            q = self._ik((start - (0.0, 0.0, min(k * step_mm, max_depth_mm))) * MM)
+            setpoint = start - (0.0, 0.0, min(k * step_mm, depth_mm))
+            q = self._ik(setpoint * MM)
             if not self._within_limits(q):
                 stop = "stopped: joint limit"
                 break
             limits, rates = self._push_limits(q, push_n)
-            descending = k * step_mm < max_depth_mm
+            descending = k * step_mm < depth_mm
             self._compliant_target(q, rates * cfg.descent_speed_mm_s * MM * descending, limits)
             for _ in range(WAYPOINT_STEPS):
                 force = self._compliant_step()
@@ -461,13 +510,11 @@ class PybulletWorld:
                 break
             # A compliant arm held up by contact lags its setpoint (or is pushed aside) rather
             # than pressing harder: that, in contact, is blocked too.
-            setpoint = start - (0.0, 0.0, min(k * step_mm, max_depth_mm))
             lag = np.abs(self._tcp_m() / MM - setpoint)
             if force > 0 and max(lag[2], np.hypot(lag[0], lag[1])) > cfg.insert_stall_mm:
                 stop = f"stopped: blocked by contact ({force:.1f} N)"
                 break
-            arrived = k >= n and np.linalg.norm(self._tcp_m() - goal_m) < 1e-5
-            if arrived:
+            if k >= n and np.linalg.norm(self._tcp_m() - goal_m) < 1e-5:
                 break
         # Ease off where the peg is (still measuring), then hold it there with the full motors.
         self._compliant_target(self.joint_angles(), np.zeros(self.kin.n_joints), limits)
@@ -477,8 +524,7 @@ class PybulletWorld:
             if force > peak:
                 peak, peak_step = force, steps
         self._command(self.joint_angles())
-        blocked = stop.startswith(("stopped: contact", "stopped: blocked"))
-        return self._insert_answer(stop, blocked, peak, peak_step)
+        return stop, peak, peak_step, steps
 
     def _insert_answer(self, stop: str, by_force: bool | None, peak: float,
                        peak_step: int) -> InsertAnswer:

@@ -102,3 +102,13 @@ def test_thinning_keeps_the_newest_and_the_spread() -> None:
     assert len(kept) == 6
     assert kept[-1] is newest and kept[0] is far[0]  # the lever arm stays, as does the newest
     assert _thinned(near[:3], 6) == near[:3]
+
+
+def test_a_set_of_test_moves_at_the_goal_that_did_not_pay_is_not_made_again() -> None:
+    """`goal_retest_gain`: another set at the goal only where the last one cut the goal's stated
+    error by that share. With a share no set reaches, every drawn rig makes one set at most; with
+    none, the same rigs make two (measured: 11 of 12 rigs)."""
+    s = _rigged(4)
+    unpaid = [_drive(s, run, goal_retest_gain=0.99)[0]._goal_retests for run in range(6)]
+    free = [_drive(s, run, goal_retest_gain=0.0)[0]._goal_retests for run in range(6)]
+    assert max(unpaid) == 1 and max(free) == 2, (unpaid, free)

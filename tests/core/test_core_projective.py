@@ -137,9 +137,12 @@ def test_a_view_that_joined_late_takes_the_goal_image_from_its_own_fit() -> None
     knows the goal, where the tool has been: with 0.15 px of tracking noise the servo ends
     1.3 mm from the goal (the parallel model: 5 mm; over six seeds 0.3-2.5 mm, mean 1.2), within
     the error it states. Unreported noise is taken from the target's spread shrunk towards a
-    5 px^2 prior, so the stated error (2.6 mm) is above the criterion: the end is unverified."""
+    5 px^2 prior, so the stated error (2.6 mm) is above the criterion: the end is unverified.
+    Every set of test moves at the goal that the servo may make is made (goal_retest_gain 0): the
+    late view's fit needs their samples. With the default gain, the second set is left out where
+    the first barely helped, and the view may end on the parallel model (seed 0: 1.06 mm)."""
     rng = np.random.default_rng(0)
-    servo = FusionServo(ServoConfig(goal_offset_mm=tuple(OFFSET)))
+    servo = FusionServo(ServoConfig(goal_offset_mm=tuple(OFFSET), goal_retest_gain=0.0))
     start = HOLE + OFFSET + np.array([-80.0, -160.0, 90.0])
     done, tool, _ = drive(servo, _views_from_above(), start, HOLE,
                           noise=lambda: rng.normal(0.0, 0.15, 2),

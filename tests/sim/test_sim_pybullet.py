@@ -378,3 +378,27 @@ def test_bad_faults_are_refused(image: np.ndarray) -> None:
         ImageFault("blurred", {"sigma_px": -1.0})
     with pytest.raises(ValueError, match="uint8"):
         black(image.astype(float))
+
+
+@pytest.mark.parametrize(("offset_mm", "found"), [((4.0, -3.0), True), ((10.0, 0.0), False)])
+def test_the_spiral_search_finds_a_hole_within_its_radius_and_only_there(
+        shipped: PybulletWorld, offset_mm: tuple[float, float], found: bool) -> None:
+    """5 mm off (2.5 times the clearance): the first descent stops on the top, the search finds
+    the opening by the peg sinking and the peg goes down to the floor. 10 mm off, beyond the
+    6 mm search: every try stops on the top and the peg stays within the search's radius of
+    where it began. Every descent is guarded: never more than twice the guard."""
+    shipped.reset()
+    goal = np.add(shipped.hole_mm(), (*offset_mm, SHIPPED.render.hover_mm))
+    for _ in range(3):
+        assert shipped.move(goal - np.asarray(shipped.tcp_mm())).accepted
+    search = SHIPPED.insert_search
+    out = shipped.insert(SHIPPED.insert_depth_mm, SHIPPED.insert_force_n, search, SHIPPED.render.hover_mm)
+    assert 0 < out.peak_force_n <= 2 * SHIPPED.insert_force_n, out
+    wandered = np.linalg.norm(np.subtract(shipped.tcp_mm(), goal)[:2])
+    if found:
+        assert out.code is InsertCode.INSERTED and "found by the spiral search" in out.reason, out
+        assert out.depth_mm == pytest.approx(shipped.config.cube.hole_depth_mm, abs=0.5)
+    else:
+        assert out.code is InsertCode.BLOCKED and "found no hole" in out.reason, out
+        assert shipped.tcp_mm()[2] > shipped.config.cube.size_mm - 0.5
+    assert wandered <= search.radius_mm + 0.5
