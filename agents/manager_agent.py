@@ -22,6 +22,7 @@ from agents.io.bounded import DropOldest, LatestByKey, worth_logging
 from agents.io.clock import steady_ns
 from agents.io.runtime import AgentIO
 from agents.io.zenoh_session import NetworkConfig, open_session
+from agents.standby import Followed, Follower, resume
 from netfusion.errors import ConfigError
 from netfusion.servo import SERVO_VERSION, Done, FusionServo, Move, Observation
 from protocol import (
@@ -46,6 +47,8 @@ from protocol import (
     RejectProposal,
     ResetCommand,
     ResetResult,
+    TakeOver,
+    TakeOverResult,
     TaskCode,
     TaskControl,
     TaskControlAck,
@@ -66,6 +69,8 @@ RESULT_WAIT_S = 10.0  # how long the result waits for a subscriber (a router com
 MAX_PRESENCE = 4096  # queued joins and leaves (taken every loop); more is a flood of tokens
 RESET_RETRY_S = 0.1  # between reset queries nobody answered (a sim still starting)
 MOVE_ATTEMPT_S = 2.0  # a move query unanswered this long is asked again (same id: never moved twice)
+STANDBY_GRACE_S = 0.03  # after a loss, for the dead manager's last steps still on their way
+MAX_FOLLOWED = 4096  # queued messages of the followed manager (taken every 10 ms)
 
 
 @dataclass(frozen=True)
@@ -123,11 +128,16 @@ class ManagerAgent:
         self.paused = threading.Event()  # set by a TaskControl: no new move until cleared
         self.begin(task_id)
 
-    def begin(self, task_id: str) -> None:
+    def begin(self, task_id: str, term: int = 0) -> None:
         """Everything of one task afresh (servo, contracts, events, the robot's world): the
-        next task of the same manager starts as a new manager's would, with the units alive."""
+        next task of the same manager starts as a new manager's would, with the units alive.
+        `term`: the task's term (0 for the manager that begins it; see MoveCommand.term)."""
         c = self.terms
         self.servo = FusionServo(self.scenario.servo)
+        self.term = term
+        self.resumes: str | None = None  # the manager whose servo this one continues
+        self.lost_at: float | None = None  # a standby: when the manager before it was lost
+        self.superseded = False  # the robot refused our term: a newer one drives the task
         self.book = ContractBook(
             TenderTerms(
                 manager_id=self.io.id,
@@ -136,6 +146,7 @@ class ManagerAgent:
                 agree_ms=float(c.award_timeout_ms),
                 max_failures=c.max_measure_failures,
                 rest_ms=float(c.retender_interval_ms),
+                term=term,
             )
         )
         self.task_id = task_id
@@ -220,6 +231,8 @@ class ManagerAgent:
             if isinstance(msg, AcceptProposal):
                 for _, agree in got:
                     self.apply(self.book.on_agree(agree, steady_ns()))
+                    if agree.accepted:
+                        self._taken_over("award")
 
     # --- Contract Net -----------------------------------------------------------------------
     def _presence(self) -> None:
@@ -378,7 +391,9 @@ class ManagerAgent:
                 self.misfits_reported.add(unit)
                 self.apply(self.book.on_misfit(unit, steady_ns()))
 
-    def _move(self, move: Move) -> MoveResult | str:
+    def _move(self, move: Move, step: int | None = None) -> MoveResult | str:
+        """Make `move` (`step`: the fusion step that decided it; None for a move outside the
+        servo's decisions); its result, or why it failed."""
         not_before = self.last_move + self.terms.min_move_interval_ms / 1000
         while (wait := not_before - time.monotonic()) > 0:
             self._presence()  # a unit lost while pacing is noticed now, not after the move
@@ -393,6 +408,9 @@ class ManagerAgent:
             manager_id=self.io.id,
             displacement_mm=move.displacement_mm,
             test_move=move.kind == "test",
+            step=step,
+            task_id=self.task_id,
+            term=self.term,
         )
         # Asked again, same command id, while the deadline lasts: a query lost to a router
         # restart is not the robot's silence, and the sim answers a repeated id without moving.
@@ -421,7 +439,11 @@ class ManagerAgent:
                 return "the robot restarted mid-task (a new sim answered): its position is unknown"
             if result.accepted:
                 self.last_command = cmd.command_id
+                self._taken_over("move")
                 return result
+            if result.refusal is MoveRefusal.TERM:
+                self.superseded = True
+                return f"a newer term drives the task: {result.reason}"
             if result.refusal is not MoveRefusal.RATE:
                 return f"the robot refused the move: {result.reason}"
             self.rate_waits += 1
@@ -466,18 +488,27 @@ class ManagerAgent:
 
     def run(self, set_up: TaskSetUp | None = None) -> Outcome:
         """One task; with `set_up` the robot is first reset to it (a fresh world)."""
+        self._publish_start()
+        deadline = time.monotonic() + self.terms.task_deadline_s
+        if set_up is not None and (error := self._reset(set_up)):
+            return self._end(False, TaskCode.ROBOT_FAILED, error)
+        self._await_units()
+        return self._serve(deadline)
+
+    def _publish_start(self) -> None:
         self.io.publish(
             self.io.keys.manager_task(self.io.id),
             TaskStart,
             manager_id=self.io.id,
             task_id=self.task_id,
-            servo=self.scenario.servo.model_dump(mode="json"),
+            servo=self.servo.config.model_dump(mode="json"),
             servo_version=SERVO_VERSION,
+            term=self.term,
+            resumes=self.resumes,
         )
-        deadline = time.monotonic() + self.terms.task_deadline_s
-        if set_up is not None and (error := self._reset(set_up)):
-            return self._end(False, TaskCode.ROBOT_FAILED, error)
-        self._await_units()
+
+    def _serve(self, deadline: float) -> Outcome:
+        """Tender, measure, fuse and move until the servo is done or the task fails."""
         # Since when the task has been short of two usable views without a fusion step: a view
         # that churns in and out (awarded, failing, cancelled) must not keep it waiting forever.
         stalled_since: float | None = None
@@ -523,7 +554,7 @@ class ManagerAgent:
                 if not command.converged:
                     return self._end(False, TaskCode(command.code), command.reason)
                 return self._finish(command)
-            result = self._move(command)
+            result = self._move(command, self.steps - 1)
             self._telemetry(command)
             if isinstance(result, str):
                 return self._end(False, TaskCode.ROBOT_FAILED, result)
@@ -539,6 +570,8 @@ class ManagerAgent:
             ResetCommand,
             command_id=derive_id(self.io.id, self.run_id, "reset"),
             manager_id=self.io.id,
+            task_id=self.task_id,
+            term=self.term,
             seed=set_up.seed,
             start_mm=set_up.start_mm,
             target_mm=set_up.target_mm,
@@ -581,6 +614,8 @@ class ManagerAgent:
             InsertCommand,
             command_id=derive_id(self.io.id, self.run_id, "insert"),
             manager_id=self.io.id,
+            task_id=self.task_id,
+            term=self.term,
             depth_mm=self.scenario.insert_depth_mm,
             max_force_n=self.scenario.insert_force_n,
         )
@@ -601,6 +636,13 @@ class ManagerAgent:
 
     def _end(self, success: bool, code: TaskCode, reason: str, done: Done | None = None) -> Outcome:
         """Publish the task's result; `done` is the servo's end where its criterion fired."""
+        if self.superseded:
+            # The task is not over: the manager of the newer term drives it and reports it.
+            code, success = TaskCode.SUPERSEDED, False
+            self.io.log.warning("task %s: %s", self.task_id, reason)
+            for unit in list(self._active()):
+                self.apply(self.book.cancel(unit, "superseded", steady_ns()))
+            return Outcome(False, reason, self.servo.iteration, (), self.events.snapshot(), code)
         events = self.events.snapshot()
         out = Outcome(success, reason, self.servo.iteration, tuple(self._active()), events, code)
         stated = done is not None and np.isfinite(done.sigma_mm)
@@ -638,6 +680,128 @@ class ManagerAgent:
         finally:
             publisher.undeclare()
 
+    # --- standby ----------------------------------------------------------------------------
+    def standby(self, active_id: str) -> Outcome | None:
+        """Follow manager `active_id`'s task, its servo rebuilt step by step from the steps it
+        publishes; when its liveliness goes mid-task, take the task over (None: stopped first).
+        A task that ended, or none begun, leaves the standby watching."""
+        k = self.io.keys
+        heard: DropOldest[TaskStart | FusionStep | TaskResult] = DropOldest(MAX_FOLLOWED)
+        lost = threading.Event()
+        lost_at: list[float] = []
+
+        def on_active(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                lost_at.append(time.monotonic())
+                lost.set()
+            else:
+                lost.clear()
+
+        for key, cls in ((k.manager_task(active_id), TaskStart), (k.manager_fusion(active_id), FusionStep),
+                         (k.manager_result(active_id), TaskResult)):
+            self.io.subscribe(key, cls, heard.put)
+        self.io.declare(self.io.session.liveliness().declare_subscriber(
+            k.alive("manager", active_id), on_active, history=True))
+        self.start()  # announced only once it hears everything it follows
+        follower = Follower(active_id)
+        self.io.log.info("standby for manager %s", active_id)
+        while not self.stop.is_set():
+            got_lost = lost.wait(0.01)
+            for msg in heard.drain():
+                follower.take(msg)
+            if not got_lost:
+                continue
+            # The dead manager's last samples may still be on their way behind its token.
+            self.stop.wait(STANDBY_GRACE_S)
+            for msg in heard.drain():
+                follower.take(msg)
+            if heard.dropped:
+                follower.task = None if follower.task is None else Followed(
+                    follower.task.start, None, error="messages of the active manager were dropped")
+            task = follower.in_progress()
+            if task is None:
+                self.io.log.info("manager %s is gone with no task in progress: watching on", active_id)
+                lost.clear()
+                continue
+            return self.take_over(task, lost_at[-1])
+        return None
+
+    def take_over(self, followed: Followed, lost_at: float) -> Outcome:
+        """Claim the next term of the followed task and continue it from the rebuilt servo:
+        the move its last step decided is made only if it never ran, tool-showing moves cut
+        short are undone, and no test move is made again."""
+        start = followed.start
+        self.begin(start.task_id, term=start.term + 1)
+        self.lost_at = lost_at
+        if followed.servo is not None:
+            self.servo, self.steps, self.resumes = followed.servo, followed.steps, start.manager_id
+        else:  # steps went unheard: a fresh servo (its test moves) is safe wherever the robot is
+            self.io.log.warning("cannot resume task %s (%s): starting it afresh", start.task_id,
+                                followed.error)
+            self._event(EventKind.FAULT, None, f"resumed afresh: {followed.error}")
+            followed = Followed(start, self.servo)
+        self._publish_start()
+        deadline = time.monotonic() + self.terms.task_deadline_s
+        since = "" if followed.last is None else followed.last.command_id
+        claim = self._claim(since)
+        if isinstance(claim, str):
+            return self._end(False, TaskCode.ROBOT_FAILED, claim)
+        plan = resume(followed, claim)
+        if plan.error:
+            return self._end(False, TaskCode.ROBOT_FAILED, f"cannot resume the task: {plan.error}")
+        self.world_id, self.settled_ns = claim.world_id, plan.settled_ns
+        self.last_command = claim.moves[-1].command_id if claim.moves else since
+        self.executed = plan.executed_mm
+        self._event(EventKind.TAKEOVER, None,
+                    f"took task {start.task_id} over from {start.manager_id} in term {self.term} "
+                    f"at step {self.steps} ({followed.test_moves} test moves made before)")
+        self._await_units()
+        if plan.restore_mm is not None:
+            result = self._move(Move(displacement_mm=plan.restore_mm, kind="test", iteration=0))
+            if isinstance(result, str):
+                return self._end(False, TaskCode.ROBOT_FAILED, result)
+            self.settled_ns = result.settled_ns
+        if plan.redo is not None:
+            result = self._move(plan.redo, self.steps - 1)
+            self._telemetry(plan.redo)
+            if isinstance(result, str):
+                return self._end(False, TaskCode.ROBOT_FAILED, result)
+            self.settled_ns, self.executed = result.settled_ns, result.executed_mm
+        if isinstance(followed.command, Done):
+            if not followed.command.converged:
+                return self._end(False, TaskCode(followed.command.code), followed.command.reason)
+            return self._finish(followed.command)
+        return self._serve(deadline)
+
+    def _claim(self, since: str) -> TakeOverResult | str:
+        """Claim this term of the task from the robot; its answer, or why there is none."""
+        cmd = self.io.make(TakeOver, command_id=derive_id(self.io.id, self.run_id, "claim"),
+                           manager_id=self.io.id, task_id=self.task_id, term=self.term,
+                           since_command_id=since)
+        deadline = time.monotonic() + self.terms.move_timeout_ms / 1000
+        while not (got := self.io.ask(
+            self.io.keys.robot_take_over(), cmd, TakeOverResult,
+            timeout_s=min(MOVE_ATTEMPT_S, max(deadline - time.monotonic(), 0.001)), topic="take_over",
+        )):
+            if time.monotonic() >= deadline or self.stop.wait(RESET_RETRY_S):
+                return f"the robot did not answer the claim of term {self.term} in time"
+        result = got[0][1]
+        if not result.accepted:
+            self.superseded = result.refusal is MoveRefusal.TERM
+            return f"the robot refused the claim of term {self.term}: {result.reason}"
+        return result
+
+    def _taken_over(self, what: str) -> None:
+        """The first accepted award or move of a standby that took over: how long after the
+        loss of the manager before it (the takeover time)."""
+        if self.lost_at is None:
+            return
+        elapsed_ms = (time.monotonic() - self.lost_at) * 1000
+        self.lost_at = None
+        self.io.log.info("taken over: first accepted %s %.0f ms after the loss", what, elapsed_ms)
+        self._note(Event(kind=EventKind.TAKEOVER, detail=f"first accepted {what} after the loss",
+                         iteration=self.servo.iteration, elapsed_ms=elapsed_ms))
+
 
 def done_record(command: Move | Done) -> dict[str, object]:
     """A FusionStep's record of how the servo ended: its code, stated error and verdict."""
@@ -655,15 +819,23 @@ def run_manager(
     manager_id: str,
     task_id: str,
     tasks: list[TaskSetUp] | None = None,
+    standby_of: str | None = None,
 ) -> int:
     """Run one task (`task_id`, the robot as it is), or each of `tasks` in turn, the robot reset
-    to its set-up first; exit code 0 when every task succeeded, else 1."""
+    to its set-up first; exit code 0 when every task succeeded, else 1. `standby_of`: instead,
+    stand by for that manager and take its task over when it is lost mid-task."""
     failed = 0
     with open_session(net) as session:
         io = AgentIO(session, net.keys, "manager", manager_id)
         agent = ManagerAgent(io, scenario, task_id=task_id if tasks is None else tasks[0].task_id, stop=stop)
-        agent.start()
         try:
+            if standby_of is not None:
+                outcome = agent.standby(standby_of)
+                if outcome is not None:
+                    io.log.info("task %s: %s (%s)", agent.task_id,
+                                "success" if outcome.success else "failed", outcome.reason)
+                return 0 if outcome is None or outcome.success else 1
+            agent.start()
             for i, set_up in enumerate(tasks or [None]):
                 if i > 0:
                     agent.begin(set_up.task_id)

@@ -23,25 +23,31 @@ from agents.robot_guard import RobotGuard
 from agents.sources.ip_cameras import ip_cameras
 from protocol import (
     CameraFault,
+    ExecutedMove,
     FaultAck,
     FaultCode,
     FaultError,
     FeatureFrame,
+    InsertCode,
     InsertCommand,
     InsertResult,
     MoveCommand,
+    MoveRefusal,
     MoveResult,
     ResetCommand,
     ResetRefusal,
     ResetResult,
+    TakeOver,
+    TakeOverResult,
     Truth,
 )
 from protocol.base import ProtocolError
 from protocol.faults import effective, fault_params
 from protocol.image_codec import encode_image_frame
 from protocol.measurement import ImageFrame
+from protocol.robot import MAX_TAKEN_OVER_MOVES
 from sim.contract import EncodedFrame, Features, Observation, World
-from sim.ledger import AnswerLedger
+from sim.ledger import AnswerLedger, CommandTrail
 from sim.scenario import Scenario, refusals
 from sim.worlds import make_world
 
@@ -85,6 +91,10 @@ class SimAgent:
         self.answered: AnswerLedger[dict[str, Any]] = AnswerLedger(
             max(ANSWER_MIN_KEEP_S, 2 * world.scenario.contracts.move_timeout_ms / 1000))
         self.last_command = ""  # the last command the robot executed: ground truth names it
+        # What this world executed, for a standby that takes a task over (TakeOver).
+        self.trail: CommandTrail[ExecutedMove] = CommandTrail(MAX_TAKEN_OVER_MOVES)
+        self.settled_ns = steady_ns()  # when the robot last stood still
+        self.odometry_mm = world.truth().tool_mm  # where its last command left the TCP
         self.world_id = world.truth().world_id  # stamped on every frame: a new one is a reset
         self.on_picture: Callable[[EncodedFrame], None] | None = None
         """Also hands every rendered picture here (the views served as IP cameras)."""
@@ -97,6 +107,7 @@ class SimAgent:
         self.io.serve(k.robot_move(), MoveCommand, self._later(self.on_move))
         self.io.serve(k.robot_insert(), InsertCommand, self._later(self.on_insert))
         self.io.serve(k.robot_reset(), ResetCommand, self._later(self.on_reset))
+        self.io.serve(k.robot_take_over(), TakeOver, self._later(self.on_take_over))
         # A fault put on the key is applied and logged; one asked (`inject`) is answered.
         self.io.subscribe(k.pattern("cam_fault"), CameraFault, self.on_fault)
         for cam in self.world.camera_ids:  # one queryable per camera: nobody answers for another
@@ -112,13 +123,52 @@ class SimAgent:
                 self.guard.presence(manager, sample.kind == zenoh.SampleKind.PUT)
 
     def _obeyed(self, query: Request, cmd: MoveCommand | InsertCommand | ResetCommand) -> bool:
-        """Whether the robot takes `cmd` from its manager; a refusal is logged and answered."""
+        """Whether the robot takes `cmd` from its manager; a refusal is logged and answered (one
+        of an older term with its command's result and code TERM: the sender stops)."""
         with self.guard_lock:
             why = self.guard.refusal(cmd)
-        if why:
-            self.io.log.warning("%s", why)
-            query.query.reply_err(why.encode())
-        return not why
+        if why is None:
+            return True
+        self.io.log.warning("%s", why.reason)
+        if not why.stale_term:
+            query.query.reply_err(why.reason.encode())
+            return False
+        with self.lock:
+            world_id, tcp_mm, settled_ns = self.world_id, self.odometry_mm, self.settled_ns
+        if isinstance(cmd, MoveCommand):
+            self.io.reply(query, MoveResult, command_id=cmd.command_id, accepted=False,
+                          reason=why.reason, executed_mm=(0.0, 0.0, 0.0), tcp_mm=tcp_mm,
+                          settled_ns=settled_ns, world_id=world_id, refusal=MoveRefusal.TERM)
+        elif isinstance(cmd, ResetCommand):
+            self.io.reply(query, ResetResult, command_id=cmd.command_id, accepted=False,
+                          reason=why.reason, world_id=world_id, tcp_mm=tcp_mm,
+                          settled_ns=settled_ns, refusal=ResetRefusal.TERM)
+        else:
+            self.io.reply(query, InsertResult, command_id=cmd.command_id, inserted=False,
+                          reason=why.reason, depth_mm=0.0, tcp_mm=tcp_mm, code=InsertCode.REFUSED)
+        return False
+
+    def on_take_over(self, query: Request, claim: TakeOver) -> None:
+        """A standby claims the task's next term: from now on older terms are refused, and it
+        learns what the robot executed after the last servo step it heard of. Served on the
+        world's thread, behind any move queued before it: the answer is final."""
+        with self.guard_lock:
+            why = self.guard.refusal(claim)
+            term = self.guard.term_of(claim.task_id)
+        with self.lock:
+            found, ran = self.trail.since(claim.since_command_id)
+            world_id, settled_ns = self.world_id, self.settled_ns
+        if why is not None:
+            self.io.log.warning("%s", why.reason)
+        else:
+            self.io.log.info("task %s taken over by %s in term %d", claim.task_id, claim.manager_id, term)
+        # A command that is no move (a reset, an insertion) cannot be told as one: not found.
+        moves = tuple(m for m in ran if m is not None)
+        self.io.reply(query, TakeOverResult, command_id=claim.command_id, accepted=why is None,
+                      reason="" if why is None else why.reason,
+                      # a claim refused is a term taken: older, or the same by another standby
+                      refusal=None if why is None else MoveRefusal.TERM, world_id=world_id, term=term,
+                      found=found and len(moves) == len(ran), moves=moves, settled_ns=settled_ns)
 
     def _later(self, handle: Callable[[Request, Any], None]) -> Callable[[Request, Any], None]:
         return lambda request, msg: self._queue((handle, request, msg))
@@ -158,15 +208,20 @@ class SimAgent:
         with self.lock:
             ex = self.world.move(cmd.displacement_mm, now_s=now)
             world_id = self.world.truth().world_id
+            settled_ns = steady_ns()
             if ex.accepted:
-                self.last_command = cmd.command_id
+                self.last_command, self.settled_ns = cmd.command_id, settled_ns
+                self.odometry_mm = ex.tcp_mm
+                self.trail.add(cmd.command_id, ExecutedMove(
+                    command_id=cmd.command_id, executed_mm=ex.executed_mm, settled_ns=settled_ns,
+                    test_move=cmd.test_move, step=cmd.step))
                 if not cmd.test_move:
                     self.corrections += 1
                     self._script(self.corrections)
         if not ex.accepted:
             self.io.log.warning("move %s %s", cmd.command_id, ex.reason)
         answer = dict(command_id=cmd.command_id, accepted=ex.accepted, reason=ex.reason,
-                      executed_mm=ex.executed_mm, tcp_mm=ex.tcp_mm, settled_ns=steady_ns(),
+                      executed_mm=ex.executed_mm, tcp_mm=ex.tcp_mm, settled_ns=settled_ns,
                       world_id=world_id, refusal=ex.refusal, retry_after_s=ex.retry_after_s)
         if ex.accepted:  # a refused move did nothing: sending it again is safe
             self.answered.keep(cmd.command_id, answer, time.monotonic())
@@ -189,7 +244,9 @@ class SimAgent:
             return
         with self.lock:
             out = self.world.insert(depth_mm=cmd.depth_mm, max_force_n=cmd.max_force_n)
-            self.last_command = cmd.command_id
+            self.last_command, self.settled_ns = cmd.command_id, steady_ns()
+            self.odometry_mm = out.tcp_mm
+            self.trail.add(cmd.command_id, None)
         self.io.log.info("insert %s: %s", cmd.command_id, out.reason)
         self.io.reply(
             query,
@@ -226,7 +283,8 @@ class SimAgent:
                     refusal, reason = ResetRefusal.UNREACHABLE, f"refused: {e}"
                 self._fresh_world(cmd.command_id)
             truth = self.world.truth()
-            settled_ns = steady_ns()
+            settled_ns = self.settled_ns = steady_ns()
+            self.odometry_mm = truth.tool_mm
         self.io.log.info("reset %s: %s", cmd.command_id, reason or f"world {truth.world_id}")
         answer = dict(command_id=cmd.command_id, accepted=refusal is None, reason=reason,
                       world_id=truth.world_id, tcp_mm=truth.tool_mm, settled_ns=settled_ns,
@@ -244,6 +302,7 @@ class SimAgent:
         as the last command, no faults but the scripted ones from correction 0."""
         self.world_id = self.world.truth().world_id
         self.last_command = command_id
+        self.trail.fresh_world(command_id)
         self.corrections = 0
         for cam in self.world.camera_ids:
             self.world.set_fault(cam, "clear", {})

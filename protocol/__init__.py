@@ -53,6 +53,7 @@ from protocol.measurement import (
 from protocol.presence import UnitDescription, UnitState
 from protocol.registry import BY_KIND, MESSAGE_TYPES, kind_of
 from protocol.robot import (
+    ExecutedMove,
     InsertCode,
     InsertCommand,
     InsertResult,
@@ -62,6 +63,8 @@ from protocol.robot import (
     ResetCommand,
     ResetRefusal,
     ResetResult,
+    TakeOver,
+    TakeOverResult,
     Truth,
 )
 from protocol.schemas import PUBLISHED, model_for_key, schema_for, schema_name
@@ -94,6 +97,7 @@ __all__ = [
     "ContractRequest",
     "Event",
     "EventKind",
+    "ExecutedMove",
     "Failure",
     "FailureCode",
     "FaultAck",
@@ -132,6 +136,8 @@ __all__ = [
     "ResetResult",
     "SensorFault",
     "Stamper",
+    "TakeOver",
+    "TakeOverResult",
     "TaskCode",
     "TaskControl",
     "TaskControlAck",

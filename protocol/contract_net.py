@@ -33,6 +33,9 @@ class RefuseCode(StrEnum):
     """Its frame source is open but has delivered no frame for too long (a stream that stopped)."""
     SOURCE_ENDED = "source_ended"
     """Its frame source ended (a video file played to its end)."""
+    TERM = "term"
+    """A newer term of the task was tendered (a standby manager took it over): the caller no
+    longer drives the task."""
 
 
 class FailureCode(StrEnum):
@@ -75,6 +78,10 @@ class CallForProposals(Message):
     needs_tool: bool = True
     needs_target: bool = True
     max_contractors: PosInt
+    term: NonNegInt = 0
+    """The task's term of the manager (see protocol.robot.MoveCommand.term): a unit refuses an
+    older one than it saw for the task (RefuseCode.TERM), and a newer one voids its contract of
+    an older term for the task."""
 
 
 class Propose(Message):
@@ -108,6 +115,8 @@ class AcceptProposal(Message):
     contract_id: Ident
     unit_id: Ident
     manager_id: Ident
+    term: NonNegInt = 0
+    """The term of the tender it awards (see CallForProposals.term)."""
 
 
 class RejectProposal(Message):

@@ -28,6 +28,11 @@ class TaskStart(Message):
     servo: JsonValue
     servo_version: NonNegInt = 1
     """The fusion's algorithm version (netfusion.servo.SERVO_VERSION); 1 in older recordings."""
+    term: NonNegInt = 0
+    """The task's term of this manager (see MoveCommand.term): 0 for the one that began it."""
+    resumes: Ident | None = None
+    """The manager whose fusion steps this one continues (a standby that took the task over:
+    its servo is that manager's, rebuilt from its steps); None: a fresh servo."""
 
 
 class FusionStep(Message):

@@ -62,6 +62,10 @@ def _k(*classes: str) -> tuple[str, ...]:
     return classes
 
 
+_FOLLOWED = ("watch", "manager")
+"""Who hears a manager's task, steps and result: watchers, and a standby manager that keeps its
+own servo in step with them to take the task over."""
+
 RULES: dict[str, KeyRule] = {
     "cam_frame": KeyRule(_k("image_frame"), ("sim",), readers=("sensor",), max_bytes=FRAME),
     "cam_features": KeyRule(_k("feature_frame"), ("sim",), readers=("sensor",), max_bytes=SMALL),
@@ -86,11 +90,14 @@ RULES: dict[str, KeyRule] = {
                             replies=_k("insert_result"), replier="sim"),
     "robot_reset": KeyRule(_k("reset_command"), ("manager",), queried=True,
                            replies=_k("reset_result"), replier="sim"),
+    # A standby's claim of a task's next term (rare: once per takeover).
+    "robot_take_over": KeyRule(_k("take_over"), ("manager",), queried=True,
+                               replies=_k("take_over_result"), replier="sim", max_per_s=50.0),
     "sim_truth": KeyRule(_k("truth"), ("sim",), readers=("watch",), max_bytes=SMALL),
     "manager_telemetry": KeyRule(_k("telemetry"), ("manager",), readers=("watch",), own="sender"),
-    "manager_result": KeyRule(_k("task_result"), ("manager",), readers=("watch",), own="sender"),
-    "manager_task": KeyRule(_k("task_start"), ("manager",), readers=("watch",), own="sender"),
-    "manager_fusion": KeyRule(_k("fusion_step"), ("manager",), readers=("watch",), own="sender"),
+    "manager_result": KeyRule(_k("task_result"), ("manager",), readers=_FOLLOWED, own="sender"),
+    "manager_task": KeyRule(_k("task_start"), ("manager",), readers=_FOLLOWED, own="sender"),
+    "manager_fusion": KeyRule(_k("fusion_step"), ("manager",), readers=_FOLLOWED, own="sender"),
     # Pause and resume, asked by inject (the live view's identity acts as inject too), answered
     # by the manager named.
     "manager_control": KeyRule(_k("task_control"), ("inject",), queried=True,

@@ -23,6 +23,7 @@ LAYOUT: dict[str, str] = {
     "robot_move": "robot/move",
     "robot_insert": "robot/insert",
     "robot_reset": "robot/reset",
+    "robot_take_over": "robot/take_over",
     "sim_truth": "sim/truth",
     "manager_telemetry": "manager/{id}/telemetry",
     "manager_result": "manager/{id}/result",
@@ -134,6 +135,9 @@ class Keys:
 
     def robot_reset(self) -> str:
         return self._fill("robot_reset")
+
+    def robot_take_over(self) -> str:
+        return self._fill("robot_take_over")
 
     def sim_truth(self) -> str:
         return self._fill("sim_truth")

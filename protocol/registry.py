@@ -24,6 +24,8 @@ from protocol.robot import (
     MoveResult,
     ResetCommand,
     ResetResult,
+    TakeOver,
+    TakeOverResult,
     Truth,
 )
 from protocol.telemetry import QueryLog, TaskControl, TaskControlAck, TaskResult, Telemetry
@@ -48,6 +50,8 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     InsertResult,
     ResetCommand,
     ResetResult,
+    TakeOver,
+    TakeOverResult,
     Truth,
     CameraFault,
     SensorFault,

@@ -5,7 +5,24 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Literal
 
-from protocol.base import Ident, Label, Message, NonNegFloat, NonNegInt, PosFloat, Reason, Vec3
+from pydantic import Field
+
+from protocol.base import (
+    Ident,
+    Label,
+    Message,
+    NonNegFloat,
+    NonNegInt,
+    PosFloat,
+    PosInt,
+    Reason,
+    Record,
+    Vec3,
+)
+
+MAX_TAKEN_OVER_MOVES = 32
+"""Executed moves the sim keeps per world for a manager that takes a task over (`TakeOver`):
+between two servo steps a manager makes one move, and at most a few that show the tool."""
 
 
 class MoveRefusal(StrEnum):
@@ -21,6 +38,9 @@ class MoveRefusal(StrEnum):
     LINK = "link"
     """The adapter lost its connection to the robot: the command may or may not have run, so
     the robot's position is unknown until it is reset."""
+    TERM = "term"
+    """A newer term of the command's task has been claimed (a standby manager took the task
+    over): the sender no longer drives it, and sending again cannot help."""
 
 
 class InsertCode(StrEnum):
@@ -46,6 +66,8 @@ class ResetRefusal(StrEnum):
     """The start, or the goal the target puts the tool at, lies outside the workspace box."""
     UNREACHABLE = "unreachable"
     """The arm cannot be put at the start (out of its reach or past a joint limit)."""
+    TERM = "term"
+    """A newer term of the command's task has been claimed (see MoveRefusal.TERM)."""
 
 
 class MoveCommand(Message):
@@ -56,6 +78,15 @@ class MoveCommand(Message):
     manager_id: Ident
     displacement_mm: Vec3
     test_move: bool
+    step: NonNegInt | None = None
+    """The fusion step (FusionStep.step) whose decision this move executes; None for a move
+    outside the servo's decisions (one that shows the tool to the units)."""
+    task_id: Label = ""
+    """The task the command serves ('' in older messages: the term is then that of task '')."""
+    term: NonNegInt = 0
+    """The task's term of the sending manager: 0 for the manager that began the task, one more
+    for each standby that took it over. The robot refuses a term older than the newest it saw
+    for the task (MoveRefusal.TERM), so a task is never driven by two managers."""
 
 
 class MoveResult(Message):
@@ -84,6 +115,12 @@ class InsertCommand(Message):
     manager_id: Ident
     depth_mm: PosFloat
     max_force_n: PosFloat
+    task_id: Label = ""
+    """The task the command serves ('' in older messages: the term is then that of task '')."""
+    term: NonNegInt = 0
+    """The task's term of the sending manager: 0 for the manager that began the task, one more
+    for each standby that took it over. The robot refuses a term older than the newest it saw
+    for the task (MoveRefusal.TERM), so a task is never driven by two managers."""
 
 
 class InsertResult(Message):
@@ -113,6 +150,12 @@ class ResetCommand(Message):
     seed: NonNegInt | None = None
     start_mm: Vec3 | None = None
     target_mm: Vec3 | None = None
+    task_id: Label = ""
+    """The task the command serves ('' in older messages: the term is then that of task '')."""
+    term: NonNegInt = 0
+    """The task's term of the sending manager: 0 for the manager that began the task, one more
+    for each standby that took it over. The robot refuses a term older than the newest it saw
+    for the task (MoveRefusal.TERM), so a task is never driven by two managers."""
 
 
 class ResetResult(Message):
@@ -129,6 +172,50 @@ class ResetResult(Message):
     settled_ns: NonNegInt
     """When the fresh world stood still: frames captured after it show the fresh world."""
     refusal: ResetRefusal | None = None
+
+
+class TakeOver(Message):
+    """A standby manager claims the next term of a task whose manager is gone, and asks which
+    moves the robot executed since `since_command_id` (the command the last published servo
+    step followed; '' for the world's start): the robot refuses older terms from then on, so
+    the answer is final and no move of the old manager runs after it."""
+
+    kind: Literal["take_over"] = "take_over"
+    command_id: Ident
+    manager_id: Ident
+    task_id: Ident
+    term: PosInt
+    since_command_id: Label = ""
+
+
+class ExecutedMove(Record):
+    """One move the robot executed, as its MoveResult said."""
+
+    command_id: Ident
+    executed_mm: Vec3
+    settled_ns: NonNegInt
+    test_move: bool
+    step: NonNegInt | None = None
+    """The fusion step whose decision it executed (None: a move that showed the tool)."""
+
+
+class TakeOverResult(Message):
+    """The claim's answer: accepted (the robot now obeys only `term` or newer for the task), and
+    the moves executed after `since_command_id`, oldest first (`found` False: that command is
+    not in the robot's memory of this world, so what ran since is unknown)."""
+
+    kind: Literal["take_over_result"] = "take_over_result"
+    command_id: Ident
+    accepted: bool
+    reason: Reason
+    refusal: MoveRefusal | None = None
+    world_id: Label
+    term: NonNegInt
+    """The newest term the robot knows for the task (the claim's, when accepted)."""
+    found: bool
+    moves: tuple[ExecutedMove, ...] = Field(default=(), max_length=MAX_TAKEN_OVER_MOVES)
+    settled_ns: NonNegInt
+    """When the robot last stood still: frames after it show where it is now."""
 
 
 class Truth(Message):

@@ -44,6 +44,9 @@ class EventKind(StrEnum):
     FAULT = "fault"
     LATE = "late"
     NO_CONTRACTORS = "no_contractors"
+    TAKEOVER = "takeover"
+    """A standby manager took the task over: `elapsed_ms` from the liveliness loss of the one
+    before to its first accepted award or move."""
 
 
 class Event(Record):
@@ -56,6 +59,8 @@ class Event(Record):
     code: RefuseCode | FailureCode | None = None
     """The code of the Refuse (a `refuse` event) or Failure (any other) the event reports; None
     where it reports neither, and in recordings made before codes existed."""
+    elapsed_ms: NonNegFloat | None = None
+    """How long it took, where the event measures that (a takeover); None elsewhere."""
 
     @field_validator("code", mode="before")
     @classmethod
@@ -107,6 +112,8 @@ class TaskCode(StrEnum):
     """A move was refused or not answered within its deadline."""
     DEADLINE = "deadline"
     STOPPED = "stopped"
+    SUPERSEDED = "superseded"
+    """A newer term of the task was claimed (a standby took it over): this manager stopped."""
 
 
 class TaskResult(Message):

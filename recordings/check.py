@@ -13,12 +13,11 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pydantic import ValidationError
-
-from netfusion.servo import SERVO_VERSION, Done, FusionServo, Move, Observation, ServoConfig
+from netfusion.servo import FusionServo
 from protocol import FusionStep, ProtocolError, TaskStart
 from protocol.codec import decode
 from recordings import RecordingError, read_records
+from recordings.follow import FollowError, follow, servo_for
 
 
 @dataclass
@@ -31,19 +30,6 @@ class CheckReport:
     @property
     def ok(self) -> bool:
         return self.tasks > 0 and self.steps > 0 and not self.mismatches
-
-
-def _decision(command: Move | Done) -> tuple[object, ...]:
-    if isinstance(command, Done):
-        return ("done", None, command.reason, *command.stated())
-    return command.kind, command.displacement_mm, ""
-
-
-def _recorded(msg: FusionStep) -> tuple[object, ...]:
-    if msg.decision == "done":
-        return ("done", None, msg.reason, msg.done_code, msg.done_sigma_mm, msg.done_verified,
-                msg.done_unverified)
-    return msg.decision, msg.command_mm, msg.reason
 
 
 def check_recording(path: Path) -> CheckReport:
@@ -61,22 +47,23 @@ def check_recording(path: Path) -> CheckReport:
             continue
         task = (msg.manager_id, msg.task_id)
         if isinstance(msg, TaskStart):
-            report.tasks += 1
-            if msg.servo_version != SERVO_VERSION:
-                incompatible.add(task)
-                report.mismatches.append(
-                    f"task {task} was recorded by an older version of the fusion (servo version "
-                    f"{msg.servo_version}; this is version {SERVO_VERSION}): not re-run"
-                )
+            if msg.resumes is not None:
+                # A standby that took the task over continues the servo of the manager it
+                # resumes, rebuilt from that one's steps: so does the check.
+                resumed = (msg.resumes, msg.task_id)
+                if resumed in incompatible:
+                    incompatible.add(task)
+                elif resumed in servos:
+                    servos[task] = servos[resumed]
+                else:
+                    report.mismatches.append(f"task {task} resumes {resumed}, which has no TaskStart")
                 continue
+            report.tasks += 1
             try:
-                servos[task] = FusionServo(ServoConfig.model_validate(msg.servo))
-            except ValidationError as e:
+                servos[task] = servo_for(msg)
+            except FollowError as e:
                 incompatible.add(task)
-                report.mismatches.append(
-                    f"task {task} was recorded with a servo configuration this version cannot "
-                    f"run ({e.error_count()} field(s), first: {e.errors()[0]['loc']}): not re-run"
-                )
+                report.mismatches.append(e.reason)
             continue
         if task in incompatible:
             continue
@@ -84,21 +71,14 @@ def check_recording(path: Path) -> CheckReport:
         if servo is None:
             report.mismatches.append(f"step {msg.step} of {task} comes before its TaskStart")
             continue
-        obs = {o.camera_id: Observation(o.tool_px, o.target_px, o.noise_px) for o in msg.observations}
         for o in msg.observations:
             if (o.camera_id, o.tool_px) not in report.informs:
                 report.mismatches.append(
                     f"step {msg.step}: {o.camera_id}'s observation is not in any recorded Inform"
                 )
-        got = _decision(servo.step(obs, executed_mm=msg.executed_mm))
-        want = _recorded(msg)
-        est = servo.estimate
-        xi = None if est is None else tuple(map(float, est.xi))
-        if got != want or xi != msg.xi or servo.pinhole_offset != msg.pinhole_offset:
-            report.mismatches.append(
-                f"step {msg.step} of {task}: recorded {want} xi {msg.xi} pinhole "
-                f"{msg.pinhole_offset}, re-run {got} xi {xi} pinhole {servo.pinhole_offset}"
-            )
+        _, mismatch = follow(servo, msg)
+        if mismatch:
+            report.mismatches.append(mismatch)
         report.steps += 1
     return report
 

@@ -55,3 +55,39 @@ class AnswerLedger(Generic[T]):
         if executed(answer):
             self.keep(command_id, answer, now_s)
         return answer, True
+
+
+class CommandTrail(Generic[T]):
+    """The commands one world executed, newest last, at most `most` of them: what a manager
+    that takes a task over asks for, to learn what ran after the last servo step it heard of
+    (a move executed but never followed by a step must be neither lost nor made again)."""
+
+    def __init__(self, most: int) -> None:
+        if most < 1:
+            raise ValueError(f"CommandTrail: most must be positive, got {most!r}")
+        self.most = most
+        self._trail: list[tuple[str, T | None]] = []
+        self._complete = True  # nothing of this world forgotten yet
+
+    def fresh_world(self, command_id: str = "") -> None:
+        """A new world: nothing ran in it but the command that made it ('' for the first)."""
+        self._trail = [] if not command_id else [(command_id, None)]
+        self._complete = True
+
+    def add(self, command_id: str, move: T | None) -> None:
+        """A command executed: a move's record, or None for a command that is no move."""
+        self._trail.append((command_id, move))
+        if len(self._trail) > self.most:
+            del self._trail[0]
+            self._complete = False
+
+    def since(self, command_id: str) -> tuple[bool, list[T | None]]:
+        """(known, what ran after `command_id`, oldest first); '' means since the world began.
+        Not known when that command is not remembered: what ran since cannot be told."""
+        ids = [c for c, _ in self._trail]
+        if command_id and command_id in ids:
+            at = len(ids) - 1 - ids[::-1].index(command_id)
+            return True, [m for _, m in self._trail[at + 1:]]
+        if command_id or not self._complete:
+            return False, []
+        return True, [m for _, m in self._trail]

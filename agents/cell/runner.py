@@ -40,6 +40,8 @@ if TYPE_CHECKING:
 DEFAULT_PORT = 7447
 RESULT_GRACE_S = 2.0
 """How long a result is still waited for once its manager has ended."""
+STANDBY = "manager-standby"
+"""The id (and process name) of the standby manager of `netfusion up --standby`."""
 _log = logging.getLogger("netfusion.cell")
 CELL_FILE = "cell.json"
 """In the run folder: the router's endpoint, the key root and the pid of the cell's owner."""
@@ -226,18 +228,22 @@ def run_cell(
     sim_args: Sequence[str] = (),
     secure: bool = False,
     before_manager: Callable[[Cell, set[str], str], None] | None = None,
+    standby: bool = False,
 ) -> CellOutcome:
     """Start router, recorder, sim, one sensor unit per camera and the manager (its task
     `task_id`, else the manager's default); wait for the task's result; end every process (the
     recorder last, so the recording is complete). `secure`: on a fresh secure profile written
     into the run folder (see `secure_profile`). `before_manager(cell, alive keys, scenario
-    file)` may start more processes of the cell (the live view) before the task begins."""
+    file)` may start more processes of the cell (the live view) before the task begins.
+    `standby`: a standby manager (`STANDBY`) follows the manager, ready to take its task over."""
     watcher = Watcher(on_telemetry)
     with _StandingCell(scenario, run_dir, port=port, root=root, record=record, secure=secure,
                        watch=(watcher.sample, watcher.presence, watcher.alive),
                        sim_args=sim_args) as cell:
         if before_manager is not None:
             before_manager(cell.cell, watcher.alive, cell.scenario_file)
+        if standby:
+            cell.start_standby()
         cell.start_manager(["--scenario", cell.scenario_file, *(["--task", task_id] if task_id else [])])
         if during is not None:
             during(cell.cell, watcher)
@@ -352,6 +358,13 @@ class _StandingCell:
     def start_manager(self, args: list[str]) -> None:
         self.cell.start("manager", ["manager", *args])
 
+    def start_standby(self) -> None:
+        """The standby manager, once it follows (its token is up): it hears the task from its
+        start."""
+        self.cell.start(STANDBY, ["manager", "--scenario", self.scenario_file, "--id", STANDBY,
+                                  "--standby", "manager"])
+        _await(self.watch[2], self.cell.net.keys.alive("manager", STANDBY), 15.0)
+
     def limit(self, timeout_s: float | None) -> float:
         """How long one task's result is waited for."""
         return timeout_s or self.scenario.contracts.task_deadline_s + 30.0
@@ -359,9 +372,10 @@ class _StandingCell:
     def stop(self) -> None:
         cell = self.cell
         self.crashed = _crashed(cell)
-        if "manager" in cell.names:
+        for name in _managers(cell):
             with contextlib.suppress(subprocess.TimeoutExpired):
-                cell.process("manager").wait(5.0)  # let it cancel its contracts
+                # let it cancel its contracts (a standby that never took over waits on)
+                cell.process(name).wait(5.0 if name == "manager" else 0.0)
         self.exit_codes.update(cell.stop_together(
             [n for n in cell.names if n not in ("recorder", Cell.ROUTER)]))
         if "recorder" in cell.names:
@@ -431,7 +445,8 @@ def _await_result(watcher: Watcher, cell: Processes, limit_s: float) -> bool:
         code = cell.process("sim").poll() if "sim" in cell.names else None
         if (code is not None and code > 0) or time.monotonic() >= deadline:
             return False
-        if "manager" in cell.names and cell.process("manager").poll() is not None:
+        managers = _managers(cell)
+        if managers and all(cell.process(n).poll() is not None for n in managers):
             return watcher.done.wait(RESULT_GRACE_S)
     return True
 
@@ -442,9 +457,14 @@ def _crashed(cell: Processes) -> list[str]:
     out = []
     for name in cell.names:
         code = cell.process(name).poll()
-        if name not in ("manager", Cell.ROUTER) and code is not None and code > 0:
+        if name not in (*_managers(cell), Cell.ROUTER) and code is not None and code > 0:
             out.append(f"{name} exited with code {code}:{cell.log_tail(name, 1)}")
     return out
+
+
+def _managers(cell: Processes) -> list[str]:
+    """The cell's manager processes: the manager, and its standby if one runs."""
+    return [n for n in cell.names if n in ("manager", STANDBY)]
 
 
 def _await(alive: set[str], key: str, timeout_s: float) -> None:

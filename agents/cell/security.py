@@ -61,7 +61,7 @@ _FLOWS: dict[str, dict[str, list[str]]] = {
 _TOKENS = ("manager", "sensor", "sim", "recorder", "view")
 """Roles whose agents declare a liveliness token (alive/<role>/<id>)."""
 _WATCHES: dict[str, tuple[str, ...]] = {
-    "manager": ("sensor",),  # who can bid
+    "manager": ("sensor", "manager"),  # who can bid; a standby watches the active manager
     "sensor": ("manager",),  # a unit drops a contract whose manager is gone
     "sim": ("manager",),  # the robot obeys the manager that is alive (see the sim agent)
     "recorder": ("**",),
@@ -391,10 +391,12 @@ class Profile:
 
     def of_process(self, name: str, argv: list[str] | tuple[str, ...] = ()) -> Path:
         """The Zenoh file of a cell's process by the name the launcher gives it: `router`,
-        `recorder`, `sim`, `manager`, `watch`, or `sensor-CAMERA` (its unit: `--id` in `argv`,
-        else the camera's default unit)."""
+        `recorder`, `sim`, `manager` (or `manager-ID`, a standby), `watch`, or `sensor-CAMERA`
+        (its unit: `--id` in `argv`, else the camera's default unit)."""
         if name == "router":
             return self.router
+        if name.startswith("manager-"):  # a standby acts as the manager it stands in for
+            return self.role("manager")
         if name.startswith("sensor-"):
             given = list(argv)
             unit = given[given.index("--id") + 1] if "--id" in given[:-1] else None

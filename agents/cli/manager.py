@@ -19,6 +19,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="run the tasks of a JSON list in turn, each [{task_id, seed, start_mm, target_mm}] "
         "after resetting the robot to its set-up (a fresh world); --task is then not used",
     )
+    parser.add_argument(
+        "--standby",
+        nargs="?",
+        const="manager",
+        metavar="ACTIVE_ID",
+        help="stand by for the active manager ACTIVE_ID (default manager; give this one another "
+        "--id): follow its task, its servo rebuilt from the fusion steps it publishes, and take "
+        "the task over within a second of its liveliness loss, in the task's next term (the robot "
+        "and the units then refuse the old one), continuing where it stopped: no move lost or "
+        "made twice, no test move made again",
+    )
     add_wait_argument(parser)
     add_network_arguments(parser)
 
@@ -30,6 +41,11 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     tasks = None if args.tasks is None else load_tasks(args.tasks)
     stop = install_signal_handlers()
+    if args.standby is not None and args.standby == args.id:
+        from netfusion.errors import ConfigError
+
+        raise ConfigError(f"--standby {args.standby}: a standby needs an --id of its own")
     return run_manager(
-        scenario, network_from_args(args), stop, manager_id=args.id, task_id=args.task, tasks=tasks
+        scenario, network_from_args(args), stop, manager_id=args.id, task_id=args.task, tasks=tasks,
+        standby_of=args.standby,
     )

@@ -57,6 +57,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "per role and per sensor unit, deny-by-default access control); other verbs join the "
         "cell with --zenoh-config RUN/profile/ROLE.json5",
     )
+    parser.add_argument(
+        "--standby", action="store_true",
+        help="also start a standby manager (id manager-standby): it follows the manager's task and "
+        "takes it over within a second if the manager is lost mid-task (in the task's next term, "
+        "which the robot and the units then hold to), without repeating test moves",
+    )
     parser.add_argument("--live", action="store_true",
                         help="also start `netfusion view`: watch the cell in Foxglove while it runs")
     parser.add_argument("--live-port", type=int, default=8765, metavar="PORT",
@@ -167,6 +173,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.
             sim_args=sim_args,
             secure=args.secure,
             before_manager=_live(args.live_port) if args.live else None,
+            standby=args.standby,
         )
     finally:
         bar.close()

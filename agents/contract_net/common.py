@@ -43,7 +43,7 @@ class Refusal(NamedTuple):
     @property
     def as_failure(self) -> FailureCode:
         """The same shortfall met during a contract: a view's shortfalls (tracking, tool,
-        target) have one value in both enums; BUSY never ends a held contract."""
+        target) have one value in both enums; BUSY and TERM never end a held contract."""
         return FailureCode(self.code.value)
 
 

@@ -44,6 +44,9 @@ class TenderTerms:
     """How long a unit whose contract failed waits before it may be awarded again, doubled for
     each failed contract in a row (up to MAX_BACKOFF times): a unit that keeps offering what it
     cannot do is not awarded, failed and cancelled in a tight loop."""
+    term: int = 0
+    """The task's term of this manager (a standby that took the task over: one more), carried
+    by every cfp and award: units refuse older terms."""
 
     def __post_init__(self) -> None:
         check_id(self.manager_id, "manager_id")
@@ -178,6 +181,7 @@ class ContractBook:
             needs_tool=needed.tool,
             needs_target=needed.target,
             max_contractors=self.terms.max_contractors,
+            term=self.terms.term,
         )
         abandoned = f"; round {self.round.number} abandoned" if self.round else ""
         out.log(EventKind.TENDER, None, f"{conversation}: {needed.describe()}{abandoned}")
@@ -405,6 +409,7 @@ class ContractBook:
             contract_id=contract_id,
             unit_id=bid.unit_id,
             manager_id=self.terms.manager_id,
+            term=self.terms.term,
         )
         out.log(EventKind.AWARD, bid.unit_id, f"{contract_id} offered ({why})")
         held = Contract(

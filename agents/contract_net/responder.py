@@ -30,6 +30,8 @@ from protocol.presence import UnitState
 
 MAX_REMEMBERED_OFFERS = 8
 """Needs of this many recent proposals are kept, so a late spare award is checked against them."""
+MAX_REMEMBERED_TASKS = 64
+"""Tasks whose newest term a unit keeps (the oldest is forgotten first: long over)."""
 
 
 @dataclass(frozen=True)
@@ -67,6 +69,8 @@ class Held:
     contract_id: str
     manager_id: str
     conversation_id: str
+    task_id: str = ""
+    term: int = 0
 
 
 @dataclass(frozen=True)
@@ -79,6 +83,10 @@ class ContractSide:
     contract: Held | None = None
     offers: Mapping[str, Needs] = field(default_factory=dict)
     seq: int = 0
+    terms: Mapping[str, int] = field(default_factory=dict)
+    """task -> the newest term a cfp of it carried: an older one is refused (RefuseCode.TERM)."""
+    tenders: Mapping[str, tuple[str, int]] = field(default_factory=dict)
+    """conversation -> (task, term) of the recent proposals, for the awards that follow them."""
 
     def __post_init__(self) -> None:
         check_id(self.unit_id, "unit_id")
@@ -96,10 +104,20 @@ class ContractSide:
         return replace(self, ability=ability)
 
     def on_cfp(self, cfp: CallForProposals, now_ns: int) -> tuple[ContractSide, Propose | Refuse]:
-        """Propose if able and not contracted to another manager, else refuse with the reason."""
+        """Propose if able and not contracted to another manager, else refuse with the reason.
+        A cfp of an older term than the task's newest is refused (TERM); one of a newer term
+        voids a contract of an older term for the task (a standby took the task over)."""
+        at_term = self._at_term(cfp.task_id, cfp.term)
+        if at_term is not self:
+            if at_term is not None:
+                return at_term.on_cfp(cfp, now_ns)
+            newest = self.terms[cfp.task_id]
+            stale = Refusal(RefuseCode.TERM, f"task {cfp.task_id} is in term {newest}, not {cfp.term}")
+        else:
+            stale = None
         out = self._outbox(now_ns)
         needs = Needs(tool=cfp.needs_tool, target=cfp.needs_target)
-        why = self._busy(cfp.manager_id) or self.ability.cannot_serve(needs)
+        why = stale or self._busy(cfp.manager_id) or self.ability.cannot_serve(needs)
         if why is not None:
             reply = out.send(
                 Refuse,
@@ -121,7 +139,24 @@ class ContractSide:
         )
         recent = list(self.offers.items())[-(MAX_REMEMBERED_OFFERS - 1) :]
         offers = {**dict(recent), cfp.conversation_id: needs}
-        return replace(self, seq=out.seq, offers=offers), bid
+        recent_tenders = list(self.tenders.items())[-(MAX_REMEMBERED_OFFERS - 1) :]
+        tenders = {**dict(recent_tenders), cfp.conversation_id: (cfp.task_id, cfp.term)}
+        return replace(self, seq=out.seq, offers=offers, tenders=tenders), bid
+
+    def _at_term(self, task_id: str, term: int) -> ContractSide | None:
+        """The side once `term` of `task_id` is heard: None if it is older than the task's
+        newest; self if nothing changes; else the newer term kept, and a contract of an older
+        term for the task void (its manager no longer drives the task)."""
+        newest = self.terms.get(task_id, 0)
+        if term < newest:
+            return None
+        if term == newest:
+            return self
+        kept = [(t, n) for t, n in self.terms.items() if t != task_id][-(MAX_REMEMBERED_TASKS - 1):]
+        held = self.contract
+        if held is not None and held.task_id == task_id and held.term < term:
+            held = None
+        return replace(self, terms={**dict(kept), task_id: term}, contract=held)
 
     def on_request(
         self, request: AcceptProposal | RejectProposal | Cancel, now_ns: int
@@ -184,8 +219,12 @@ class ContractSide:
 
     def _on_accept(self, request: AcceptProposal, out: Outbox) -> tuple[ContractSide, Agree]:
         held = self.contract
-        if held is not None and held.contract_id == request.contract_id:
-            why: str | None = None  # a repeated accept is answered the same way
+        task, _ = self.tenders.get(request.conversation_id, ("", 0))
+        newest = self.terms.get(task, 0)
+        if request.term < newest:
+            why: str | None = f"task {task} is in term {newest}, not {request.term}"
+        elif held is not None and held.contract_id == request.contract_id:
+            why = None  # a repeated accept is answered the same way
         elif held is not None and held.manager_id != request.manager_id:
             why = f"already contracted to {held.manager_id}"
         else:
@@ -195,7 +234,8 @@ class ContractSide:
         if why is not None:
             return self._answer(out, request, accepted=False, reason=why)
         # The same manager awarding anew means it has already dropped the older contract.
-        held = Held(request.contract_id, request.manager_id, request.conversation_id)
+        held = Held(request.contract_id, request.manager_id, request.conversation_id, task,
+                    request.term)
         return replace(self, contract=held)._answer(out, request, accepted=True)
 
     def _answer(

@@ -73,6 +73,13 @@ SAMPLES: dict[type[p.Message], dict[str, Any]] = {
                          target_mm=(-50.0, 340.0, 163.0)),
     p.ResetResult: dict(command_id="c3", accepted=True, reason="", world_id="w2",
                         tcp_mm=(1.0, 2.0, 3.0), settled_ns=5),
+    p.TakeOver: dict(command_id="c4", manager_id="manager-standby", task_id="task-1", term=1,
+                     since_command_id="c1"),
+    p.TakeOverResult: dict(
+        command_id="c4", accepted=True, reason="", world_id="w2", term=1, found=True,
+        moves=({"command_id": "c2", "executed_mm": (1.0, 0.0, 0.0), "settled_ns": 7,
+                "test_move": True, "step": 3},), settled_ns=7,
+    ),
     p.Truth: dict(
         tcp_mm=(1.0, 2.0, 3.0), target_mm=(-50.0, 340.0, 163.0), goal_mm=(-50.0, 340.0, 213.0),
         peg_inserted=False,

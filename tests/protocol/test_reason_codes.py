@@ -115,10 +115,12 @@ def test_a_unit_refuses_and_fails_with_the_code_of_its_shortfall(
         assert why.as_failure.value == want
 
 
-def test_only_busy_has_no_failure_of_its_value() -> None:
-    """A held contract can fail for every shortfall a cfp can be refused for, but BUSY."""
+def test_only_busy_and_term_have_no_failure_of_their_value() -> None:
+    """A held contract can fail for every shortfall a cfp can be refused for, but BUSY and TERM:
+    they are about the caller (another manager holds the unit, a newer term drives the task),
+    not the view; a contract of an older term is void, not failed."""
     failing = {c for c in RefuseCode if c.value in {f.value for f in FailureCode}}
-    assert set(RefuseCode) - failing == {RefuseCode.BUSY}
+    assert set(RefuseCode) - failing == {RefuseCode.BUSY, RefuseCode.TERM}
     with pytest.raises(ValueError):
         _ = Refusal(RefuseCode.BUSY, "contracted elsewhere").as_failure
 

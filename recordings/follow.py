@@ -1,0 +1,77 @@
+"""A servo kept in step with a manager's published fusion steps, by event sourcing.
+
+Every FusionStep holds the servo's inputs (the observations it fused and the executed move) and
+its decision. A servo built from the task's TaskStart and fed the same inputs in the same order
+makes the same decisions, bit for bit (`FusionServo` is pure). `netfusion replay --check` checks
+a recording that way, and a standby manager keeps its own servo in step with the active one's,
+so that it continues the task where that one stopped, without new test moves.
+"""
+
+from __future__ import annotations
+
+from pydantic import ValidationError
+
+from netfusion.servo import SERVO_VERSION, Command, Done, FusionServo, Observation, ServoConfig, Vec3
+from protocol import FusionStep, TaskStart
+
+
+class FollowError(ValueError):
+    """A task's steps cannot be re-run: `reason` says why."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+def servo_for(start: TaskStart) -> FusionServo:
+    """A fresh servo as the task's manager built it (FollowError: this version cannot)."""
+    task = (start.manager_id, start.task_id)
+    if start.servo_version != SERVO_VERSION:
+        raise FollowError(
+            f"task {task} was recorded by an older version of the fusion (servo version "
+            f"{start.servo_version}; this is version {SERVO_VERSION}): not re-run"
+        )
+    try:
+        return FusionServo(ServoConfig.model_validate(start.servo))
+    except ValidationError as e:
+        raise FollowError(
+            f"task {task} was recorded with a servo configuration this version cannot "
+            f"run ({e.error_count()} field(s), first: {e.errors()[0]['loc']}): not re-run"
+        ) from None
+
+
+def inputs(step: FusionStep) -> tuple[dict[str, Observation], Vec3 | None]:
+    """What the servo was fed at `step`: the observations by camera, and the executed move."""
+    obs = {o.camera_id: Observation(o.tool_px, o.target_px, o.noise_px) for o in step.observations}
+    return obs, step.executed_mm
+
+
+def decision(command: Command) -> tuple[object, ...]:
+    """A servo's decision as a step records it."""
+    if isinstance(command, Done):
+        return ("done", None, command.reason, *command.stated())
+    return command.kind, command.displacement_mm, ""
+
+
+def recorded(step: FusionStep) -> tuple[object, ...]:
+    """The decision a step recorded, comparable with `decision`."""
+    if step.decision == "done":
+        return ("done", None, step.reason, step.done_code, step.done_sigma_mm, step.done_verified,
+                step.done_unverified)
+    return step.decision, step.command_mm, step.reason
+
+
+def follow(servo: FusionServo, step: FusionStep) -> tuple[Command, str]:
+    """Feed `servo` the inputs of `step`; its decision, and '' where it reproduced the step's
+    decision and estimate bit for bit, else what differs."""
+    obs, executed = inputs(step)
+    command = servo.step(obs, executed_mm=executed)
+    got, want = decision(command), recorded(step)
+    est = servo.estimate
+    xi = None if est is None else tuple(map(float, est.xi))
+    if got != want or xi != step.xi or servo.pinhole_offset != step.pinhole_offset:
+        task = (step.manager_id, step.task_id)
+        return command, (f"step {step.step} of {task}: recorded {want} xi {step.xi} pinhole "
+                         f"{step.pinhole_offset}, re-run {got} xi {xi} pinhole {servo.pinhole_offset}")
+    return command, ""
+
