@@ -752,9 +752,12 @@ class ManagerAgent:
         self.world_id, self.settled_ns = claim.world_id, plan.settled_ns
         self.last_command = claim.moves[-1].command_id if claim.moves else since
         self.executed = plan.executed_mm
+        last = ("it had decided nothing" if followed.command is None else "its last decision was done"
+                if isinstance(followed.command, Done) else "its last move is made now"
+                if plan.redo is not None else "its last move had run")
         self._event(EventKind.TAKEOVER, None,
                     f"took task {start.task_id} over from {start.manager_id} in term {self.term} "
-                    f"at step {self.steps} ({followed.test_moves} test moves made before)")
+                    f"at step {self.steps} ({followed.test_moves} test moves made before; {last})")
         self._await_units()
         if plan.restore_mm is not None:
             result = self._move(Move(displacement_mm=plan.restore_mm, kind="test", iteration=0))

@@ -1,0 +1,140 @@
+"""A standby manager takes a task over when the active manager is SIGKILLed mid-task (real
+processes, a real router, the kinematic world): within a second of the liveliness loss, its
+servo rebuilt from the active manager's fusion steps, no test move made again, and the task
+succeeds. The recording's fusion re-runs bit for bit across the takeover.
+
+One run under pytest; `python -m tests.agents.cell.test_standby --runs 20` repeats it and prints
+the successes and the takeover times (min / median / max).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from agents.cell.launcher import Cell
+from agents.cell.runner import STANDBY, CellOutcome, Watcher
+from recordings.check import check_recording
+from tests.agents.cell.test_cell import cell, records, scenario_file, wait_iteration, with_changes
+
+pytestmark = pytest.mark.cell
+
+SCENARIO = "four_cameras.yaml"
+KILL_AT_ITERATION = 2
+"""Corrections made before the kill: the test moves are behind, a few corrections are left."""
+TAKEOVER_LIMIT_MS = 1000.0
+
+
+@dataclass
+class Takeover:
+    outcome: CellOutcome
+    killed: bool
+    takeover_ms: float | None
+    """From the liveliness loss to the standby's first accepted award or move, as it measured."""
+    detail: str
+    test_decisions: dict[str, int]
+    """Test moves each manager's servo decided."""
+    test_moves_run: int
+    """Servo test moves the robot executed (distinct command ids accepted)."""
+    resumed: bool
+    """The standby's TaskStart says it continues the active manager's servo."""
+    replay_ok: bool
+    replay_mismatches: list[str]
+
+
+def run_takeover(run_dir: Path) -> Takeover:
+    """One cell with a standby; the manager SIGKILLed after KILL_AT_ITERATION corrections."""
+    scenario = with_changes(scenario_file(SCENARIO), contracts={
+        **scenario_file(SCENARIO).contracts.model_dump(), "min_move_interval_ms": 10})
+    killed: list[bool] = []
+
+    def kill(cell_: Cell, watcher: Watcher) -> None:
+        if wait_iteration(watcher, KILL_AT_ITERATION):
+            cell_.kill("manager")
+            killed.append(True)
+
+    out = cell(scenario, run_dir, during=kill, standby=True)
+    assert out.recording is not None
+    path = Path(out.recording)
+    events = [e for e in out.events if e["kind"] == "takeover"]
+    timed = [e["elapsed_ms"] for e in events if e.get("elapsed_ms") is not None]
+    steps = records(path, "/fusion")
+    decisions: dict[str, int] = {}
+    for s in steps:
+        decisions[s["manager_id"]] = decisions.get(s["manager_id"], 0) + (s["decision"] == "test")
+    run: set[str] = set()
+    for log in records(path, "/move"):
+        request = log.get("request") or {}
+        accepted = any(isinstance(r.get("payload"), dict) and r["payload"].get("accepted")
+                       for r in log.get("replies", ()))
+        if accepted and request.get("test_move") and request.get("step") is not None:
+            run.add(request["command_id"])
+    starts = records(path, "/task")
+    report = check_recording(path)
+    return Takeover(
+        outcome=out,
+        killed=bool(killed),
+        takeover_ms=timed[0] if timed else None,
+        detail="; ".join(e["detail"] for e in events),
+        test_decisions=decisions,
+        test_moves_run=len(run),
+        resumed=any(s["manager_id"] == STANDBY and s.get("resumes") == "manager" for s in starts),
+        replay_ok=report.ok,
+        replay_mismatches=report.mismatches[:3],
+    )
+
+
+def assert_taken_over(t: Takeover) -> None:
+    out = t.outcome
+    assert t.killed, "the task ended before the manager could be killed"
+    assert out.success, f"{out.reason} ({t.detail})"
+    assert t.resumed, f"the standby did not resume the manager's servo: {t.detail}"
+    assert t.takeover_ms is not None and t.takeover_ms < TAKEOVER_LIMIT_MS, t.detail
+    assert t.test_decisions.get(STANDBY, 0) == 0, f"test moves made again: {t.test_decisions}"
+    assert t.test_moves_run == t.test_decisions.get("manager", 0) == 3, (
+        f"test moves run {t.test_moves_run}, decided {t.test_decisions}")
+    assert t.replay_ok, t.replay_mismatches
+
+
+def test_standby_takes_over_a_killed_manager_mid_task(tmp_path: Path) -> None:
+    t = run_takeover(tmp_path / "run")
+    print(f"takeover {t.takeover_ms} ms; {t.detail}; {t.outcome.reason}; "
+          f"{t.outcome.wall_time_s:.1f} s")
+    assert_taken_over(t)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description="SIGKILL the active manager mid-task N times.")
+    parser.add_argument("--runs", type=int, default=20)
+    args = parser.parse_args()
+    good, times, failures = 0, [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in range(args.runs):
+            t0 = time.monotonic()
+            t = run_takeover(Path(tmp) / f"run-{n}")
+            try:
+                assert_taken_over(t)
+                good += 1
+            except AssertionError as e:
+                failures.append(f"run {n}: {e}")
+            if t.takeover_ms is not None:
+                times.append(t.takeover_ms)
+            print(f"run {n}: success {t.outcome.success}, takeover {t.takeover_ms} ms, "
+                  f"test decisions {t.test_decisions}, test moves run {t.test_moves_run}, "
+                  f"replay {t.replay_ok}; {t.detail} ({time.monotonic() - t0:.1f} s)", flush=True)
+    print(f"{good}/{args.runs} runs taken over well")
+    if times:
+        print(f"takeover ms: min {min(times):.0f}, median {statistics.median(times):.0f}, "
+              f"max {max(times):.0f}")
+    for line in failures:
+        print(line)
+
+
+if __name__ == "__main__":
+    main()
