@@ -55,11 +55,11 @@ from protocol import (
     TaskResult,
     TaskStart,
     Telemetry,
-    ViewObservation,
 )
 from protocol.base import ProtocolError
 from protocol.keys import check_id
 from protocol.telemetry import MAX_RESULT_EVENTS, MAX_TELEMETRY_EVENTS
+from recordings.follow import step_record
 from sim.scenario import Scenario
 
 MIN_CONTRACTORS = 2  # the fusion equation needs two views
@@ -361,26 +361,15 @@ class ManagerAgent:
         """One servo step, published with its inputs so a recording can be re-run offline."""
         executed, self.executed = self.executed, None
         command = self.servo.step(observations, executed_mm=executed)
-        f = self.servo.estimate
         self.io.publish(
             self.io.keys.manager_fusion(self.io.id),
             FusionStep,
             manager_id=self.io.id,
             task_id=self.task_id,
             step=self.steps,
-            observations=tuple(
-                ViewObservation(camera_id=c, tool_px=o.tool_px, target_px=o.target_px, noise_px=o.noise_px)
-                for c, o in observations.items()
-            ),
-            executed_mm=executed,
-            decision="done" if isinstance(command, Done) else command.kind,
-            command_mm=None if isinstance(command, Done) else command.displacement_mm,
-            reason=command.reason if isinstance(command, Done) else "",
-            xi=None if f is None else tuple(map(float, f.xi)),
-            pinhole_offset=self.servo.pinhole_offset,
             command_id=self.last_command,
             world_id=self.world_id or "",
-            **done_record(command),
+            **step_record(self.servo, command, observations, executed),
         )
         self.steps += 1
         return command
@@ -804,14 +793,6 @@ class ManagerAgent:
         self.io.log.info("taken over: first accepted %s %.0f ms after the loss", what, elapsed_ms)
         self._note(Event(kind=EventKind.TAKEOVER, detail=f"first accepted {what} after the loss",
                          iteration=self.servo.iteration, elapsed_ms=elapsed_ms))
-
-
-def done_record(command: Move | Done) -> dict[str, object]:
-    """A FusionStep's record of how the servo ended: its code, stated error and verdict."""
-    if not isinstance(command, Done):
-        return {}
-    code, sigma, verified, why = command.stated()
-    return {"done_code": code, "done_sigma_mm": sigma, "done_verified": verified, "done_unverified": why}
 
 
 def run_manager(

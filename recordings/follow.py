@@ -9,10 +9,12 @@ so that it continues the task where that one stopped, without new test moves.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 from pydantic import ValidationError
 
 from netfusion.servo import SERVO_VERSION, Command, Done, FusionServo, Observation, ServoConfig, Vec3
-from protocol import FusionStep, TaskStart
+from protocol import FusionStep, TaskStart, ViewObservation
 
 
 class FollowError(ValueError):
@@ -38,6 +40,34 @@ def servo_for(start: TaskStart) -> FusionServo:
             f"task {task} was recorded with a servo configuration this version cannot "
             f"run ({e.error_count()} field(s), first: {e.errors()[0]['loc']}): not re-run"
         ) from None
+
+
+def step_record(servo: FusionServo, command: Command, observations: Mapping[str, Observation],
+                executed_mm: Vec3 | None) -> dict[str, object]:
+    """The FusionStep fields of one servo step (its inputs, its decision, the estimate after
+    it) that `follow` re-runs: what the manager publishes (with its header and ids)."""
+    f = servo.estimate
+    return dict(
+        observations=tuple(
+            ViewObservation(camera_id=c, tool_px=o.tool_px, target_px=o.target_px, noise_px=o.noise_px)
+            for c, o in observations.items()
+        ),
+        executed_mm=executed_mm,
+        decision="done" if isinstance(command, Done) else command.kind,
+        command_mm=None if isinstance(command, Done) else command.displacement_mm,
+        reason=command.reason if isinstance(command, Done) else "",
+        xi=None if f is None else tuple(map(float, f.xi)),
+        pinhole_offset=servo.pinhole_offset,
+        **done_record(command),
+    )
+
+
+def done_record(command: Command) -> dict[str, object]:
+    """A FusionStep's record of how the servo ended: its code, stated error and verdict."""
+    if not isinstance(command, Done):
+        return {}
+    code, sigma, verified, why = command.stated()
+    return {"done_code": code, "done_sigma_mm": sigma, "done_verified": verified, "done_unverified": why}
 
 
 def inputs(step: FusionStep) -> tuple[dict[str, Observation], Vec3 | None]:

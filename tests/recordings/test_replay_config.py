@@ -7,12 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.manager_agent import done_record
 from netfusion.servo import SERVO_VERSION, Command, Done, FusionServo, ServoConfig
 from protocol import FusionStep, Inform, QueryLog, Stamper, TaskStart
 from protocol.codec import encode
 from recordings import Recorder
 from recordings.check import check_recording
+from recordings.follow import done_record
 from tests.core.test_core_projective import HOLE, OFFSET, _views_from_above
 from tests.core_world import observe
 
