@@ -9,7 +9,7 @@ from __future__ import annotations
 import secrets
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +17,7 @@ import zenoh
 from pydantic import TypeAdapter, ValidationError
 
 from agents.contract_net.common import derive_id, retender_wait_ms
+from agents.contract_net.evaluator import KnownFirst
 from agents.contract_net.initiator import ContractBook, ContractStatus, Step, TenderTerms
 from agents.io.bounded import DropOldest, LatestByKey, worth_logging
 from agents.io.clock import steady_ns
@@ -724,6 +725,9 @@ class ManagerAgent:
         self.lost_at = lost_at
         if followed.servo is not None:
             self.servo, self.steps, self.resumes = followed.servo, followed.steps, start.manager_id
+            if followed.last is not None:  # the views it was fusing: their projections are learnt
+                known = frozenset(o.camera_id for o in followed.last.observations)
+                self.book = replace(self.book, evaluator=KnownFirst(known))
         else:  # steps went unheard: a fresh servo (its test moves) is safe wherever the robot is
             self.io.log.warning("cannot resume task %s (%s): starting it afresh", start.task_id,
                                 followed.error)

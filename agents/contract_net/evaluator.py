@@ -68,3 +68,18 @@ def _quality_key(bid: Propose) -> tuple[float, float, str]:
 
 
 QUALITY_FIRST = QualityFirst()
+
+
+@dataclass(frozen=True)
+class KnownFirst:
+    """The views in `known` first, each group in `then`'s order: a standby that took a task over
+    calls back the cameras the servo was fusing, whose projections it has learnt; a camera new
+    to the servo would be taught with test moves again."""
+
+    known: frozenset[str]
+    then: Evaluator = QUALITY_FIRST
+
+    def rank(self, bids: Sequence[Propose], needs: Needs) -> Ranking:
+        base = self.then.rank(bids, needs)
+        fit = sorted(base.fit, key=lambda bid: bid.camera_id not in self.known)  # stable
+        return Ranking(fit=tuple(fit), unfit=base.unfit)

@@ -7,6 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from agents.contract_net.common import BOTH
+from agents.contract_net.evaluator import KnownFirst
 from agents.contract_net.responder import Ability, ContractSide
 from agents.standby import Follower, resume
 from netfusion import Done, FusionServo, Move
@@ -17,6 +19,7 @@ from protocol import (
     ExecutedMove,
     FusionStep,
     MeasureRequest,
+    Propose,
     Refuse,
     RefuseCode,
     Stamper,
@@ -205,3 +208,14 @@ def test_a_unit_holds_to_the_newest_term_of_a_task() -> None:
                        timeout_ms=100)
     _, failure = side.screen_measure(request, 7)
     assert failure is not None and failure.code.value == "not_held"
+
+
+def test_a_standby_calls_back_the_views_its_servo_knows_first() -> None:
+    stamp = Stamper("u")
+    bids = [stamp.make(Propose, conversation_id="s1", unit_id=f"u-{cam}", camera_id=cam, quality=q,
+                       noise_px=None, sees_tool=True, sees_target=True)
+            for cam, q in (("new", 1.0), ("a", 0.5), ("b", 0.9), ("blind", 1.0))]
+    blind = bids[3].model_copy(update={"sees_tool": False})
+    ranking = KnownFirst(frozenset({"a", "b", "blind"})).rank([*bids[:3], blind], BOTH)
+    assert [b.camera_id for b in ranking.fit] == ["b", "a", "new"]  # known first, then quality
+    assert [b.camera_id for b, _ in ranking.unfit] == ["blind"]  # what cannot serve stays unfit

@@ -10,8 +10,11 @@ the successes and the takeover times (min / median / max).
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import statistics
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +32,9 @@ SCENARIO = "four_cameras.yaml"
 KILL_AT_ITERATION = 2
 """Corrections made before the kill: the test moves are behind, a few corrections are left."""
 TAKEOVER_LIMIT_MS = 1000.0
+MODES = ("in_flight", "after_move")
+"""When the manager is killed: as soon as a step that decided a correction is heard (its move
+may or may not have run: the standby must tell which), or once a move's telemetry is heard."""
 
 
 @dataclass
@@ -48,15 +54,30 @@ class Takeover:
     replay_mismatches: list[str]
 
 
-def run_takeover(run_dir: Path) -> Takeover:
-    """One cell with a standby; the manager SIGKILLed after KILL_AT_ITERATION corrections."""
+def run_takeover(run_dir: Path, mode: str = "in_flight") -> Takeover:
+    """One cell with a standby; the manager SIGKILLed after KILL_AT_ITERATION corrections, at
+    the moment `mode` names."""
     scenario = with_changes(scenario_file(SCENARIO), contracts={
         **scenario_file(SCENARIO).contracts.model_dump(), "min_move_interval_ms": 10})
     killed: list[bool] = []
 
     def kill(cell_: Cell, watcher: Watcher) -> None:
-        if wait_iteration(watcher, KILL_AT_ITERATION):
-            cell_.kill("manager")
+        if mode == "after_move":
+            if wait_iteration(watcher, KILL_AT_ITERATION):
+                cell_.kill("manager")
+                killed.append(True)
+            return
+        pid, heard, take = cell_.process("manager").pid, threading.Event(), watcher.take
+
+        def on_message(msg) -> None:  # on the subscriber's thread: the kill follows the step
+            take(msg)
+            late = getattr(msg, "decision", None) == "correction" and msg.step >= 3 + KILL_AT_ITERATION
+            if late and not heard.is_set():
+                os.kill(pid, signal.SIGKILL)
+                heard.set()
+
+        watcher.take = on_message
+        if heard.wait(60.0) and not watcher.done.is_set():
             killed.append(True)
 
     out = cell(scenario, run_dir, during=kill, standby=True)
@@ -103,7 +124,7 @@ def assert_taken_over(t: Takeover) -> None:
 
 
 def test_standby_takes_over_a_killed_manager_mid_task(tmp_path: Path) -> None:
-    t = run_takeover(tmp_path / "run")
+    t = run_takeover(tmp_path / "run", "in_flight")
     print(f"takeover {t.takeover_ms} ms; {t.detail}; {t.outcome.reason}; "
           f"{t.outcome.wall_time_s:.1f} s")
     assert_taken_over(t)
@@ -117,7 +138,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for n in range(args.runs):
             t0 = time.monotonic()
-            t = run_takeover(Path(tmp) / f"run-{n}")
+            mode = MODES[n % len(MODES)]
+            t = run_takeover(Path(tmp) / f"run-{n}", mode)
             try:
                 assert_taken_over(t)
                 good += 1
@@ -125,7 +147,7 @@ def main() -> None:
                 failures.append(f"run {n}: {e}")
             if t.takeover_ms is not None:
                 times.append(t.takeover_ms)
-            print(f"run {n}: success {t.outcome.success}, takeover {t.takeover_ms} ms, "
+            print(f"run {n} ({mode}): success {t.outcome.success}, takeover {t.takeover_ms} ms, "
                   f"test decisions {t.test_decisions}, test moves run {t.test_moves_run}, "
                   f"replay {t.replay_ok}; {t.detail} ({time.monotonic() - t0:.1f} s)", flush=True)
     print(f"{good}/{args.runs} runs taken over well")
