@@ -2,11 +2,11 @@
 
 The cell: a Zenoh router on loopback (the embedded default, port 7447 unless a process holds
 it or another live cell claimed it), the MCAP recorder, the sim, one sensor unit per camera and
-the manager. The first line printed names the router's endpoint. Everything goes into a run
-folder: `cell.json` (endpoint, root, pid), the effective scenario, every process's log, the
-recording and (with --json) the outcome. While it runs the cell is registered on this machine
-(see `agents.io.zenoh_session.cells_dir`), so `netfusion inject` and the other verbs find it
-without --connect.
+the manager (with --standby, a standby manager too). The first line printed names the router's
+endpoint. Everything goes into a run folder: `cell.json` (endpoint, root, pid), the effective
+scenario, every process's log, the recording and (with --json) the outcome. While it runs the
+cell is registered on this machine (see `agents.io.zenoh_session.cells_dir`), so `netfusion
+inject` and the other verbs find it without --connect.
 """
 
 from __future__ import annotations
@@ -189,6 +189,9 @@ def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.
               f"cameras over {args.cameras})")
     for c in out.contractors:
         print(f"  from iteration {c['iteration']}: contractors {', '.join(c['ids']) or 'none'}")
+    for e in out.events:
+        if e["kind"] == "takeover" and e.get("elapsed_ms") is not None:
+            print(f"  taken over by the standby: {e['detail']} in {e['elapsed_ms']:.0f} ms")
     print(f"  {len(out.events)} events; recording {out.recording or 'off'}; logs {run_dir / 'logs'}")
     if args.json:
         args.json.write_text(out.to_json(), encoding="utf-8")
