@@ -121,12 +121,14 @@ def resume(followed: Followed, claim: TakeOverResult) -> Resume:
     the servo never learns of: the active manager then passed no executed move. A move of a
     later step means steps went unheard: the servo is not where the robot is.
     """
-    if not claim.found:
+    last, command = followed.last, followed.command
+    if last is None or command is None:
+        return Resume(settled_ns=claim.settled_ns)  # a fresh servo: wherever the robot is
+    if not claim.found:  # (also where an insertion or a reset ran since: no move to tell)
         return Resume(error="the robot does not remember the moves since the last step heard: "
                             "where it is now is unknown")
-    last, command = followed.last, followed.command
-    if last is None or command is None or isinstance(command, Done):
-        return Resume(settled_ns=claim.settled_ns)  # a fresh servo, or the task's end
+    if isinstance(command, Done):
+        return Resume(settled_ns=claim.settled_ns)  # the task's end: its insertion, if any
     later = [m for m in claim.moves if m.step is not None and m.step > last.step]
     if later:
         return Resume(error=f"the robot executed step {later[0].step}, which was not heard")

@@ -163,6 +163,8 @@ def test_a_task_followed_before_its_first_step_starts_afresh() -> None:
     follower.take(task(stamp))
     plan = resume(follower.in_progress(), claim(moved(None, (0.0, 0.0, 20.0))))
     assert plan.redo is None and plan.executed_mm is None and plan.error == ""
+    # a fresh servo learns from where the robot is: what ran before does not matter
+    assert resume(follower.in_progress(), claim(found=False)).error == ""
 
 
 def test_the_trail_tells_what_ran_since_a_command() -> None:
