@@ -2,11 +2,11 @@
 
 The cell: a Zenoh router on loopback (the embedded default, port 7447 unless a process holds
 it or another live cell claimed it), the MCAP recorder, the sim, one sensor unit per camera and
-the manager. The first line printed names the router's endpoint. Everything goes into a run
-folder: `cell.json` (endpoint, root, pid), the effective scenario, every process's log, the
-recording and (with --json) the outcome. While it runs the cell is registered on this machine
-(see `agents.io.zenoh_session.cells_dir`), so `netfusion inject` and the other verbs find it
-without --connect.
+the manager (with --standby, a standby manager too). The first line printed names the router's
+endpoint. Everything goes into a run folder: `cell.json` (endpoint, root, pid), the effective
+scenario, every process's log, the recording and (with --json) the outcome. While it runs the
+cell is registered on this machine (see `agents.io.zenoh_session.cells_dir`), so `netfusion
+inject` and the other verbs find it without --connect.
 """
 
 from __future__ import annotations
@@ -56,6 +56,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="run on a fresh secure profile written into the run folder (mutual TLS, an identity "
         "per role and per sensor unit, deny-by-default access control); other verbs join the "
         "cell with --zenoh-config RUN/profile/ROLE.json5",
+    )
+    parser.add_argument(
+        "--standby", action="store_true",
+        help="also start a standby manager (id manager-standby): it follows the manager's task and "
+        "takes it over within a second if the manager is lost mid-task (in the task's next term, "
+        "which the robot and the units then hold to), without repeating test moves",
     )
     parser.add_argument("--live", action="store_true",
                         help="also start `netfusion view`: watch the cell in Foxglove while it runs")
@@ -167,6 +173,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.
             sim_args=sim_args,
             secure=args.secure,
             before_manager=_live(args.live_port) if args.live else None,
+            standby=args.standby,
         )
     finally:
         bar.close()
@@ -182,6 +189,9 @@ def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.
               f"cameras over {args.cameras})")
     for c in out.contractors:
         print(f"  from iteration {c['iteration']}: contractors {', '.join(c['ids']) or 'none'}")
+    for e in out.events:
+        if e["kind"] == "takeover" and e.get("elapsed_ms") is not None:
+            print(f"  taken over by the standby: {e['detail']} in {e['elapsed_ms']:.0f} ms")
     print(f"  {len(out.events)} events; recording {out.recording or 'off'}; logs {run_dir / 'logs'}")
     if args.json:
         args.json.write_text(out.to_json(), encoding="utf-8")
