@@ -112,6 +112,12 @@ NOT_RUN: dict[str, str] = {
     "python bench/bench_target_selection.py --name cam0:347,268": "renders and surveys the apriltag "
         "scenario; tests/agents/vision/test_target_select.py finds its hole the same way",
     "python bench/bench_target_selection.py --box cam0:327,248,368,289": "as --name, with a box",
+    "netfusion up --standby": "tests/agents/cell/test_standby.py runs run_cell(standby=True), as up "
+                              "--standby does, and SIGKILLs the manager mid-task",
+    "netfusion manager --standby manager --id manager-b --scenario S": "the standby's own command line: "
+        "run_cell(standby=True) starts it so in tests/agents/cell/test_standby.py",
+    "python -m tests.agents.cell.test_standby --runs 20": "20 cells in a row (minutes): the README's "
+        "measured takeover figures; the suite runs one of them",
     "python -m tests.agents.cell.test_fault_matrix --runs N": "every cell of the fault matrix N times (the "
                                                               "README's table); the suite runs four of them",
     "NETFUSION_FULL_MATRIX=1 python -m pytest tests/agents/cell/test_fault_matrix.py":
