@@ -191,11 +191,16 @@ class ManagerAgent:
                       paused=self.paused.is_set(), iteration=self.servo.iteration)
 
     def _hold(self) -> float:
-        """Wait while paused (or until stopped); how long that was."""
+        """Wait while paused (or until stopped); how long that was. The pause and the resume
+        are events, and the pause's Telemetry goes out at once: a viewer sees it while it lasts."""
         t0 = time.monotonic()
+        self._event(EventKind.PAUSE, None, "paused: no new move until resumed")
+        self._telemetry(None)
         while self.paused.is_set() and not self.stop.wait(0.05):
             pass
-        return time.monotonic() - t0
+        held = time.monotonic() - t0
+        self._event(EventKind.RESUME, None, f"resumed after {held:.1f} s")
+        return held
 
     def _on_presence(self, sample: zenoh.Sample) -> None:
         unit = str(sample.key_expr).rsplit("/", 1)[-1]

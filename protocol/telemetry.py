@@ -44,6 +44,9 @@ class EventKind(StrEnum):
     FAULT = "fault"
     LATE = "late"
     NO_CONTRACTORS = "no_contractors"
+    PAUSE = "pause"
+    """The task was paused (a TaskControl): the move under way finished, no new one until resumed."""
+    RESUME = "resume"
     TAKEOVER = "takeover"
     """A standby manager took the task over: `elapsed_ms` from the liveliness loss of the one
     before to its first accepted award or move."""

@@ -45,6 +45,7 @@ from protocol import (
     Keys,
     Message,
     MoveResult,
+    Propose,
     ProtocolError,
     QueryLog,
     ResetResult,
@@ -96,6 +97,9 @@ class UnitRow:
     reason: str = ""
     code: str | None = None
     iteration: int = 0
+    quality: float | None = None
+    """The unit's own word on how well it sees: its last measurement's, else its last bid's."""
+    noise_px: float | None = None
 
 
 @dataclass
@@ -114,6 +118,11 @@ class ContractTable:
         row = self.units.setdefault(e.unit_id, UnitRow())
         row.status, row.reason, row.iteration = STATUS_OF[e.kind], e.detail, e.iteration
         row.code = None if e.code is None else str(e.code)
+
+    def seen(self, unit: str, quality: float, noise_px: float | None) -> None:
+        """A unit's quality and noise, from its bid or its measurement."""
+        row = self.units.setdefault(unit, UnitRow())
+        row.quality, row.noise_px = quality, noise_px
 
     def telemetry(self, t: Telemetry) -> None:
         for e in t.events:
@@ -220,7 +229,13 @@ class LiveModel:
                 for reply in msg.replies:
                     inform = _payload_message(reply.payload, Inform) if reply.ok else None
                     if inform is not None:
+                        self.table.seen(inform.unit_id, inform.quality, inform.noise_px)
                         out += self._inform(inform, watched)
+            case QueryLog() if ids.get("topic") == "cfp":
+                for reply in msg.replies:
+                    bid = _payload_message(reply.payload, Propose) if reply.ok else None
+                    if bid is not None:
+                        self.table.seen(bid.unit_id, bid.quality, bid.noise_px)
             case QueryLog() if ids.get("topic") == "fault":
                 if watched(EVENTS):
                     out.append(Emit(EVENTS, self._fault_log(msg, ids["id"], now_ns)))

@@ -25,6 +25,7 @@ from protocol import (
     Inform,
     Keys,
     MoveResult,
+    Propose,
     QueryLog,
     QueryReply,
     Stamper,
@@ -140,6 +141,20 @@ def test_the_contract_table_says_who_is_contracted_spare_or_refused_and_why() ->
     assert len(logs) == 3 and "refuse u3 [no_target]" in logs[2].message
     assert logs[2].level == Log.INFO
     assert model.take(KEYS.manager_telemetry("manager"), encode(t), nothing, NOW) == []
+
+
+def test_the_contract_table_gives_each_units_quality_from_its_bid_then_its_measurements() -> None:
+    model = LiveModel(KEYS)
+    bid = Stamper("unit-cam0").make(Propose, conversation_id="r1", unit_id="unit-cam0", camera_id="cam0",
+                                    quality=0.8, noise_px=0.6, sees_tool=True, sees_target=True)
+    model.take(KEYS.log("manager", "cfp"), _query_log(KEYS.sensor_cfp("unit-cam0"), {}, [bid]), nothing, NOW)
+    row = model.table.as_json()["units"][0]
+    assert (row["unit"], row["quality"], row["noise_px"]) == ("unit-cam0", 0.8, 0.6)
+    model.take(KEYS.log("manager", "measure"),
+               _query_log(KEYS.sensor_measure("unit-cam0"), {}, [_inform(quality=0.55, noise_px=1.5)]),
+               nothing, NOW)
+    row = model.table.as_json()["units"][0]
+    assert (row["quality"], row["noise_px"]) == (0.55, 1.5)
 
 
 def test_the_mirror_holds_the_managers_filter_and_places_the_estimated_goal() -> None:

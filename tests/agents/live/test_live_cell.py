@@ -152,6 +152,8 @@ def test_a_viewer_sees_each_frame_with_the_units_measurement_and_injects_a_fault
         paused = viewer.call("/netfusion/pause", {})
         assert paused["exit_code"] == 0 and paused["answers"][0]["paused"] is True, paused
         assert viewer.wait_for(lambda: logged(events(), "paused at iteration"), 10.0)
+        # the manager's own word, in its Telemetry, while the pause lasts
+        assert viewer.wait_for(lambda: logged(events(), "pause: paused: no new move until resumed"), 10.0)
         heard = [len(cell.informs), time.monotonic()]
 
         def quiet_for(seconds: float) -> bool:
@@ -165,6 +167,7 @@ def test_a_viewer_sees_each_frame_with_the_units_measurement_and_injects_a_fault
         assert resumed["answers"][0]["paused"] is False
         assert resumed["answers"][0]["iteration"] <= paused["answers"][0]["iteration"] + 1
         wait_until(lambda: len(cell.informs) > held, 10.0, "the resumed manager to measure")
+        assert viewer.wait_for(lambda: logged(events(), "resume: resumed after"), 10.0)
         # Subscription-driven: the unwatched cameras' channels were never encoded, only skipped.
         assert viewer.wait_for(lambda: len(viewer.received["/bridge"]) >= 2, 10.0)
         stats = json.loads(viewer.received["/bridge"][-1][1])
