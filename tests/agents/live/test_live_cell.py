@@ -1,6 +1,7 @@
 """`netfusion up --live` on the kinematic cell, watched by real WebSocket clients: Python
-`websockets`, and the npm client `@foxglove/ws-protocol` where node and that package are
-installed (`npm install` in tests/agents/live/node)."""
+`websockets`, and the npm client `@foxglove/ws-protocol` where node and npm are installed (the
+client's packages are installed for the run where `npm install` was not run in
+tests/agents/live/node)."""
 
 from __future__ import annotations
 
@@ -209,12 +210,32 @@ def _replay_decodes(recording: Path, tmp_path: Path) -> None:
         terminate(replay, 10.0)
 
 
-@pytest.mark.skipif(shutil.which("node") is None or not (NODE_CLIENT / "node_modules" / "@foxglove").is_dir(),
-                    reason="needs node and `npm install` in tests/agents/live/node")
-def test_the_npm_ws_protocol_client_sees_the_same_and_injects_a_fault(tmp_path: Path) -> None:
+@pytest.fixture(scope="session")
+def node_client(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The npm client's folder with its packages: tests/agents/live/node where `npm install` was
+    run there, else a copy of it installed now (4 s: six packages from the npm registry, which
+    the suite's machines reach). Skipped only where node or npm is not installed."""
+    if shutil.which("node") is None:
+        pytest.skip("needs node")
+    if (NODE_CLIENT / "node_modules" / "@foxglove").is_dir():
+        return NODE_CLIENT
+    npm = shutil.which("npm")
+    if npm is None:
+        pytest.skip("needs npm to install the client's packages")
+    folder = tmp_path_factory.mktemp("node-client")
+    for name in ("package.json", "client.js"):
+        shutil.copy(NODE_CLIENT / name, folder / name)
+    run = subprocess.run([npm, "install", "--no-audit", "--no-fund", "--loglevel=error"], cwd=folder,
+                         capture_output=True, text=True, timeout=300, check=False)
+    assert run.returncode == 0, f"npm install of the client failed: {run.stdout}{run.stderr}"
+    return folder
+
+
+def test_the_npm_ws_protocol_client_sees_the_same_and_injects_a_fault(tmp_path: Path,
+                                                                       node_client: Path) -> None:
     with live_cell(tmp_path, finish=False) as cell:
-        argv = ["node", str(NODE_CLIENT / "client.js"), cell.url, CAMERA, "3", json.dumps(NOISY)]
-        node = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True, cwd=NODE_CLIENT)
+        argv = ["node", str(node_client / "client.js"), cell.url, CAMERA, "3", json.dumps(NOISY)]
+        node = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True, cwd=node_client)
         seen: dict[str, list] = {IMAGE: [], NOTES: [], "/events": [], "response": []}
 
         def read() -> None:
