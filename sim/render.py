@@ -6,7 +6,7 @@ The numpy projection here is ground truth for tests and evaluation; the method n
 
 from __future__ import annotations
 
-import pkgutil
+import importlib.util
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -151,10 +151,10 @@ def projected_box(cam: CameraConfig, points_mm: np.ndarray, margin_px: int = 4) 
 
 
 _PROBE = """
-import pkgutil, pybullet as p
+import importlib.util, pybullet as p
 c = p.connect(p.DIRECT)
-egl = pkgutil.get_loader("eglRenderer")
-if egl is None or p.loadPlugin(egl.get_filename(), "_eglRendererPlugin") < 0:
+egl = importlib.util.find_spec("eglRenderer")
+if egl is None or p.loadPlugin(egl.origin, "_eglRendererPlugin") < 0:
     raise SystemExit(3)
 w, h, rgb, _, _ = p.getCameraImage(16, 16, renderer=p.ER_BULLET_HARDWARE_OPENGL)
 print("ok", w, h)
@@ -177,8 +177,9 @@ def attach_renderer(client: int, want: Literal["auto", "egl", "tiny"] = "auto") 
     if want not in ("auto", "egl", "tiny"):
         raise ValueError(f"renderer must be 'auto', 'egl' or 'tiny', got {want!r}")
     if want != "tiny" and egl_available():
-        loader = pkgutil.get_loader("eglRenderer")
-        if loader is not None and p.loadPlugin(loader.get_filename(), "_eglRendererPlugin",
+        # find_spec, not pkgutil.get_loader: that is gone in Python 3.14
+        plugin = importlib.util.find_spec("eglRenderer")
+        if plugin is not None and plugin.origin and p.loadPlugin(plugin.origin, "_eglRendererPlugin",
                                                physicsClientId=client) >= 0:
             return "egl"
     if want == "egl":
