@@ -16,14 +16,16 @@ import numpy as np
 import zenoh
 from pydantic import TypeAdapter, ValidationError
 
-from agents.contract_net.common import derive_id, retender_wait_ms
+from agents.contract_net.common import Needs, derive_id, retender_wait_ms
 from agents.contract_net.initiator import ContractBook, ContractStatus, Step, TenderTerms
 from agents.io.bounded import DropOldest, LatestByKey, worth_logging
 from agents.io.clock import steady_ns
 from agents.io.runtime import AgentIO
 from agents.io.zenoh_session import NetworkConfig, open_session
+from agents.vision.target_select import Named, margin_px
 from netfusion.errors import ConfigError
 from netfusion.servo import SERVO_VERSION, Done, FusionServo, Move, Observation
+from netfusion.survey import search_verdict, survey_fits, survey_moves
 from protocol import (
     AcceptProposal,
     Agree,
@@ -46,6 +48,11 @@ from protocol import (
     RejectProposal,
     ResetCommand,
     ResetResult,
+    SearchVolume,
+    TargetFound,
+    TargetNaming,
+    TargetSearch,
+    TargetTemplate,
     TaskCode,
     TaskControl,
     TaskControlAck,
@@ -57,7 +64,7 @@ from protocol import (
 from protocol.base import ProtocolError
 from protocol.keys import check_id
 from protocol.telemetry import MAX_RESULT_EVENTS, MAX_TELEMETRY_EVENTS
-from sim.scenario import Scenario
+from sim.scenario import Scenario, TargetHint
 
 MIN_CONTRACTORS = 2  # the fusion equation needs two views
 INITIAL_WAIT_S = 3.0  # at most, for max_contractors units to be alive before the first call
@@ -65,6 +72,7 @@ MAX_REVEALS = 3  # moves that show the tool to units that have not found it
 RESULT_WAIT_S = 10.0  # how long the result waits for a subscriber (a router coming back)
 MAX_PRESENCE = 4096  # queued joins and leaves (taken every loop); more is a flood of tokens
 RESET_RETRY_S = 0.1  # between reset queries nobody answered (a sim still starting)
+SEARCH_TIMEOUT_S = 10.0  # for a unit's sweep along the epipolar line (a few hundred template matches)
 MOVE_ATTEMPT_S = 2.0  # a move query unanswered this long is asked again (same id: never moved twice)
 
 
@@ -77,6 +85,8 @@ class TaskSetUp:
     seed: int | None = None
     start_mm: tuple[float, float, float] | None = None
     target_mm: tuple[float, float, float] | None = None
+    target_hint: TargetHint | None = None
+    """Where the target is named in one view for this task (None: the scenario's hint)."""
 
 
 def load_tasks(path: str | Path) -> list[TaskSetUp]:
@@ -161,6 +171,9 @@ class ManagerAgent:
         self.steps = 0
         self.reveals = 0
         self.rate_waits = 0  # moves the robot refused as too soon, sent again after its wait
+        # A target named in one view: found in the others before the servo starts (`_find_target`).
+        self.hint: TargetHint | None = self.scenario.target_hint
+        self.target_known = self.hint is None
 
     # --- plumbing ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -255,7 +268,9 @@ class ManagerAgent:
 
     def _tender(self) -> None:
         self.last_tender = time.monotonic()
-        step = self.book.open_round(steady_ns(), self.terms.bid_timeout_ms)
+        # Before a target named in one view is found in the others, units serve by the tool.
+        needs = Needs(tool=True, target=self.target_known)
+        step = self.book.open_round(steady_ns(), self.terms.bid_timeout_ms, needs)
         self.apply(step)
         cfp = next(m for m in step.messages if isinstance(m, CallForProposals))
         replies = self.io.ask_timed(
@@ -325,6 +340,113 @@ class ManagerAgent:
             if code is not FailureCode.TOOL_UNKNOWN or self.reveals >= MAX_REVEALS:
                 self.apply(self.book.on_measure_failure(unit, why, now, code))
         return observations, failures
+
+    # --- a target named in one view ------------------------------------------------------
+    def _find_target(self) -> tuple[TaskCode, str] | None:
+        """Name the target to its view's unit (its template back), make the survey's known moves
+        for every view's pinhole fit, and have the other units find it along the named pixel's
+        epipolar line; units that do not are cancelled. Why the task ends, or None to go on
+        (the servo then starts from the start, every kept unit measuring its target)."""
+        hint = self.hint
+        assert hint is not None
+        if not hint.named():
+            return TaskCode.TARGET_NOT_FOUND, f"the target hint for {hint.camera} names no pixel or box"
+        named = (Named.in_box(hint.camera, hint.box) if hint.box is not None
+                 else Named.at_pixel(hint.camera, hint.pixel, hint.half_px))
+        units = {cam: (unit, contract) for unit, (contract, cam) in self._active().items()}
+        unit, contract = units[hint.camera]
+        msg = self.io.make(TargetNaming, contract_id=contract, unit_id=unit, pixel=named.pixel,
+                           box=named.box, margin_px=margin_px(named.box))
+        got = self.io.ask(self.io.keys.sensor_target(unit), msg, (TargetTemplate, Failure),
+                          timeout_s=self.terms.measure_timeout_ms / 1000, topic="target")
+        template = next((m for _, m in got if isinstance(m, TargetTemplate)), None)
+        if template is None:
+            why = next((m.reason for _, m in got if isinstance(m, Failure)), "no reply")
+            return TaskCode.TARGET_NOT_FOUND, f"{hint.camera} gave no template of the named target: {why}"
+        self._event(EventKind.AWARD, unit, f"target named in {hint.camera} at "
+                    f"({named.pixel[0]:.1f}, {named.pixel[1]:.1f}) px")
+        fits, error = self._survey(hint)
+        if error is not None:
+            return TaskCode.ROBOT_FAILED, error
+        answers: dict[str, str] = {}
+        asks = []
+        for cam, (other, other_contract) in units.items():
+            if cam == hint.camera:
+                continue
+            if hint.camera not in fits or cam not in fits:
+                answers[cam] = f"no pinhole fit of {cam if cam not in fits else hint.camera} from the survey"
+                continue
+            asks.append((cam, other, self.io.make(
+                TargetSearch, contract_id=other_contract, unit_id=other, template=template,
+                named_fit=tuple(fits[hint.camera].matrix.ravel().tolist()),
+                own_fit=tuple(fits[cam].matrix.ravel().tolist()),
+                volume=SearchVolume(lo_mm=hint.search_lo_mm, hi_mm=hint.search_hi_mm))))
+        replies = self.io.ask_many([(self.io.keys.sensor_target(u), m) for _, u, m in asks],
+                                   (TargetFound, Failure), timeout_s=SEARCH_TIMEOUT_S, topic="target")
+        for (cam, other, _), got in zip(asks, replies, strict=True):
+            found = next((m for _, m in got if isinstance(m, TargetFound)), None)
+            failure = next((m for _, m in got if isinstance(m, Failure)), None)
+            if found is not None:
+                answers[cam] = ""
+                self._event(EventKind.AWARD, other, f"target found at ({found.pixel[0]:.2f}, "
+                            f"{found.pixel[1]:.2f}) px, score {found.score:.2f}")
+            else:
+                answers[cam] = (f"{failure.code}: {failure.reason}" if failure is not None
+                                else f"no reply in {SEARCH_TIMEOUT_S:g} s")
+        verdict = search_verdict(hint.camera, answers, MIN_CONTRACTORS)
+        for cam, (other, _) in units.items():
+            if cam not in verdict.keep:
+                self.apply(self.book.cancel(other, f"target not found: {answers[cam]}", steady_ns()))
+        if verdict.ended is not None:
+            return TaskCode.TARGET_NOT_FOUND, verdict.ended
+        self.target_known = True
+        self._telemetry(None)
+        return None
+
+    def _survey(self, hint: TargetHint) -> tuple[dict, str | None]:
+        """The survey's known moves, each view's tool image measured at every stop; each view's
+        pinhole fit to them (netfusion.survey), and the robot's error where a move failed."""
+        samples: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+        at = np.zeros(3)
+        frames = self.scenario.frames_for("test")
+        for d in [None, *survey_moves(hint.survey_mm)]:
+            if d is not None:
+                result = self._move(Move(displacement_mm=tuple(map(float, d)), kind="test", iteration=0))
+                if isinstance(result, str):
+                    return {}, result
+                self.settled_ns = result.settled_ns
+                at = at + np.asarray(result.executed_mm, dtype=float)
+            for cam, tool in self._measure_tools(frames).items():
+                samples.setdefault(cam, []).append((at.copy(), np.asarray(tool, dtype=float)))
+        c = self.scenario.servo
+        fits = survey_fits(samples, min_samples=c.fit_min_samples, min_spread_mm=c.fit_min_spread_mm)
+        self._event(EventKind.FAULT if len(fits) < len(samples) else EventKind.AWARD, None,
+                    f"survey: pinhole fits of {', '.join(sorted(fits)) or 'no view'} from "
+                    f"{', '.join(f'{c}: {len(s)}' for c, s in sorted(samples.items()))} tool samples")
+        return fits, None
+
+    def _measure_tools(self, frames: int) -> dict[str, tuple[float, float]]:
+        """The active contractors' tool images (camera -> px) for the survey; a failure is
+        counted like any other, a missing target is not one yet."""
+        active = self._active()
+        timeout_ms = self.terms.measure_timeout_ms
+        requests = [(self.io.keys.sensor_measure(unit), self.io.make(
+            MeasureRequest, contract_id=contract, unit_id=unit, newer_than_ns=self.settled_ns,
+            frames=frames, timeout_ms=timeout_ms)) for unit, (contract, _) in active.items()]
+        answers = self.io.ask_many(requests, (Inform, Failure), timeout_s=timeout_ms / 1000, topic="measure")
+        out = {}
+        for (unit, (_, camera)), got in zip(active.items(), answers, strict=True):
+            inform = next((m for _, m in got if isinstance(m, Inform)), None)
+            if inform is not None:
+                out[camera] = inform.tool_px
+                self.apply(self.book.on_measure_ok(unit))
+                continue
+            failure = next((m for _, m in got if isinstance(m, Failure)), None)
+            code = None if failure is None else failure.code
+            if code is not FailureCode.TOOL_UNKNOWN:  # the survey's own moves show the tool
+                why = f"no reply in {timeout_ms} ms" if failure is None else failure.reason
+                self.apply(self.book.on_measure_failure(unit, why, steady_ns(), code))
+        return out
 
     def _reveal_tool(self) -> str | None:
         """Move the tool up and back so that units find it from its motion; an error or None."""
@@ -477,6 +599,8 @@ class ManagerAgent:
         deadline = time.monotonic() + self.terms.task_deadline_s
         if set_up is not None and (error := self._reset(set_up)):
             return self._end(False, TaskCode.ROBOT_FAILED, error)
+        if set_up is not None and set_up.target_hint is not None:
+            self.hint, self.target_known = set_up.target_hint, False
         self._await_units()
         # Since when the task has been short of two usable views without a fusion step: a view
         # that churns in and out (awarded, failing, cancelled) must not keep it waiting forever.
@@ -499,6 +623,19 @@ class ManagerAgent:
                 if self.unsent_events:  # a lost contractor must show now, not after the next move
                     self._telemetry(None)
                 self.stop.wait(0.05)
+                continue
+            if not self.target_known:
+                if self.hint.camera not in {cam for _, cam in self._active().values()}:
+                    stalled_since = stalled_since or time.monotonic()
+                    if time.monotonic() - stalled_since > self.terms.staffing_timeout_s:
+                        why = f"the camera the target is named in, {self.hint.camera}, is not contracted"
+                        return self._end(False, TaskCode.TOO_FEW_VIEWS, why)
+                    self.stop.wait(0.05)
+                    continue
+                stalled_since = None
+                ended = self._find_target()
+                if ended is not None:
+                    return self._end(False, *ended)
                 continue
             frames = self.scenario.frames_for(self.servo.phase)
             observations, failures = self._measure(frames)

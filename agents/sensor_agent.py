@@ -9,9 +9,12 @@ requests for its contract.
 
 from __future__ import annotations
 
+import base64
 import threading
 import time
+from dataclasses import replace
 
+import cv2
 import numpy as np
 import zenoh
 
@@ -37,6 +40,7 @@ from agents.vision.frames import (
     measure,
     stated_noise_px,
 )
+from agents.vision.target_select import Found, Named, Patch, cut_patch, find_from_patch
 from agents.vision.tracking import ImageInputError, PositionNoise, Track
 from agents.vision.view_tracker import view_tracker
 from protocol import (
@@ -52,6 +56,10 @@ from protocol import (
     MeasureRequest,
     RejectProposal,
     SensorFault,
+    TargetFound,
+    TargetNaming,
+    TargetSearch,
+    TargetTemplate,
     UnitDescription,
 )
 from protocol.base import ProtocolError
@@ -71,10 +79,12 @@ class SensorAgent:
 
     def __init__(self, io: AgentIO, spec: CameraSpec, tracking: TrackingSpec | None = None,
                  source: str | None = None, stall_s: float | None = None,
-                 markers: MarkerSpec | None = None) -> None:
+                 markers: MarkerSpec | None = None, named_target: bool = False) -> None:
         """`tracking` None: the unit gets feature frames; else it tracks in images from `source`
         (a URL, device, file or 'zenoh'; None: the camera spec's, by default the sim's frames), by
-        the `markers` where `tracking` says so."""
+        the `markers` where `tracking` says so. `named_target`: the target is named in one view
+        only; this unit does not track it, it takes the pixel the manager names to it or the one
+        it finds along the epipolar line when asked (`on_target`)."""
         self.io, self.spec, self.tracking, self.markers = io, spec, tracking, markers
         self.source_text = source if source is not None else spec.source
         self.stall_s = STALL_S if stall_s is None else stall_s
@@ -94,6 +104,10 @@ class SensorAgent:
         self.world_id: str | None = None  # of the last frame: a new one means a reset scene
         self.resets = 0
         self.imager = threading.Thread(target=self._track_images, name="track", daemon=True)
+        self.named_target = named_target
+        self.target_fixed: tuple[float, float] | None = None  # named, or found; None: not yet
+        self.target_score = 1.0  # the template's match where found (1: named here)
+        self.last_image: np.ndarray | None = None  # the newest frame's pixels, for templates
 
     def start(self) -> None:
         k, uid = self.io.keys, self.io.id
@@ -116,6 +130,8 @@ class SensorAgent:
         self.io.serve(k.sensor_contract(uid), (AcceptProposal, RejectProposal, Cancel), self.on_contract)
         self.io.serve(k.sensor_measure(uid), MeasureRequest, self.on_measure)
         self.io.serve(k.sensor_describe(uid), None, self.on_describe)
+        if self.named_target:
+            self.io.serve(k.sensor_target(uid), (TargetNaming, TargetSearch), self.on_target)
         self.worker.start()
         self.io.declare(self.io.session.liveliness().declare_token(k.alive("sensor", uid)))
 
@@ -153,6 +169,8 @@ class SensorAgent:
             self.noise = PositionNoise()
             if self.tracking is not None:
                 self.tracker = view_tracker(self.tracking, self.markers)
+            with self.lock:  # a named target is of the old scene: the next task names it anew
+                self.target_fixed, self.target_score, self.last_image = None, 1.0, None
             self.io.log.info("world %s: tracking starts afresh", world_id)
         self.world_id = world_id
 
@@ -189,8 +207,15 @@ class SensorAgent:
             raise ProtocolError(f"a {frame.image.shape[1]}x{frame.image.shape[0]} frame from "
                                 f"{self.source_where}, the camera is {self.spec.width}x{self.spec.height}")
         seen, target = sight(self.tracker, frame)
+        if self.named_target:
+            # Not this tracker's to find: the named or found pixel is the target, a still one.
+            with self.lock:
+                self.last_image, fixed = frame.image, self.target_fixed
+            seen = replace(seen, target_px=fixed, target_noise_px=None, target_bias_px=None)
+            target = Track(fixed, 1.0, "ok", "") if fixed is not None else None
         self.frames.add(seen)
-        self.noise.add(target)
+        if target is not None:
+            self.noise.add(target)
         self._judge()
 
     def _judge(self) -> None:
@@ -198,16 +223,21 @@ class SensorAgent:
         recent = self.frames.recent(RECENT)
         targets = sum(s.target_px is not None for s in recent)
         ok = bool(recent) and not frozen(recent)
+        # A target named in one view is named or searched for later: until then the unit
+        # serves by its tool alone (the survey's measurements).
+        awaiting = self._awaiting_target()
         if self.tracker is not None and not self.tracker.tool_known:
             # Not found yet but findable from its motion: offer to serve, at half the quality.
             tools = len(recent) if ok else 0
-            quality = 0.5 * targets / max(len(recent), 1)
+            quality = 0.5 * (1.0 if awaiting else targets / max(len(recent), 1))
         else:
             tools = sum(s.tool_px is not None for s in recent)
             # Ranked by how much of the tool is seen where both are (a partly hidden ball's
             # point is noisier), not only by how often.
             quality = sum(s.tool_quality for s in recent if s.tool_px is not None
-                          and s.target_px is not None) / max(len(recent), 1)
+                          and (awaiting or s.target_px is not None)) / max(len(recent), 1)
+        if self.named_target and not awaiting:
+            quality *= self.target_score  # a found target is as good as its template's match
         source = None if self.source is None else self.source.refusal(time.monotonic())
         self._say_source(source)
         with self.lock:
@@ -221,6 +251,11 @@ class SensorAgent:
                     source=source,
                 )
             )
+
+    def _awaiting_target(self) -> bool:
+        """A unit of a target named in one view that has not been given it yet."""
+        with self.lock:
+            return self.named_target and self.target_fixed is None
 
     @property
     def source_where(self) -> str:
@@ -324,7 +359,10 @@ class SensorAgent:
     def _answer(self, query: Request, request: MeasureRequest) -> None:
         wait_s = 0.8 * request.timeout_ms / 1000.0
         frames = self.frames.wait_newer(request.newer_than_ns, request.frames, wait_s)
-        result: Measurement | Unmeasured = measure(frames, want=request.frames, needs_target=True)
+        # Before the target is named or found, the tool alone (the manager's survey learns the
+        # views' pinhole fits from it).
+        result: Measurement | Unmeasured = measure(frames, want=request.frames,
+                                                   needs_target=not self._awaiting_target())
         if frames and self.tracker is not None and not self.tracker.tool_known:
             result = TOOL_UNKNOWN
         if isinstance(result, Measurement) and frozen(self.frames.recent(RECENT)):
@@ -368,6 +406,79 @@ class SensorAgent:
         )
 
 
+    # --- a target named in one view -------------------------------------------------------
+    def on_target(self, request: Request, msg: TargetNaming | TargetSearch) -> None:
+        """The target named here (answered with its template), or to be found here (answered
+        with where, or a Failure TARGET_NOT_FOUND); off Zenoh's thread, as a measurement."""
+        threading.Thread(target=self._on_target, args=(request, msg), name="target",
+                         daemon=True).start()
+
+    def _on_target(self, request: Request, msg: TargetNaming | TargetSearch) -> None:
+        try:
+            with self.lock:
+                held = self.side.contract
+                image = self.last_image
+            if msg.unit_id != self.io.id or held is None or held.contract_id != msg.contract_id:
+                self._refuse_target(request, msg, FailureCode.NOT_HELD,
+                                    f"contract {msg.contract_id} is not held by {self.io.id}")
+            elif image is None:
+                self._refuse_target(request, msg, FailureCode.NO_FRAME, "no frame seen yet")
+            elif isinstance(msg, TargetNaming):
+                self._name(request, msg, image)
+            else:
+                self._search(request, msg, image)
+        except Exception:
+            self.io.log.exception("target request failed")
+        finally:
+            request.close()
+
+    def _name(self, request: Request, msg: TargetNaming, image: np.ndarray) -> None:
+        named = Named(self.spec.id, msg.pixel, msg.box)
+        try:
+            patch = cut_patch(image, named, msg.margin_px)
+        except ValueError as e:
+            self._refuse_target(request, msg, FailureCode.TARGET_NOT_FOUND, str(e))
+            return
+        ok, png = cv2.imencode(".png", np.clip(patch.image, 0, 255).astype(np.uint8))
+        if not ok:
+            raise RuntimeError("PNG encoding failed")
+        with self.lock:
+            self.target_fixed, self.target_score = (float(msg.pixel[0]), float(msg.pixel[1])), 1.0
+        self.io.log.info("target named at (%.1f, %.1f)", *msg.pixel)
+        h, w = patch.image.shape
+        self.io.reply(request, TargetTemplate, unit_id=self.io.id, camera_id=self.spec.id,
+                      pixel=msg.pixel, box=msg.box, origin=patch.origin, width=w, height=h,
+                      png_b64=base64.b64encode(png.tobytes()).decode())
+
+    def _search(self, request: Request, msg: TargetSearch, image: np.ndarray) -> None:
+        t = msg.template
+        grey = cv2.imdecode(np.frombuffer(t.png, np.uint8), cv2.IMREAD_GRAYSCALE)
+        if grey is None or grey.shape != (t.height, t.width):
+            self._refuse_target(request, msg, FailureCode.TARGET_NOT_FOUND,
+                                "the template is no PNG of its stated size")
+            return
+        v = msg.volume
+        found: Found = find_from_patch(
+            Patch(grey.astype(np.float32), t.origin), Named(t.camera_id, t.pixel, t.box),
+            np.reshape(msg.named_fit, (3, 4)), image, np.reshape(msg.own_fit, (3, 4)),
+            (np.asarray(v.lo_mm), np.asarray(v.hi_mm)), v.normal)
+        if not found.ok:
+            self.io.log.warning("target named in %s not found: %s", t.camera_id, found.reason)
+            self._refuse_target(request, msg, FailureCode.TARGET_NOT_FOUND, found.reason)
+            return
+        with self.lock:
+            self.target_fixed, self.target_score = found.pixel, found.score
+        self.io.log.info("target named in %s found at (%.2f, %.2f), score %.2f, %.2f px off "
+                         "the epipolar line", t.camera_id, *found.pixel, found.score, found.line_px)
+        self.io.reply(request, TargetFound, contract_id=msg.contract_id, unit_id=self.io.id,
+                      camera_id=self.spec.id, pixel=found.pixel, score=float(np.clip(found.score, 0, 1)),
+                      line_px=abs(found.line_px))
+
+    def _refuse_target(self, request: Request, msg: TargetNaming | TargetSearch, code: FailureCode,
+                       why: str) -> None:
+        self.io.reply(request, Failure, contract_id=msg.contract_id, unit_id=self.io.id, code=code,
+                      reason=why)
+
     def _fail(self, query: Request, request: MeasureRequest, why: Unmeasured) -> None:
         self.io.reply(query, Failure, contract_id=request.contract_id, unit_id=self.io.id,
                       code=why.code, reason=why.reason)
@@ -387,12 +498,13 @@ def run_sensor(
     source: str | None = None,
     stall_s: float | None = None,
     markers: MarkerSpec | None = None,
+    named_target: bool = False,
 ) -> int:
     """Serve one camera until `stop` is set; with `tracking` the unit tracks in images from
     `source` (None: the camera spec's)."""
     with open_session(net) as session:
         io = AgentIO(session, net.keys, "sensor", unit_id)
-        agent = SensorAgent(io, spec, tracking, source, stall_s, markers)
+        agent = SensorAgent(io, spec, tracking, source, stall_s, markers, named_target)
         agent.start()
         try:
             stop.wait()

@@ -130,3 +130,10 @@ def apply_homography(H: np.ndarray, pixels: np.ndarray) -> np.ndarray:
     u = np.asarray(pixels, dtype=float)
     h = u @ H[:, :2].T + H[:, 2]
     return h[..., :2] / h[..., 2:3]
+
+
+def cropped(P: np.ndarray, origin: tuple[float, float]) -> np.ndarray:
+    """The projection of a crop of P's image whose top-left pixel is `origin`: pixels shift by
+    -origin, so P' = T P with T the translation (the same rays, the crop's own pixels)."""
+    T = np.array([[1.0, 0.0, -origin[0]], [0.0, 1.0, -origin[1]], [0.0, 0.0, 1.0]])
+    return T @ np.asarray(P, dtype=float)

@@ -65,6 +65,7 @@ from protocol.robot import (
     Truth,
 )
 from protocol.schemas import PUBLISHED, model_for_key, schema_for, schema_name
+from protocol.target import SearchVolume, TargetFound, TargetNaming, TargetSearch, TargetTemplate
 from protocol.telemetry import (
     Event,
     EventKind,
@@ -130,8 +131,13 @@ __all__ = [
     "ResetCommand",
     "ResetRefusal",
     "ResetResult",
+    "SearchVolume",
     "SensorFault",
     "Stamper",
+    "TargetFound",
+    "TargetNaming",
+    "TargetSearch",
+    "TargetTemplate",
     "TaskCode",
     "TaskControl",
     "TaskControlAck",

@@ -62,6 +62,8 @@ class FailureCode(StrEnum):
     """The unit's frame source delivers no frames any more."""
     SOURCE_ENDED = "source_ended"
     """The unit's frame source ended."""
+    TARGET_NOT_FOUND = "target_not_found"
+    """A target named in another view was not found along its epipolar line in this one."""
 
 
 class CallForProposals(Message):

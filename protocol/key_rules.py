@@ -80,6 +80,11 @@ RULES: dict[str, KeyRule] = {
                                own="replier"),
     "sensor_measure": KeyRule(_k("measure_request"), ("manager",), queried=True,
                               replies=_k("inform", "failure"), replier="sensor", own="replier"),
+    # A target named in one view: its template asked of that view's unit, and searched for by
+    # the others (the search carries the template: a few tens of kB).
+    "sensor_target": KeyRule(_k("target_naming", "target_search"), ("manager",), queried=True,
+                             replies=_k("target_template", "target_found", "failure"),
+                             replier="sensor", own="replier", max_per_s=50.0),
     "robot_move": KeyRule(_k("move_command"), ("manager",), queried=True,
                           replies=_k("move_result"), replier="sim"),
     "robot_insert": KeyRule(_k("insert_command"), ("manager",), queried=True,

@@ -20,6 +20,7 @@ LAYOUT: dict[str, str] = {
     "sensor_cfp": "sensor/{id}/cfp",
     "sensor_contract": "sensor/{id}/contract",
     "sensor_measure": "sensor/{id}/measure",
+    "sensor_target": "sensor/{id}/target",
     "robot_move": "robot/move",
     "robot_insert": "robot/insert",
     "robot_reset": "robot/reset",
@@ -125,6 +126,9 @@ class Keys:
 
     def sensor_measure(self, id: str) -> str:
         return self._fill("sensor_measure", id=id)
+
+    def sensor_target(self, id: str) -> str:
+        return self._fill("sensor_target", id=id)
 
     def robot_move(self) -> str:
         return self._fill("robot_move")

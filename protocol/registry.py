@@ -26,6 +26,7 @@ from protocol.robot import (
     ResetResult,
     Truth,
 )
+from protocol.target import TargetFound, TargetNaming, TargetSearch, TargetTemplate
 from protocol.telemetry import QueryLog, TaskControl, TaskControlAck, TaskResult, Telemetry
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
@@ -59,6 +60,10 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     FusionStep,
     TaskControl,
     TaskControlAck,
+    TargetNaming,
+    TargetTemplate,
+    TargetSearch,
+    TargetFound,
 )
 
 

@@ -103,6 +103,9 @@ class TaskCode(StrEnum):
     TOO_FEW_VIEWS = "too_few_views"
     """Fewer than two usable cameras: none staffed, or the servo had too few to fuse."""
     TOOL_NOT_FOUND = "tool_not_found"
+    TARGET_NOT_FOUND = "target_not_found"
+    """A target named in one view could not be given a template there, or was found in too few
+    other views to fuse (the reason names each view's failure)."""
     ROBOT_FAILED = "robot_failed"
     """A move was refused or not answered within its deadline."""
     DEADLINE = "deadline"

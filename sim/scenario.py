@@ -214,6 +214,69 @@ class TrackingSpec(_Model):
     min_noise_px: float = Field(0.3, ge=0, description="floor of the noise a unit reports")
 
 
+SURVEY_MM: tuple[Vec3, ...] = (
+    *((x, y, z) for z in (0.0, 100.0) for x in (-50.0, 50.0) for y in (-50.0, 50.0)),
+    (0.0, 0.0, 50.0),
+)
+"""The survey's tool positions about its start: a 100 mm cube's corners above the start and its
+centre (a pinhole fit takes eight or more spread in 3D; the wider, the better its epipolar
+lines: a 60 mm cube left them 4-5 px off the rendered views' target)."""
+
+
+class TargetHint(_Model):
+    """The target named in one view only (the paper's future work): a pixel of camera `camera`
+    (a square template of `half_px` around it) or a box (its pixels the template, its centre the
+    target). The other views' units are not told where: the manager makes the survey's known
+    moves, fits each view's pinhole projection to the tool's images, and they find the target
+    along the named pixel's epipolar line. Neither pixel nor box: each task names it (an
+    experiment names each run's true projection, as a user clicking it would)."""
+
+    camera: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+    pixel: tuple[float, float] | None = None
+    box: tuple[int, int, int, int] | None = None
+    half_px: int = Field(20, ge=2, le=128, description="half the side of a pixel's template")
+    survey_mm: tuple[Vec3, ...] = Field(
+        SURVEY_MM, min_length=8, description="tool positions about the start the survey visits")
+    search_lo_mm: Vec3 = Field(
+        (-400.0, -400.0, -450.0), description="the searched volume's low corner, from the tool "
+        "point's start (the fits' frame)")
+    search_hi_mm: Vec3 = (400.0, 400.0, 150.0)
+
+    @model_validator(mode="after")
+    def _one_form(self) -> TargetHint:
+        if self.pixel is not None and self.box is not None:
+            raise ValueError("name the target by a pixel or by a box, not both")
+        if self.box is not None:
+            x0, y0, x1, y1 = self.box
+            if not 5 <= x1 - x0 <= 512 or not 5 <= y1 - y0 <= 512:
+                raise ValueError(f"a target box takes 5 to 512 px a side, got {self.box}")
+        if any(a >= b for a, b in zip(self.search_lo_mm, self.search_hi_mm, strict=True)):
+            raise ValueError("search_lo_mm must be below search_hi_mm on every axis")
+        return self
+
+    @classmethod
+    def parse(cls, text: str) -> TargetHint:
+        """The command line's form: CAMERA:U,V (a pixel), CAMERA:X0,Y0,X1,Y1 (a box, x1 and y1
+        exclusive) or CAMERA alone (each task names it); ValueError saying what is wrong."""
+        camera, _, numbers = text.partition(":")
+        try:
+            values = [float(v) for v in numbers.split(",")] if numbers else []
+        except ValueError:
+            raise ValueError(f"{text!r}: give CAMERA:U,V or CAMERA:X0,Y0,X1,Y1") from None
+        if len(values) not in (0, 2, 4):
+            raise ValueError(f"{text!r}: give CAMERA:U,V or CAMERA:X0,Y0,X1,Y1")
+        try:
+            if len(values) == 4:
+                return cls(camera=camera, box=tuple(round(v) for v in values))
+            return cls(camera=camera, pixel=tuple(values) if values else None)
+        except ValidationError as e:
+            raise ValueError(f"{text!r}: {e.errors(include_url=False)[0]['msg']}") from None
+
+    def named(self) -> bool:
+        """Whether the hint says where (else each task must)."""
+        return self.pixel is not None or self.box is not None
+
+
 class RenderSpec(_Model):
     """The rendered world (backend pybullet): renderer, frame encoding, scene randomisation."""
 
@@ -249,6 +312,8 @@ class Scenario(_Model):
     insert_depth_mm: float = Field(80.0, gt=0)
     insert_force_n: float = Field(20.0, gt=0)
     reveal_move_mm: float = Field(30.0, gt=0, description="up-and-back move that shows the tool")
+    target_hint: TargetHint | None = Field(
+        None, description="the target named in one view only; the other units find it")
 
     def frames_for(self, phase: str) -> int:
         """Frames to average in a servo phase: the test moves may ask for more."""
@@ -286,6 +351,14 @@ def refusals(s: Scenario) -> list[tuple[str, str]]:
             field, why = fault
             out.append((f"cameras.{i}.{field}", f"camera {c.id}: {why} "
                         f"(eye_mm {list(c.eye_mm)}, look_at_mm {list(c.look_at_mm)}, up {list(c.up)})"))
+    if s.target_hint is not None:
+        ids = [c.id for c in s.cameras] or (s.random_views.ids() if s.random_views else [])
+        if s.target_hint.camera not in ids:
+            out.append(("target_hint.camera", f"no camera {s.target_hint.camera!r} to name the "
+                        f"target in (cameras: {', '.join(ids)})"))
+        if s.backend != "pybullet":
+            out.append(("target_hint", "a target named in one view is found by its template: "
+                        "it needs a rendered (pybullet) world"))
     seeing = [c.id for c in s.cameras if c.sees_target]
     if s.random_views is not None:  # every drawn view sees the target (sim.rigs checks it)
         seeing = s.random_views.ids()

@@ -19,17 +19,26 @@ import numpy as np
 from agents.cell.launcher import Cell, free_tcp_port
 from agents.cell.runner import CellOutcome, Watcher, run_cell, run_tasks, write_scenario
 from agents.cell.truth_ledger import TruthLedger
-from agents.cell.view_health import assess, recorded_steps, steps_by_task
+from agents.cell.view_health import (
+    assess,
+    named_target_errors,
+    projector,
+    recorded_steps,
+    steps_by_task,
+)
 from agents.manager_agent import TaskSetUp
 from netfusion.errors import ConfigError
 from protocol import EventKind, FusionStep, ProtocolError, TaskResult, TaskStart, Truth
 from protocol.codec import decode
 from recordings import RecordingError, read_records
 from sim.rigs import pose_of, with_drawn_views
-from sim.scenario import CameraSpec, Scenario, Vec3
+from sim.scenario import CameraSpec, Scenario, TargetHint, Vec3
 
 DEFAULT_JITTER_MM = 25.0
 DEFAULT_FOUND_MM = 2.0
+TARGET_FOUND_PX = 2.0
+"""A target named in one view counts as found in another where the unit's pixel lies within
+this of its true projection (a match elsewhere did not find it)."""
 _TASK_TOPICS = ("/task", "/fusion", "/result", "/truth")  # the manager's keys read back from a recording
 
 
@@ -107,11 +116,23 @@ def derive_scenario(scenario: Scenario, plan: RunPlan) -> Scenario:
     """The scenario of one run: its own name, seed, start and target, and its drawn cameras in
     place of `random_views` (what the run folder's scenario.yaml holds: the run repeats from it)."""
     placed = _placed(scenario, plan)
-    if scenario.random_views is None:
-        return placed
-    if not plan.cameras:
-        raise ConfigError("the scenario asks for random views but the run plan has no cameras")
-    return placed.model_copy(update={"cameras": plan.cameras, "random_views": None})
+    if scenario.random_views is not None:
+        if not plan.cameras:
+            raise ConfigError("the scenario asks for random views but the run plan has no cameras")
+        placed = placed.model_copy(update={"cameras": plan.cameras, "random_views": None})
+    return named_at_truth(placed)
+
+
+def named_at_truth(scenario: Scenario) -> Scenario:
+    """Where the scenario names the target in one view without saying where, the run names it
+    as a user clicking it would: at the true projection of its target (the hole centre)."""
+    hint = scenario.target_hint
+    if hint is None or hint.named():
+        return scenario
+    spec = next(c for c in scenario.cameras if c.id == hint.camera)
+    pixel = projector(scenario, spec)(np.asarray(scenario.target.position_mm, dtype=float)[None])[0]
+    named = hint.model_copy(update={"pixel": (float(pixel[0]), float(pixel[1]))})
+    return scenario.model_copy(update={"target_hint": named})
 
 
 @dataclass
@@ -220,6 +241,9 @@ class RunRecord:
     healthy_cancelled: list[str] = field(default_factory=list)
     """Cameras cancelled by the filter's innovation or motion test while ground truth judged
     them healthy (agents.cell.view_health): false alarms."""
+    target_errors_px: dict[str, float | None] = field(default_factory=dict)
+    """With the target named in one view: each other view's found pixel against the target's
+    true projection (px), None where its unit did not find it."""
     task_id: str = ""
     """The run's task in its recording (`read_task(recording, task_id)`): a shared cell's
     recording holds the tasks of all its runs."""
@@ -368,6 +392,15 @@ class Summary:
     claimed_beyond_3mm: int = 0
     """Runs whose criterion fired verified (claimed) while the tool was more than 3 mm from the
     goal: what the servo must never do."""
+    target_searches: int = 0
+    """With the target named in one view: (run, other view) cases of searching for it."""
+    targets_found: int = 0
+    """Those whose unit's pixel lies within TARGET_FOUND_PX of the true projection."""
+    runs_all_found: int = 0
+    """Runs in which every other view found it."""
+    target_median_px: float | None = None
+    """Median error of the found pixels against the true projection."""
+    target_max_px: float | None = None
 
 
 def _mean(values: Sequence[float | None]) -> float | None:
@@ -401,7 +434,25 @@ def summarise(records: Sequence[RunRecord], found_mm: float, total_wall_time_s: 
         beyond_3_sigma=sum(r.beyond_3_sigma for r in records),
         runs_with_healthy_cancelled=sum(bool(r.healthy_cancelled) for r in records),
         claimed_beyond_3mm=sum(r.verified and (r.final_distance_mm or 0.0) > 3.0 for r in records),
+        **_target_summary(records),
     )
+
+
+def _target_summary(records: Sequence[RunRecord]) -> dict[str, object]:
+    """How often the other views found a target named in one, and how precisely."""
+    def found(e: float | None) -> bool:
+        return e is not None and e <= TARGET_FOUND_PX
+
+    errors = [e for r in records for e in r.target_errors_px.values()]
+    hits = [e for e in errors if found(e)]
+    return {
+        "target_searches": len(errors),
+        "targets_found": len(hits),
+        "runs_all_found": sum(bool(r.target_errors_px) and all(map(found, r.target_errors_px.values()))
+                              for r in records),
+        "target_median_px": float(np.median(hits)) if hits else None,
+        "target_max_px": float(max(hits)) if hits else None,
+    }
 
 
 @dataclass
@@ -441,10 +492,11 @@ def rig_groups(plans: Sequence[RunPlan]) -> list[list[RunPlan]]:
     return groups
 
 
-def task_of(plan: RunPlan) -> TaskSetUp:
-    """The run as a task of a cell: its id, and the set-up the robot is reset to before it."""
+def task_of(plan: RunPlan, hint: TargetHint | None = None) -> TaskSetUp:
+    """The run as a task of a cell: its id, the set-up the robot is reset to before it, and
+    where its target is named in one view (`hint`, of its derived scenario) if it is."""
     return TaskSetUp(task_id=f"run{plan.index:03d}", seed=plan.seed, start_mm=plan.start_mm,
-                     target_mm=plan.target_mm)
+                     target_mm=plan.target_mm, target_hint=hint)
 
 
 def run_experiment(
@@ -485,6 +537,13 @@ def run_experiment(
         if judged:
             r.healthy_cancelled = healthy_cancelled(derive_scenario(scenario, plan), out, r.task_id,
                                                     steps_of)
+            if scenario.target_hint is not None and out.recording:
+                try:
+                    steps = steps_of(out.recording, r.task_id)
+                except RecordingError:
+                    steps = []
+                r.target_errors_px = named_target_errors(derive_scenario(scenario, plan), steps,
+                                                         scenario.target_hint.camera)
         return r
 
     if fresh_cells:
@@ -516,7 +575,8 @@ def run_experiment(
                     on_run(record_of(plan, out, truth, RecordedTask(), None,
                                      out_dir / f"run{plan.index:03d}", judged=False))
 
-            outs = run_tasks(cell, cell_dir, [task_of(p) for p in group], port=free_tcp_port(),
+            tasks_of = [task_of(p, derive_scenario(scenario, p).target_hint) for p in group]
+            outs = run_tasks(cell, cell_dir, tasks_of, port=free_tcp_port(),
                              root=f"nfx{uuid.uuid4().hex[:8]}", timeout_s=timeout_s, on_task=heard)
             recorded, error = _recorded(outs[0].recording)
             for i, (plan, out) in enumerate(zip(group, outs, strict=True)):

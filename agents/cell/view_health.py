@@ -9,7 +9,7 @@ model, with its distortion, for the rendered world; the pinhole model for the ki
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -89,6 +89,28 @@ def assess(scenario: Scenario, steps: Iterable[tuple[FusionStep, Truth]]) -> dic
             w[0], w[1], w[2] = w[0] + 1, max(w[1], tool_err), max(w[2], target_err)
     limits = {c.id: healthy_limit_px(scenario, c) for c in scenario.cameras}
     return {cam: ViewHealth(cam, int(n), t, g, limits[cam]) for cam, (n, t, g) in worst.items()}
+
+
+def named_target_errors(scenario: Scenario, steps: Sequence[tuple[FusionStep, Truth]],
+                        named: str) -> dict[str, float | None]:
+    """A target named in view `named` only: each other view's target point at the task's first
+    fusion step (the pixel its unit found along the epipolar line) against the target's true
+    projection (px); None for a view that brought no target to the fusion (not found, or not
+    contracted). Empty without a step that has a truth."""
+    if not steps:
+        return {}
+    step, truth = steps[0]
+    seen = {o.camera_id: o.target_px for o in step.observations}
+    out: dict[str, float | None] = {}
+    for spec in scenario.cameras:
+        if spec.id == named:
+            continue
+        if spec.id not in seen:
+            out[spec.id] = None
+            continue
+        true_px = projector(scenario, spec)(np.asarray(truth.target_mm, dtype=float)[None])[0]
+        out[spec.id] = float(np.linalg.norm(np.subtract(seen[spec.id], true_px)))
+    return out
 
 
 def steps_by_task(recording: str | Path) -> dict[str, list[tuple[FusionStep, Truth]]]:

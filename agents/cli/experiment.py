@@ -23,6 +23,7 @@ from netfusion.errors import ConfigError
 from sim.scenario import (
     Scenario,
     ScriptedFault,
+    TargetHint,
     load_scenario,
     parse_scenario,
     shipped_names,
@@ -88,6 +89,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "target (a fresh world under a new world id; the units drop what they tracked), one "
         "recording in the cell's folder marking every task by its run's id. Runs with drawn "
         "rigs (--views) get a cell each either way: a running cell's cameras are fixed",
+    )
+    parser.add_argument(
+        "--target-in", metavar="CAMERA[:U,V|:X0,Y0,X1,Y1]",
+        help="name the target in this camera only (a pixel or a box; the camera alone: each run "
+        "at its target's true projection, as a user clicking it would); the other units find it "
+        "along the epipolar line of the views' pinhole fits, learnt from a survey of known moves",
     )
     parser.add_argument("--timeout", type=float, metavar="S", help="give up a run after S seconds")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -168,6 +175,14 @@ def _table(exp) -> str:
         f"error in {s.beyond_3_sigma}; claimed (verified) while more than 3 mm from the goal in "
         f"{s.claimed_beyond_3mm}",
     ]
+    if s.target_searches:
+        from agents.cell.experiment import TARGET_FOUND_PX
+
+        lines.append(
+            f"target named in one view: found in {s.targets_found} of {s.target_searches} other "
+            f"views ({s.targets_found / s.target_searches:.1%}; within {TARGET_FOUND_PX:g} px of "
+            f"its true projection), by every other view in {s.runs_all_found} of {s.runs} runs; "
+            f"error median {_mm(s.target_median_px)} px, max {_mm(s.target_max_px)} px")
     for r in exp.records:
         for c in r.cancelled:
             lines.append(f"  run {r.index}: {c['unit']} cancelled at iteration {c['iteration']}: "
@@ -195,6 +210,16 @@ def _plot(exp, folder: Path) -> list[Path]:
     return written
 
 
+def with_target_hint(scenario: Scenario, text: str) -> Scenario:
+    """The scenario with its target named in one view (`TargetHint.parse`'s form), checked."""
+    try:
+        hint = TargetHint.parse(text)
+    except ValueError as e:
+        raise ConfigError(f"--target-in {e}") from None
+    return parse_scenario({**scenario.model_dump(mode="json"), "target_hint": hint.model_dump(mode="json")},
+                          f"--target-in {text}")
+
+
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -204,6 +229,8 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     if args.views is not None:
         scenario = with_random_views(scenario, parse_views(args.views))
+    if args.target_in:
+        scenario = with_target_hint(scenario, args.target_in)
     if args.fault:
         faults = scenario.faults + tuple(ScriptedFault.parse(f) for f in args.fault)
         scenario = parse_scenario({**scenario.model_dump(), "faults": faults}, "--fault")

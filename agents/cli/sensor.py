@@ -54,4 +54,5 @@ def run(args: argparse.Namespace) -> int:
         source=args.source,
         stall_s=args.stall_s,
         markers=scenario.markers,
+        named_target=scenario.target_hint is not None,
     )

@@ -57,6 +57,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "per role and per sensor unit, deny-by-default access control); other verbs join the "
         "cell with --zenoh-config RUN/profile/ROLE.json5",
     )
+    parser.add_argument(
+        "--target-in", metavar="CAMERA[:U,V|:X0,Y0,X1,Y1]",
+        help="name the target in this camera only, by a pixel or a box (the camera alone: at the "
+        "target's true projection); the other units find it along the epipolar line of the "
+        "views' pinhole fits, which a survey of known moves teaches",
+    )
     parser.add_argument("--live", action="store_true",
                         help="also start `netfusion view`: watch the cell in Foxglove while it runs")
     parser.add_argument("--live-port", type=int, default=8765, metavar="PORT",
@@ -65,6 +71,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
+    if args.target_in:
+        from agents.cell.experiment import named_at_truth
+        from agents.cli.experiment import with_target_hint
+
+        scenario = named_at_truth(with_target_hint(scenario, args.target_in))
     if args.cameras == "http" and scenario.backend != "pybullet":
         raise ConfigError(f"--cameras http: scenario {scenario.name!r} renders no pictures "
                           f"(backend {scenario.backend}); use a pybullet one")

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from netfusion.epipolar import (
+    cropped,
     epipolar_line,
     fundamental,
     line_distance,
@@ -128,3 +129,52 @@ def find_in_view(first: np.ndarray, named: Named, P1: np.ndarray, other: np.ndar
     pixel = origin + np.array([px + dx, py + dy])
     line = epipolar_line(fundamental(P1, P2), np.asarray(named.pixel))
     return Found((float(pixel[0]), float(pixel[1])), score, line_distance(line, pixel), True)
+
+
+TEMPLATE_MARGIN = 1.0
+"""The patch sent from the named view: the box widened by this share of its size on every
+side, since the box warped into another view samples a little around it."""
+
+
+@dataclass(frozen=True)
+class Patch:
+    """A grey patch of the named view, its top-left pixel `origin` in that view."""
+
+    image: np.ndarray
+    origin: tuple[int, int]
+
+
+MAX_PATCH_PX = 512
+"""Longest side of a patch sent (protocol.target.MAX_TEMPLATE_PX)."""
+
+
+def margin_px(box: tuple[int, int, int, int], share: float = TEMPLATE_MARGIN) -> int:
+    """Pixels around a box that its patch carries (a patch at most MAX_PATCH_PX a side)."""
+    side = max(box[2] - box[0], box[3] - box[1])
+    return max(0, min(int(np.ceil(share * side)), (MAX_PATCH_PX - side) // 2, 256))
+
+
+def cut_patch(image: np.ndarray, named: Named, margin: int) -> Patch:
+    """The grey patch around `named`'s box, `margin` px more on each side, cut to the image;
+    ValueError where the box is not wholly inside it."""
+    g = _grey(image)
+    h, w = g.shape
+    x0, y0, x1, y1 = named.box
+    if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+        raise ValueError(f"the target box {named.box} is not inside the {w}x{h} view")
+    a, b = max(x0 - margin, 0), max(y0 - margin, 0)
+    c, d = min(x1 + margin, w), min(y1 + margin, h)
+    return Patch(np.ascontiguousarray(g[b:d, a:c]), (a, b))
+
+
+def find_from_patch(patch: Patch, named: Named, P1: np.ndarray, other: np.ndarray,
+                    P2: np.ndarray, box_mm: tuple[np.ndarray, np.ndarray],
+                    normal: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> Found:
+    """`find_in_view` with only a patch of the named view: the patch is a view of its own whose
+    projection is P1 shifted by the patch's origin (`netfusion.epipolar.cropped`); warps that
+    leave it skip their candidate, as they would leave the whole view."""
+    ox, oy = patch.origin
+    x0, y0, x1, y1 = named.box
+    local = Named(named.camera, (named.pixel[0] - ox, named.pixel[1] - oy),
+                  (x0 - ox, y0 - oy, x1 - ox, y1 - oy))
+    return find_in_view(patch.image, local, cropped(P1, patch.origin), other, P2, box_mm, normal)
