@@ -23,6 +23,9 @@ Projection = Annotated[tuple[float, ...], Field(min_length=12, max_length=12)]
 
 MAX_TEMPLATE_PX = 512
 """Longest side of a template patch: a named box is a part of one view, not the view."""
+MAX_TEMPLATE_B64 = 2 * MAX_TEMPLATE_PX * MAX_TEMPLATE_PX
+"""Characters of a template's PNG in base64: the largest grey patch of pure noise (its PNG a
+little over its 256 kB of pixels, 4/3 of that in base64) fits with room."""
 
 
 def _box_ok(box: Box) -> Box:
@@ -62,7 +65,7 @@ class TargetTemplate(Message):
     origin: tuple[int, int]
     width: Annotated[int, Field(ge=5, le=MAX_TEMPLATE_PX)]
     height: Annotated[int, Field(ge=5, le=MAX_TEMPLATE_PX)]
-    png_b64: Annotated[str, Field(max_length=4 * MAX_TEMPLATE_PX * MAX_TEMPLATE_PX)]
+    png_b64: Annotated[str, Field(max_length=MAX_TEMPLATE_B64)]
 
     @field_validator("png_b64")
     @classmethod

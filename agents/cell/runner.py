@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import yaml
 import zenoh
+from pydantic import TypeAdapter
 
 from agents.cell.launcher import Cell, Processes, free_tcp_port, port_in_use
 from agents.cell.truth_ledger import TruthLedger
@@ -269,7 +270,8 @@ def run_tasks(
     with _StandingCell(scenario, run_dir, port=port, root=root, record=True,
                        watch=(watchers.sample, watchers.presence, watchers.alive)) as cell:
         task_file = run_dir / "tasks.json"
-        task_file.write_text(json.dumps([asdict(t) for t in tasks], indent=2), encoding="utf-8")
+        # The manager reads it back with the same adapter (a task may carry a target hint).
+        task_file.write_bytes(TypeAdapter(list[TaskSetUp]).dump_json(list(tasks), indent=2))
         # The manager's first word is a reset: the robot must be there to take it.
         _await(cell.watch[2], cell.cell.net.keys.alive("sim", "sim"), cell.limit(timeout_s))
         cell.start_manager(["--scenario", cell.scenario_file, "--tasks", str(task_file)])

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from agents.vision.target_select import Named, find_in_view
+from agents.vision.target_select import Named, cut_patch, find_from_patch, find_in_view, margin_px
 from netfusion.projective import fit_projective
 
 
@@ -49,10 +49,15 @@ def test_the_hole_named_in_one_view_is_found_in_the_others() -> None:
         truth = {cam: project_mm(backend.cameras[cam], hole)[0] for cam in backend.camera_ids}
         box = (np.array([0.0, -600.0, -200.0]), np.array([1000.0, 600.0, 800.0]))
         named = Named.at_pixel("cam0", tuple(truth["cam0"]))
+        # What the cell sends: the named view's patch around the box, not the whole view.
+        patch = cut_patch(images["cam0"], named, margin_px(named.box))
+        assert patch.image.shape == (123, 123)
         for other in ("cam1", "cam2"):
             found = find_in_view(images["cam0"], named, fits["cam0"], images[other], fits[other], box)
             assert found.ok, found.reason
             assert np.linalg.norm(np.subtract(found.pixel, truth[other])) < 1.0, other
             assert abs(found.line_px) < 2.0
+            from_patch = find_from_patch(patch, named, fits["cam0"], images[other], fits[other], box)
+            assert from_patch.ok and np.allclose(from_patch.pixel, found.pixel, atol=1e-6), other
     finally:
         backend.close()
