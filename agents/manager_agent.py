@@ -404,18 +404,19 @@ class ManagerAgent:
         return None
 
     def _survey(self, hint: TargetHint) -> tuple[dict, str | None]:
-        """The survey's known moves, each view's tool image measured at every stop; each view's
+        """The survey's known moves, each view's tool image measured after every one; each view's
         pinhole fit to them (netfusion.survey), and the robot's error where a move failed."""
         samples: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
         at = np.zeros(3)
         frames = self.scenario.frames_for("test")
-        for d in [None, *survey_moves(hint.survey_mm)]:
-            if d is not None:
-                result = self._move(Move(displacement_mm=tuple(map(float, d)), kind="test", iteration=0))
-                if isinstance(result, str):
-                    return {}, result
-                self.settled_ns = result.settled_ns
-                at = at + np.asarray(result.executed_mm, dtype=float)
+        # Measured after each move, the start last (its return): a tool found by its motion
+        # is not known before the first.
+        for d in survey_moves(hint.survey_mm):
+            result = self._move(Move(displacement_mm=tuple(map(float, d)), kind="test", iteration=0))
+            if isinstance(result, str):
+                return {}, result
+            self.settled_ns = result.settled_ns
+            at = at + np.asarray(result.executed_mm, dtype=float)
             for cam, tool in self._measure_tools(frames).items():
                 samples.setdefault(cam, []).append((at.copy(), np.asarray(tool, dtype=float)))
         c = self.scenario.servo

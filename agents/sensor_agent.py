@@ -252,6 +252,13 @@ class SensorAgent:
                 )
             )
 
+    def _with_target(self, frames: list[Seen]) -> list[Seen]:
+        """Frames with a target named or found since they were tracked given it: it stands
+        still, and the frames of the search itself must not count as lost targets."""
+        with self.lock:
+            fixed = self.target_fixed if self.named_target else None
+        return frames if fixed is None else [replace(f, target_px=fixed) for f in frames]
+
     def _awaiting_target(self) -> bool:
         """A unit of a target named in one view that has not been given it yet."""
         with self.lock:
@@ -358,7 +365,7 @@ class SensorAgent:
 
     def _answer(self, query: Request, request: MeasureRequest) -> None:
         wait_s = 0.8 * request.timeout_ms / 1000.0
-        frames = self.frames.wait_newer(request.newer_than_ns, request.frames, wait_s)
+        frames = self._with_target(self.frames.wait_newer(request.newer_than_ns, request.frames, wait_s))
         # Before the target is named or found, the tool alone (the manager's survey learns the
         # views' pinhole fits from it).
         result: Measurement | Unmeasured = measure(frames, want=request.frames,
