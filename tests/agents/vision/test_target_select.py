@@ -59,5 +59,9 @@ def test_the_hole_named_in_one_view_is_found_in_the_others() -> None:
             assert abs(found.line_px) < 2.0
             from_patch = find_from_patch(patch, named, fits["cam0"], images[other], fits[other], box)
             assert from_patch.ok and np.allclose(from_patch.pixel, found.pixel, atol=1e-6), other
+        # A volume the ray misses: not found, and said why (the unit's TARGET_NOT_FOUND).
+        far = (np.array([5000.0, 5000.0, 5000.0]), np.array([5100.0, 5100.0, 5100.0]))
+        missed = find_from_patch(patch, named, fits["cam0"], images["cam1"], fits["cam1"], far)
+        assert not missed.ok and "misses" in missed.reason
     finally:
         backend.close()
