@@ -72,6 +72,7 @@ MAX_REVEALS = 3  # moves that show the tool to units that have not found it
 RESULT_WAIT_S = 10.0  # how long the result waits for a subscriber (a router coming back)
 MAX_PRESENCE = 4096  # queued joins and leaves (taken every loop); more is a flood of tokens
 RESET_RETRY_S = 0.1  # between reset queries nobody answered (a sim still starting)
+SURVEY_ATTEMPTS = 2  # measurements at a survey stop for a view that missed the tool
 SEARCH_TIMEOUT_S = 10.0  # for a unit's sweep along the epipolar line (a few hundred template matches)
 MOVE_ATTEMPT_S = 2.0  # a move query unanswered this long is asked again (same id: never moved twice)
 
@@ -427,26 +428,26 @@ class ManagerAgent:
         return fits, None
 
     def _measure_tools(self, frames: int) -> dict[str, tuple[float, float]]:
-        """The active contractors' tool images (camera -> px) for the survey; a failure is
-        counted like any other, a missing target is not one yet."""
-        active = self._active()
+        """The active contractors' tool images (camera -> px) at a survey stop, asked again once
+        of those that missed it. A miss is not counted as a failure: a tool found by its motion
+        is seen by few recent frames at first, and a view that misses too many stops gets no
+        pinhole fit, so no search, and its contract ends there."""
+        out: dict[str, tuple[float, float]] = {}
         timeout_ms = self.terms.measure_timeout_ms
-        requests = [(self.io.keys.sensor_measure(unit), self.io.make(
-            MeasureRequest, contract_id=contract, unit_id=unit, newer_than_ns=self.settled_ns,
-            frames=frames, timeout_ms=timeout_ms)) for unit, (contract, _) in active.items()]
-        answers = self.io.ask_many(requests, (Inform, Failure), timeout_s=timeout_ms / 1000, topic="measure")
-        out = {}
-        for (unit, (_, camera)), got in zip(active.items(), answers, strict=True):
-            inform = next((m for _, m in got if isinstance(m, Inform)), None)
-            if inform is not None:
-                out[camera] = inform.tool_px
-                self.apply(self.book.on_measure_ok(unit))
-                continue
-            failure = next((m for _, m in got if isinstance(m, Failure)), None)
-            code = None if failure is None else failure.code
-            if code is not FailureCode.TOOL_UNKNOWN:  # the survey's own moves show the tool
-                why = f"no reply in {timeout_ms} ms" if failure is None else failure.reason
-                self.apply(self.book.on_measure_failure(unit, why, steady_ns(), code))
+        for _ in range(SURVEY_ATTEMPTS):
+            ask = {u: cc for u, cc in self._active().items() if cc[1] not in out}
+            if not ask:
+                break
+            requests = [(self.io.keys.sensor_measure(unit), self.io.make(
+                MeasureRequest, contract_id=contract, unit_id=unit, newer_than_ns=self.settled_ns,
+                frames=frames, timeout_ms=timeout_ms)) for unit, (contract, _) in ask.items()]
+            answers = self.io.ask_many(requests, (Inform, Failure), timeout_s=timeout_ms / 1000,
+                                       topic="measure")
+            for (unit, (_, camera)), got in zip(ask.items(), answers, strict=True):
+                inform = next((m for _, m in got if isinstance(m, Inform)), None)
+                if inform is not None:
+                    out[camera] = inform.tool_px
+                    self.apply(self.book.on_measure_ok(unit))
         return out
 
     def _reveal_tool(self) -> str | None:
