@@ -72,7 +72,8 @@ MAX_REVEALS = 3  # moves that show the tool to units that have not found it
 RESULT_WAIT_S = 10.0  # how long the result waits for a subscriber (a router coming back)
 MAX_PRESENCE = 4096  # queued joins and leaves (taken every loop); more is a flood of tokens
 RESET_RETRY_S = 0.1  # between reset queries nobody answered (a sim still starting)
-SURVEY_ATTEMPTS = 2  # measurements at a survey stop for a view that missed the tool
+SURVEY_ATTEMPTS = 3  # measurements at a survey stop for a view that missed the tool
+SURVEY_RETRY_S = 0.3  # between them: a unit judges whether it sees the tool by its recent frames
 SEARCH_TIMEOUT_S = 10.0  # for a unit's sweep along the epipolar line (a few hundred template matches)
 MOVE_ATTEMPT_S = 2.0  # a move query unanswered this long is asked again (same id: never moved twice)
 
@@ -410,8 +411,15 @@ class ManagerAgent:
         samples: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
         at = np.zeros(3)
         frames = self.scenario.frames_for("test")
-        # Measured after each move, the start last (its return): a tool found by its motion
-        # is not known before the first.
+        # Every view must know the tool before the survey: one found by its motion is shown it
+        # by the reveal moves, as in the servo. The start is then a sample, as is every stop.
+        tools = self._measure_tools(frames)
+        while len(tools) < len(self._active()) and self.reveals < MAX_REVEALS:
+            if (error := self._reveal_tool(tools_only=True)) is not None:
+                return {}, error
+            tools = self._measure_tools(frames)
+        for cam, tool in tools.items():
+            samples.setdefault(cam, []).append((at.copy(), np.asarray(tool, dtype=float)))
         for d in survey_moves(hint.survey_mm):
             result = self._move(Move(displacement_mm=tuple(map(float, d)), kind="test", iteration=0))
             if isinstance(result, str):
@@ -434,9 +442,11 @@ class ManagerAgent:
         pinhole fit, so no search, and its contract ends there."""
         out: dict[str, tuple[float, float]] = {}
         timeout_ms = self.terms.measure_timeout_ms
-        for _ in range(SURVEY_ATTEMPTS):
+        for attempt in range(SURVEY_ATTEMPTS):
             ask = {u: cc for u, cc in self._active().items() if cc[1] not in out}
             if not ask:
+                break
+            if attempt > 0 and self.stop.wait(SURVEY_RETRY_S):  # newer frames judge it anew
                 break
             requests = [(self.io.keys.sensor_measure(unit), self.io.make(
                 MeasureRequest, contract_id=contract, unit_id=unit, newer_than_ns=self.settled_ns,
@@ -450,8 +460,9 @@ class ManagerAgent:
                     self.apply(self.book.on_measure_ok(unit))
         return out
 
-    def _reveal_tool(self) -> str | None:
-        """Move the tool up and back so that units find it from its motion; an error or None."""
+    def _reveal_tool(self, tools_only: bool = False) -> str | None:
+        """Move the tool up and back so that units find it from its motion; an error or None.
+        `tools_only`: before a target named in one view is found (the survey's measurements)."""
         self.reveals += 1
         self._event(EventKind.FAULT, None, "units have not found the tool: moving it to show it")
         h = self.scenario.reveal_move_mm
@@ -465,7 +476,10 @@ class ManagerAgent:
                 # Each unit must track a frame of the raised tool before it comes back: a unit
                 # busy with an older frame keeps only the newest, and the tool back where it
                 # was shows no motion at all. A measurement waits for a frame newer than the move.
-                self._measure(1)
+                if tools_only:
+                    self._measure_tools(1)
+                else:
+                    self._measure(1)
         return None
 
     def _fuse(self, observations: dict[str, Observation]) -> Move | Done:
