@@ -71,6 +71,7 @@ from sim.scenario import CameraSpec, MarkerSpec, TrackingSpec
 MIN_NOISE_SAMPLES = 10  # frames before the unit reports its noise (the fusion's R follows it)
 RECENT = 10  # frames that judge whether the unit sees tool and target now
 MAX_JOBS = 32  # queued measurement requests; a manager asks one per contract at a time
+TARGET_FRAME_WAIT_S = 2.0  # for a first frame to cut a template from or search in
 JUDGE_S = 0.25  # a silent source is judged again this often, so bids follow its health
 
 
@@ -99,7 +100,8 @@ class SensorAgent:
         self.lock = threading.Lock()
         self.jobs: DropOldest[tuple[Request, MeasureRequest]] = DropOldest(MAX_JOBS)
         self.worker = threading.Thread(target=self._work, name="measure", daemon=True)
-        self.tracker = None if tracking is None else view_tracker(tracking, markers)
+        self.tracker = None if tracking is None else view_tracker(
+            tracking, markers, track_target=not named_target)
         self.bad_frames = 0
         self.world_id: str | None = None  # of the last frame: a new one means a reset scene
         self.resets = 0
@@ -168,7 +170,8 @@ class SensorAgent:
             self.frames.clear()  # in place: a measurement waiting on it gets the new world's
             self.noise = PositionNoise()
             if self.tracking is not None:
-                self.tracker = view_tracker(self.tracking, self.markers)
+                self.tracker = view_tracker(self.tracking, self.markers,
+                                            track_target=not self.named_target)
             with self.lock:  # a named target is of the old scene: the next task names it anew
                 self.target_fixed, self.target_score, self.last_image = None, 1.0, None
             self.io.log.info("world %s: tracking starts afresh", world_id)
@@ -422,6 +425,8 @@ class SensorAgent:
 
     def _on_target(self, request: Request, msg: TargetNaming | TargetSearch) -> None:
         try:
+            # A task just reset its world: the unit's first frame of it may be on its way.
+            self.frames.wait_newer(0, 1, TARGET_FRAME_WAIT_S)
             with self.lock:
                 held = self.side.contract
                 image = self.last_image

@@ -67,6 +67,8 @@ class TrackCode(StrEnum):
     NO_CONTRAST = "no_contrast"
     NO_COLOUR = "no_colour"
     QUALITY_DROP = "quality_drop"
+    NOT_TRACKED = "not_tracked"
+    """The object is not this tracker's to find (a target named in one view only)."""
     """Found, but far less of it than at first (occlusion): LOST rather than trusted."""
 
 

@@ -220,8 +220,18 @@ class PointTracker(Protocol):
     def update(self, image: np.ndarray, predicted: tuple[float, float] | None) -> Track: ...
 
 
-def view_tracker(tracking: TrackingSpec, markers: MarkerSpec | None = None) -> ViewTracker:
-    """The view tracker a scenario's tracking asks for: colour and motion, or markers."""
+class Untracked:
+    """A target named in one view only: no unit tracks it by colour or marker; the named
+    pixel, or the one found along the epipolar line, stands in for it."""
+
+    def update(self, image: np.ndarray, predicted: tuple[float, float] | None) -> Track:
+        return Track.lost(TrackCode.NOT_TRACKED, "the target is named, not tracked")
+
+
+def view_tracker(tracking: TrackingSpec, markers: MarkerSpec | None = None, *,
+                 track_target: bool = True) -> ViewTracker:
+    """The view tracker a scenario's tracking asks for: colour and motion, or markers; with
+    `track_target` False the target is not tracked at all (`Untracked`)."""
     from agents.vision.fiducial import FiducialTracker  # OpenCV's aruco, only where asked
 
     def marker(kind: str, which: str) -> FiducialTracker | None:
@@ -232,7 +242,7 @@ def view_tracker(tracking: TrackingSpec, markers: MarkerSpec | None = None) -> V
         return FiducialTracker(markers.dictionary, getattr(markers, f"{which}_id"), tracking.window_px)
 
     return ViewTracker(colour_spec(tracking.target_colour), tracking.window_px,
-                       target_tracker=marker(tracking.target, "target"),
+                       target_tracker=marker(tracking.target, "target") if track_target else Untracked(),
                        tool_tracker=marker(tracking.tool, "tool"))
 
 

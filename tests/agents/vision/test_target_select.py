@@ -65,3 +65,16 @@ def test_the_hole_named_in_one_view_is_found_in_the_others() -> None:
         assert not missed.ok and "misses" in missed.reason
     finally:
         backend.close()
+
+
+def test_a_unit_of_a_named_target_does_not_track_it() -> None:
+    """Even where the scenario's colour is in the picture: the named pixel stands in for it."""
+    from agents.vision.tracking import TrackCode
+    from agents.vision.view_tracker import view_tracker
+    from sim.scenario import TrackingSpec
+
+    image = np.zeros((120, 160, 3), np.uint8)
+    cv2.circle(image, (80, 60), 12, (0, 220, 255), -1)  # a yellow rim's colour (BGR)
+    assert view_tracker(TrackingSpec()).update(image).target.ok
+    untracked = view_tracker(TrackingSpec(), track_target=False).update(image).target
+    assert not untracked.ok and untracked.code is TrackCode.NOT_TRACKED
