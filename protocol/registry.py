@@ -28,6 +28,7 @@ from protocol.robot import (
     TakeOverResult,
     Truth,
 )
+from protocol.target import TargetFound, TargetNaming, TargetSearch, TargetTemplate
 from protocol.telemetry import QueryLog, TaskControl, TaskControlAck, TaskResult, Telemetry
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
@@ -63,6 +64,10 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     FusionStep,
     TaskControl,
     TaskControlAck,
+    TargetNaming,
+    TargetTemplate,
+    TargetSearch,
+    TargetFound,
 )
 
 

@@ -35,13 +35,19 @@ def world(request: pytest.FixtureRequest) -> Iterator[World]:
 
 
 class Clock:
-    """Command times far enough apart for the rate limit, unless asked otherwise."""
+    """Command times far enough apart for the rate limit, unless asked otherwise. The rendered
+    world counts the period from the end of a move, adding what the move took in real time, so
+    the default step adds the real time since the last command too: on a loaded machine a
+    rendered move can take longer than a period."""
 
     def __init__(self) -> None:
         self.now_s = 1000.0
+        self._last = time.perf_counter()
 
-    def later(self, by_s: float = 2 * PERIOD_S) -> float:
-        self.now_s += by_s
+    def later(self, by_s: float | None = None) -> float:
+        real = time.perf_counter()
+        self.now_s += (2 * PERIOD_S + real - self._last) if by_s is None else by_s
+        self._last = real
         return self.now_s
 
 
