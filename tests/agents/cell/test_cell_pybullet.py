@@ -51,6 +51,10 @@ def test_pybullet_cell_inserts_the_peg_and_its_recording_replays(tmp_path: Path,
                    timeout_s=120.0)
     assert out.success, out.reason
     assert out.code == TaskCode.INSERTED, (out.code, out.reason)
+    # Units that find the tool by its motion track it within frames of the reveal: none of
+    # them loses its contract for it (before, all three did in every fresh cell).
+    cancelled = [e for e in out.events if e.get("kind") == "cancel"]
+    assert not cancelled, cancelled
     assert out.recording is not None
     schemas = _schemas(out.recording)
     images = schemas.get("foxglove.CompressedImage", set())
