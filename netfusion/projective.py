@@ -10,8 +10,8 @@ camera, from the task's own moves, and says how well it knows what it projects.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -33,10 +33,10 @@ class ProjectiveModel:
     rms_px: float
     samples: int
 
-    @property
+    @cached_property
     def matrix(self) -> np.ndarray:
         """P, scaled so its third row's direction part is a unit vector."""
-        P = np.linalg.solve(self.U, self.P_n @ self.T)
+        P = self._unscaled
         return P / np.linalg.norm(P[2, :3])
 
     def project(self, points_mm: np.ndarray) -> np.ndarray:
@@ -44,11 +44,12 @@ class ProjectiveModel:
 
     def difference_cov(self, a_mm: np.ndarray, b_mm: np.ndarray) -> np.ndarray:
         """Covariance (2 x 2, px^2) of the image of b minus the image of a, from the fit's."""
-        return self._image_cov(lambda P: _project(P, b_mm) - _project(P, a_mm))
+        P = self._unscaled
+        return self._image_cov(_image_jacobian(P, b_mm) - _image_jacobian(P, a_mm))
 
     def point_cov(self, x_mm: np.ndarray) -> np.ndarray:
         """Covariance (2 x 2, px^2) of the image of the point x, from the fit's."""
-        return self._image_cov(lambda P: _project(P, x_mm))
+        return self._image_cov(_image_jacobian(self._unscaled, x_mm))
 
     def point_jacobian(self, x_mm: np.ndarray) -> np.ndarray:
         """d(image)/dx (2 x 3, px per mm) at the point x."""
@@ -56,14 +57,32 @@ class ProjectiveModel:
         h = P[:, :3] @ np.asarray(x_mm, dtype=float) + P[:, 3]
         return (P[:2, :3] - np.outer(h[:2] / h[2], P[2, :3])) / h[2]
 
-    def _image_cov(self, image: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
-        """Covariance of image(P) through the fit's parameter covariance (central differences)."""
-        def of(p_n: np.ndarray) -> np.ndarray:
-            return image(np.linalg.solve(self.U, p_n.reshape(3, 4) @ self.T))
+    @cached_property
+    def _unscaled(self) -> np.ndarray:
+        """P = U^-1 P_n T as the fit gives it (an image does not depend on P's scale)."""
+        return np.linalg.solve(self.U, self.P_n @ self.T)
 
-        p, eps = self.P_n.ravel(), 1e-7
-        J = np.stack([(of(p + eps * e) - of(p - eps * e)) / (2 * eps) for e in np.eye(12)], axis=1)
+    @cached_property
+    def _of_fit(self) -> np.ndarray:
+        """d vec(P) / d vec(P_n) (12 x 12, row-major vec): P = U^-1 P_n T is linear in P_n."""
+        return np.kron(np.linalg.inv(self.U), self.T.T)
+
+    def _image_cov(self, jacobian_P: np.ndarray) -> np.ndarray:
+        """Covariance of an image through the fit's parameter covariance, by its Jacobian in P
+        (2 x 12, row-major) chained to P_n (first order, exact derivatives)."""
+        J = jacobian_P @ self._of_fit
         return J @ self.cov @ J.T
+
+
+def _image_jacobian(P: np.ndarray, x_mm: np.ndarray) -> np.ndarray:
+    """d(image of x)/d vec(P) (2 x 12, row-major vec) for u = (h0, h1) / h2, h = P [x; 1]."""
+    xh = np.append(np.asarray(x_mm, dtype=float), 1.0)
+    h = P @ xh
+    J = np.zeros((2, 12))
+    J[0, 0:4] = xh / h[2]
+    J[1, 4:8] = xh / h[2]
+    J[:, 8:12] = -np.outer(h[:2] / h[2], xh) / h[2]
+    return J
 
 
 def _project(P: np.ndarray, points_mm: np.ndarray) -> np.ndarray:

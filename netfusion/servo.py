@@ -51,7 +51,9 @@ off; tool samples thinned by spread, not age; the innovation test allows for the
 offset's perspective error.
 4: a view's pinhole fit counts only where it explains its tool samples within the view's noise.
 5: a set of test moves at the goal is made again only where the last one cut the goal's stated
-error by `goal_retest_gain`."""
+error by `goal_retest_gain`; where the goal's error keeps the claim off, the filter need only be
+within `filter_share` of it; the pinhole fits' image covariances by exact derivatives, not
+central differences (they agree to 1e-9 relative)."""
 
 class ServoConfig(BaseModel):
     """Everything the servo needs; defaults follow the paper, with netfusion's estimator."""
