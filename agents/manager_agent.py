@@ -19,6 +19,7 @@ from pydantic import TypeAdapter, ValidationError
 from agents.contract_net.common import derive_id, retender_wait_ms
 from agents.contract_net.evaluator import KnownFirst
 from agents.contract_net.initiator import ContractBook, ContractStatus, Step, TenderTerms
+from agents.history import ask_history
 from agents.io.bounded import DropOldest, LatestByKey, worth_logging
 from agents.io.clock import steady_ns
 from agents.io.runtime import AgentIO
@@ -36,6 +37,7 @@ from protocol import (
     Failure,
     FailureCode,
     FusionStep,
+    HistoryRequest,
     Inform,
     InsertCommand,
     InsertResult,
@@ -53,6 +55,7 @@ from protocol import (
     TaskCode,
     TaskControl,
     TaskControlAck,
+    TaskHistory,
     TaskResult,
     TaskStart,
     Telemetry,
@@ -60,7 +63,7 @@ from protocol import (
 from protocol.base import ProtocolError
 from protocol.keys import check_id
 from protocol.telemetry import MAX_RESULT_EVENTS, MAX_TELEMETRY_EVENTS
-from recordings.follow import step_record
+from recordings.follow import History, step_record
 from sim.scenario import Scenario
 
 MIN_CONTRACTORS = 2  # the fusion equation needs two views
@@ -184,6 +187,15 @@ class ManagerAgent:
         )
         self.io.declare(self.io.session.liveliness().declare_token(k.alive("manager", self.io.id)))
         self.io.serve(k.manager_control(self.io.id), TaskControl, self._on_control)
+        # The task so far, for whoever joins it late: kept from what this manager published, as
+        # it was heard (its own samples come back to it).
+        self.history = History()
+        self.io.subscribe(k.manager_task(self.io.id), TaskStart, self.history.take)
+        self.io.subscribe(k.manager_fusion(self.io.id), FusionStep, self.history.take)
+        self.io.serve(k.manager_history(self.io.id), HistoryRequest, self._on_history)
+
+    def _on_history(self, request, msg: HistoryRequest) -> None:
+        self.io.reply(request, TaskHistory, manager_id=self.io.id, **self.history.page(msg.from_step))
 
     def _on_control(self, request, msg: TaskControl) -> None:
         (self.paused.set if msg.action == "pause" else self.paused.clear)()
@@ -699,12 +711,17 @@ class ManagerAgent:
             k.alive("manager", active_id), on_active, history=True))
         self.start()  # announced only once it hears everything it follows
         follower = Follower(active_id)
+        follower.behind = 0  # started mid-task, maybe: ask for the task so far at once
         self.io.log.info("standby for manager %s", active_id)
         while not self.stop.is_set():
             got_lost = lost.wait(0.01)
             for msg in heard.drain():
                 follower.take(msg)
             if not got_lost:
+                if follower.behind is not None:  # a step it cannot follow: catch up
+                    follower.behind, history = None, ask_history(self.io, active_id)
+                    why = history if isinstance(history, str) else follower.catch_up(*history)
+                    self.io.log.info("catching up with manager %s: %s", active_id, why or "in step")
                 continue
             # The dead manager's last samples may still be on their way behind its token.
             self.stop.wait(STANDBY_GRACE_S)

@@ -6,10 +6,14 @@ When the active manager's liveliness goes, the standby claims the task's next te
 robot (`TakeOver`), which from then on refuses the older term, and learns which moves ran
 after the last step it heard; `resume` turns that into what to do so that no move is lost nor
 made twice, and no test move is made again.
+
+A standby that starts mid-task, or that misses a step, asks the active manager for the task so
+far (`agents.history`) and `catch_up`s from it: the same servo as if it had heard every step.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,6 +52,10 @@ class Follower:
     def __init__(self, active_id: str) -> None:
         self.active_id = active_id
         self.task: Followed | None = None
+        self.behind: int | None = None
+        """A step heard that the servo cannot follow (a gap, or a task whose start was not
+        heard): the active manager's history would catch it up. The shell clears it once asked."""
+        self._unstarted = ""  # the last task whose steps came with no start heard (asked once)
 
     def take(self, msg: TaskStart | FusionStep | TaskResult) -> None:
         """One message of the active manager, in the order it published them."""
@@ -72,14 +80,19 @@ class Follower:
             return
         t = self.task
         if t is None or msg.task_id != t.start.task_id:
+            if isinstance(msg, FusionStep) and msg.task_id != self._unstarted:
+                self._unstarted, self.behind = msg.task_id, msg.step
             return
         if isinstance(msg, TaskResult):
             t.ended = True
             return
         if t.servo is None:
             return
-        if msg.step != t.steps:
+        if msg.step < t.steps:
+            return  # heard already, in a history it caught up from
+        if msg.step > t.steps:
             t.servo, t.error = None, f"step {t.steps} of task {msg.task_id} was not heard (next: {msg.step})"
+            self.behind = msg.step
             return
         command, mismatch = follow(t.servo, msg)
         if mismatch:
@@ -87,6 +100,24 @@ class Follower:
             return
         t.last, t.command = msg, command
         t.test_moves += isinstance(command, Move) and command.kind == "test"
+
+    def catch_up(self, start: TaskStart, steps: Sequence[FusionStep]) -> str:
+        """Follow the task from its history (its start and every step so far, in order), unless
+        it already follows that task as far; '' or why it cannot. The steps are taken as if
+        they had been heard: the servo is the one that heard them all, bit for bit."""
+        t = self.task
+        if (t is not None and t.start == start and t.servo is not None
+                and t.steps >= (steps[-1].step + 1 if steps else 0)):
+            return ""
+        fresh = Follower(self.active_id)
+        for msg in (start, *steps):
+            fresh.take(msg)
+        if fresh.task is None:
+            return f"the history is of manager {start.manager_id}, not {self.active_id}"
+        if fresh.task.servo is None:
+            return fresh.task.error
+        self.task = fresh.task
+        return ""
 
     def in_progress(self) -> Followed | None:
         """The task a standby would take over now (None: none begun, or it ended)."""

@@ -39,7 +39,7 @@ from protocol.faults import (
     describe_params,
     fault_params,
 )
-from protocol.fusion_log import FusionStep, TaskStart, ViewObservation
+from protocol.fusion_log import FusionStep, HistoryRequest, TaskHistory, TaskStart, ViewObservation
 from protocol.image_codec import MAX_IMAGE_BYTES, decode_image_frame, encode_image_frame
 from protocol.keys import LAYOUT, Keys, check_id
 from protocol.measurement import (
@@ -108,6 +108,7 @@ __all__ = [
     "FaultParams",
     "FeatureFrame",
     "FusionStep",
+    "HistoryRequest",
     "Ident",
     "ImageEncoding",
     "ImageFrame",
@@ -141,6 +142,7 @@ __all__ = [
     "TaskCode",
     "TaskControl",
     "TaskControlAck",
+    "TaskHistory",
     "TaskResult",
     "TaskStart",
     "Telemetry",

@@ -61,3 +61,27 @@ class FusionStep(Message):
     done_verified: bool = False
     done_unverified: Reason = ""
     """Where done and not verified: why not."""
+
+
+class HistoryRequest(Message):
+    """Asks a manager for its current task so far: its TaskStart and its fusion steps numbered
+    `from_step` on, one page of them (a late viewer or standby catches up from it)."""
+
+    kind: Literal["history_request"] = "history_request"
+    from_step: NonNegInt = 0
+
+
+class TaskHistory(Message):
+    """One page of a manager's current task: its TaskStart and the steps it published from
+    `from_step` on, as many as fit a page (protocol.key_rules.HISTORY_PAGE); the asker asks
+    again from the step after the last one until it reaches `next_step`."""
+
+    kind: Literal["task_history"] = "task_history"
+    manager_id: Ident
+    start: TaskStart | None
+    """The task's TaskStart (None: no task begun)."""
+    from_step: NonNegInt
+    steps: tuple[FusionStep, ...]
+    """Steps `from_step`, `from_step` + 1, ...: none where the manager holds no such step."""
+    next_step: NonNegInt
+    """The number the task's next step will carry: the steps so far end just before it."""

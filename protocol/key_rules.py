@@ -23,6 +23,11 @@ BIG = 1 << 20
 codec's own limit, for a long reason is cut to its bound with a marker, not refused."""
 FRAME = 8 << 20
 """Bytes of one encoded camera frame (a raw 1280x960 BGR frame is 3.7 MB)."""
+HISTORY_PAGE = BIG // 4
+"""Bytes of the fusion steps one TaskHistory page carries at most, so that the page, and the
+QueryLog that copies it for the recorder, stay within BIG. A step of four views is about 1.5 kB
+(tests/recordings/test_history.py measures it): a page holds some 170 of them, and a 200-step
+task comes in two pages; a task's history is as long as the task, its pages are not."""
 PACE = 1000.0
 """Messages per second on one concrete key. The fastest honest pace is one move, measurement
 and frame per iteration at about 5 ms (bench/bench_cell.py): 200/s; the limits leave 5x room."""
@@ -102,6 +107,11 @@ RULES: dict[str, KeyRule] = {
     # by the manager named.
     "manager_control": KeyRule(_k("task_control"), ("inject",), queried=True,
                                replies=_k("task_control_ack"), replier="manager", own="replier",
+                               max_per_s=50.0),
+    # What a manager's current task published so far, asked by whoever joins it late: the live
+    # view and a standby manager, both watching the task (they act as watch here).
+    "manager_history": KeyRule(_k("history_request"), ("watch",), queried=True,
+                               replies=_k("task_history"), replier="manager", own="replier",
                                max_per_s=50.0),
     "log": KeyRule(_k("query_log"), ("manager", "inject"), readers=("watch",),
                    own="sender", max_per_s=5 * PACE),

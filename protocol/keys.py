@@ -30,6 +30,7 @@ LAYOUT: dict[str, str] = {
     "manager_task": "manager/{id}/task",
     "manager_fusion": "manager/{id}/fusion",
     "manager_control": "manager/{id}/control",
+    "manager_history": "manager/{id}/history",
     "log": "log/{id}/{topic}",
 }
 
@@ -157,6 +158,10 @@ class Keys:
     def manager_control(self, id: str) -> str:
         """Where manager `id` takes pause and resume (a queryable)."""
         return self._fill("manager_control", id=id)
+
+    def manager_history(self, id: str) -> str:
+        """Where manager `id` answers what its current task published so far (a queryable)."""
+        return self._fill("manager_history", id=id)
 
     def log(self, id: str, topic: str) -> str:
         """Where querier `id` republishes its queries on `topic` (e.g. 'cfp', 'measure')."""

@@ -14,7 +14,7 @@ from protocol.contract_net import (
     RejectProposal,
 )
 from protocol.faults import CameraFault, FaultAck, SensorFault
-from protocol.fusion_log import FusionStep, TaskStart
+from protocol.fusion_log import FusionStep, HistoryRequest, TaskHistory, TaskStart
 from protocol.measurement import FeatureFrame, ImageFrame, Inform, MeasureRequest
 from protocol.presence import UnitDescription
 from protocol.robot import (
@@ -61,6 +61,8 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     QueryLog,
     TaskStart,
     FusionStep,
+    HistoryRequest,
+    TaskHistory,
     TaskControl,
     TaskControlAck,
 )

@@ -5,16 +5,30 @@ its decision. A servo built from the task's TaskStart and fed the same inputs in
 makes the same decisions, bit for bit (`FusionServo` is pure). `netfusion replay --check` checks
 a recording that way, and a standby manager keeps its own servo in step with the active one's,
 so that it continues the task where that one stopped, without new test moves.
+
+Whoever joins a task late (a live view, a standby started mid-task or that lost a step) asks
+the manager for the task so far: the manager keeps what it published (`History`) and answers it
+in pages (`TaskHistory`), which the asker gathers (`Gathering`) and re-runs from the TaskStart
+on, as if it had heard every step.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 
 from pydantic import ValidationError
 
 from netfusion.servo import SERVO_VERSION, Command, Done, FusionServo, Observation, ServoConfig, Vec3
-from protocol import FusionStep, TaskStart, ViewObservation
+from protocol import FusionStep, TaskHistory, TaskStart, ViewObservation
+from protocol.codec import encode
+from protocol.key_rules import HISTORY_PAGE
+
+MAX_HISTORY_STEPS = 8192
+"""Steps of one task a manager keeps for late joiners (about 12 MB at 1.5 kB a step; the
+longest tasks measured take a few hundred); past it the history says it is incomplete."""
+MAX_HISTORY_PAGES = 256
+"""Pages an asker gathers at most (a page holds at least one step, typically some 170)."""
 
 
 class FollowError(ValueError):
@@ -105,3 +119,89 @@ def follow(servo: FusionServo, step: FusionStep) -> tuple[Command, str]:
                          f"{step.pinhole_offset}, re-run {got} xi {xi} pinhole {servo.pinhole_offset}")
     return command, ""
 
+
+
+@dataclass
+class _Task:
+    start: TaskStart
+    steps: list[FusionStep] = field(default_factory=list)
+    next_step: int = 0
+
+
+class History:
+    """A manager's current task as it published it, for whoever joins late (pure).
+
+    Fed from one thread (the manager's own samples) and read from another (queries): a new
+    task swaps one attribute, and a step is appended to a list, so that a page is always of
+    one task without a lock."""
+
+    def __init__(self, max_steps: int = MAX_HISTORY_STEPS) -> None:
+        self.max_steps = max_steps
+        self._task: _Task | None = None
+
+    def take(self, msg: TaskStart | FusionStep) -> None:
+        """One message of the manager's, in the order it published them."""
+        if isinstance(msg, TaskStart):
+            self._task = _Task(msg)
+            return
+        t = self._task
+        if t is None or msg.task_id != t.start.task_id:
+            return
+        t.next_step = msg.step + 1
+        if len(t.steps) < self.max_steps and (not t.steps or msg.step == t.steps[-1].step + 1):
+            t.steps.append(msg)
+
+    def page(self, from_step: int, max_bytes: int = HISTORY_PAGE,
+             size: Callable[[FusionStep], int] = lambda s: len(encode(s))) -> dict[str, object]:
+        """The TaskHistory fields answering a request from `from_step`: the steps from it on,
+        in order, as many as fit `max_bytes` (at least one, however big)."""
+        t = self._task
+        if t is None:
+            return dict(start=None, from_step=from_step, steps=(), next_step=0)
+        steps, next_step = list(t.steps), t.next_step  # (a copy: appended to meanwhile)
+        first = steps[0].step if steps else next_step
+        out: list[FusionStep] = []
+        used = 0
+        held = steps[from_step - first:] if from_step >= first else []  # (earlier: not held)
+        for s in held:
+            used += size(s)
+            if out and used > max_bytes:
+                break
+            out.append(s)
+        return dict(start=t.start, from_step=from_step, steps=tuple(out),
+                    next_step=max(next_step, out[-1].step + 1 if out else 0))
+
+
+@dataclass
+class Gathering:
+    """A task's history as its pages come in (pure): `add` each page, asked from the step it
+    returns, until it returns None; then `start` and `steps` are the task so far, from step 0."""
+
+    manager_id: str
+    start: TaskStart | None = None
+    steps: list[FusionStep] = field(default_factory=list)
+
+    def add(self, page: TaskHistory) -> int | None:
+        """Take the page asked from `len(self.steps)`; the step to ask from next, or None when
+        the task so far is complete (FollowError: it cannot be completed)."""
+        asked = len(self.steps)
+        if page.manager_id != self.manager_id or page.start is None:
+            raise FollowError(f"manager {self.manager_id} has no task begun")
+        if page.start.resumes is not None:
+            raise FollowError(f"task {page.start.task_id} was resumed from the steps of "
+                              f"{page.start.resumes}, which {self.manager_id}'s history does not hold")
+        if self.start is not None and page.start != self.start:
+            raise FollowError(f"manager {self.manager_id} began another task while its history "
+                              f"was asked for")
+        if page.from_step != asked or any(s.step != asked + i or s.task_id != page.start.task_id
+                                          for i, s in enumerate(page.steps)):
+            raise FollowError(f"the history of task {page.start.task_id} asked from step {asked} "
+                              f"does not go on from it")
+        self.start = page.start
+        self.steps += page.steps
+        if len(self.steps) >= page.next_step:
+            return None
+        if not page.steps:
+            raise FollowError(f"manager {self.manager_id} no longer holds step {asked} of task "
+                              f"{page.start.task_id} (it made {page.next_step})")
+        return len(self.steps)

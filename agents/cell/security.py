@@ -82,9 +82,10 @@ def role_of(identity: str) -> tuple[str, str | None]:
     return identity, None
 
 
-ACTS_AS: dict[str, tuple[str, ...]] = {"view": ("inject",)}
+ACTS_AS: dict[str, tuple[str, ...]] = {"view": ("inject", "watch"), "manager": ("watch",)}
 """Roles an identity acts in besides its own: the live view asks what inject asks (faults,
-pause and resume), so every key keeps one speaking role."""
+pause and resume), and it and a standby manager ask what a watcher asks (a task's history), so
+every key keeps one speaking role."""
 
 
 def _grants(keys: Keys, identity: str) -> dict[str, list[str]]:

@@ -7,7 +7,10 @@ is not even decoded. No sockets, no sessions; the shell (`agents.live.server`) s
 
 The servo mirror is `replay --check`'s idea: the manager publishes every step's inputs
 (`FusionStep`), and the servo is deterministic, so a fresh servo fed the same steps holds the
-manager's filter bit for bit: its covariance, each view's NIS, the estimated goal.
+manager's filter bit for bit: its covariance, each view's NIS, the estimated goal. A view that
+joins a task late (a step of a task it has no mirror for, or a step missed) names the task in
+`wanted`, once; the shell asks the manager for the task so far and hands it to `caught_up`,
+which builds the mirror from it and the steps heard meanwhile, as if it had heard them all.
 """
 
 from __future__ import annotations
@@ -61,6 +64,10 @@ from protocol import (
 
 MAX_MIRRORS = 4
 """Tasks whose filter the view mirrors at once (several managers may run side by side)."""
+MAX_AWAITED = 16
+"""Tasks whose history the view awaits at once; the oldest is forgotten first."""
+MAX_HELD_STEPS = 4096
+"""Steps of an awaited task held until its history comes; past it the catch-up is given up."""
 WARNING_KINDS = frozenset({
     EventKind.FAILURE, EventKind.TIMEOUT, EventKind.INNOVATION, EventKind.CANCEL, EventKind.LEAVE,
     EventKind.FAULT, EventKind.NO_CONTRACTORS, EventKind.LATE})
@@ -158,7 +165,14 @@ class ServoMirror:
         self.D = test_move_matrix(np.asarray(config.test_moves_mm).T)
         self.last: FusionStep | None = None
 
+    @property
+    def steps(self) -> int:
+        """The number the next step carries."""
+        return 0 if self.last is None else self.last.step + 1
+
     def step(self, msg: FusionStep) -> None:
+        if msg.step != self.steps:  # a step missed: this servo is no longer the manager's
+            raise ValueError(f"step {self.steps} of task {msg.task_id} not heard (next: {msg.step})")
         obs = {o.camera_id: Observation(o.tool_px, o.target_px, o.noise_px) for o in msg.observations}
         self.servo.step(obs, executed_mm=msg.executed_mm)
         self.last = msg
@@ -186,6 +200,12 @@ class LiveModel:
         self.tcp_mm: tuple[float, float, float] | None = None  # the robot's odometry
         self.table = ContractTable()
         self.mirrors: dict[tuple[str, str], ServoMirror] = {}
+        self.wanted: list[tuple[str, str]] = []
+        """(manager, task) whose history the shell should ask for (it empties the list)."""
+        self.awaited: dict[tuple[str, str], list[FusionStep]] = {}
+        """Tasks whose history was asked for, with their steps heard meanwhile."""
+        self.given_up: dict[tuple[str, str], None] = {}
+        """Tasks whose history could not be had or followed: not asked for again."""
         self.telemetry: Telemetry | None = None
         self.informs: dict[str, Inform] = {}
 
@@ -251,9 +271,7 @@ class LiveModel:
                 self.truth = msg
                 out += self._tf(now_ns, watched) + self._scene(now_ns, watched)
             case TaskStart():
-                self.mirrors[(msg.manager_id, msg.task_id)] = ServoMirror(msg)
-                while len(self.mirrors) > MAX_MIRRORS:  # a cell of many tasks: the newest only
-                    del self.mirrors[next(iter(self.mirrors))]
+                self._mirror((msg.manager_id, msg.task_id), ServoMirror(msg))
                 if watched(EVENTS):
                     out.append(Emit(EVENTS, _log(now_ns, LogLevel.Info, msg.manager_id,
                                                  f"task {msg.task_id} started")))
@@ -287,19 +305,55 @@ class LiveModel:
         # The search window is a tracker's: a kinematic world's units track nothing.
         return [Emit(topic, scene.annotations(inform, goal_px=goal, window_px=self.window_px))]
 
+    def _mirror(self, task: tuple[str, str], mirror: ServoMirror) -> None:
+        self.mirrors.pop(task, None)
+        self.mirrors[task] = mirror
+        while len(self.mirrors) > MAX_MIRRORS:  # a cell of many tasks: the newest only
+            del self.mirrors[next(iter(self.mirrors))]
+
     def _fusion(self, msg: FusionStep, watched: Callable[[str], bool], now_ns: int) -> list[Emit]:
-        mirror = self.mirrors.get((msg.manager_id, msg.task_id))
-        if mirror is None:  # joined mid-task: no TaskStart seen, no filter to mirror
+        task = (msg.manager_id, msg.task_id)
+        mirror = self.mirrors.get(task)
+        if mirror is None:  # joined mid-task (or missed a step): the task so far is asked for
+            if task in self.given_up:
+                return []
+            if task in self.awaited:
+                held = self.awaited[task]
+                if len(held) < MAX_HELD_STEPS:
+                    held.append(msg)
+            else:
+                self.awaited[task] = [msg]
+                self.wanted.append(task)
+                while len(self.awaited) > MAX_AWAITED:
+                    del self.awaited[next(iter(self.awaited))]
             return []
         try:
             mirror.step(msg)
-        except Exception:  # a step this servo cannot take: stop mirroring that task
-            del self.mirrors[(msg.manager_id, msg.task_id)]
-            return []
+        except Exception:  # a step this servo cannot take: stop mirroring, ask for the history
+            del self.mirrors[task]
+            return self._fusion(msg, watched, now_ns)
+        return self._filter(mirror, watched, now_ns)
+
+    def _filter(self, mirror: ServoMirror, watched: Callable[[str], bool], now_ns: int) -> list[Emit]:
         out: list[Emit] = []
-        if watched(FILTER):
-            out.append(Emit(FILTER, self.filter_json(mirror, msg)))
+        if watched(FILTER) and mirror.last is not None:
+            out.append(Emit(FILTER, self.filter_json(mirror, mirror.last)))
         return out + self._scene(now_ns, watched)
+
+    def caught_up(self, task: tuple[str, str], history: tuple[TaskStart, list[FusionStep]] | str,
+                  watched: Callable[[str], bool], now_ns: int) -> list[Emit]:
+        """The history asked for `task` (its start and every step so far), or why there is
+        none: the task's mirror is built from it and the steps heard meanwhile, as if every step
+        had been heard. A task not mirrored stays so (asked once, until a step is missed)."""
+        held = self.awaited.pop(task, None)
+        mirror = None if held is None else self._rebuilt(task, history, held)
+        if mirror is None:
+            self.given_up[task] = None
+            while len(self.given_up) > MAX_AWAITED:
+                del self.given_up[next(iter(self.given_up))]
+            return []
+        self._mirror(task, mirror)
+        return self._filter(mirror, watched, now_ns)
 
     def filter_json(self, mirror: ServoMirror, msg: FusionStep) -> dict[str, object]:
         """The filter after one step, as plottable JSON (paths such as `.nis.cam0`)."""
@@ -329,6 +383,24 @@ class LiveModel:
             "faulty": list(servo.faulty),
             "contractors": [] if t is None else list(t.contractors),
         }
+
+    @staticmethod
+    def _rebuilt(task: tuple[str, str], history: tuple[TaskStart, list[FusionStep]] | str,
+                 held: list[FusionStep]) -> ServoMirror | None:
+        """A mirror fed the history's steps, then those held past it (None: it cannot be)."""
+        if isinstance(history, str) or len(held) >= MAX_HELD_STEPS:
+            return None
+        start, steps = history
+        if (start.manager_id, start.task_id) != task:  # the manager is at another task now
+            return None
+        try:
+            mirror = ServoMirror(start)
+            for msg in (*steps, *held):
+                if msg.step >= mirror.steps:  # (the held steps begin within the history)
+                    mirror.step(msg)
+        except Exception:  # a step missed between the history and those held, a bad config
+            return None
+        return mirror
 
     def estimate(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The estimated goal in the robot frame (odometry plus D xi) and its covariance (mm)."""

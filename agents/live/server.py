@@ -2,7 +2,9 @@
 
 Zenoh callbacks only queue what arrives (frames in latest-only slots per camera, everything
 else in one bounded queue that drops its oldest): a slow viewer costs the viewer, never the
-cell. One worker thread decodes and encodes, and only for watched channels. Camera frames are
+cell. One worker thread decodes and encodes, and only for watched channels; a task's history,
+asked for when the view joins it late, is asked on a thread of its own and handed back to the
+worker, which never waits on the network. Camera frames are
 not even subscribed to while nobody watches that camera. The server's own per-client send
 buffer (`message_backlog_size`) is bounded too: when a client stops reading, its oldest
 messages are dropped and the server says so, which is counted.
@@ -28,9 +30,10 @@ from foxglove.channels import (
 )
 
 from agents.io.bounded import DropOldest
+from agents.io.runtime import AgentIO
 from agents.live import services
 from agents.live.access import Listening
-from agents.live.bridge import Emit, LiveModel
+from agents.live.bridge import MAX_AWAITED, Emit, LiveModel
 from agents.live.interest import (
     ANNOTATIONS,
     BRIDGE,
@@ -121,6 +124,9 @@ class LiveServer:
         self._stamper = Stamper(viewer_id)
         self._calls = threading.Lock()
         self._outbox = _OutboxCounter(self.interest)
+        self.histories: DropOldest[tuple[tuple[str, str], Any]] = DropOldest(MAX_AWAITED)
+        self._history_io = AgentIO(session, keys, "view", viewer_id)  # declares nothing
+        self._asking = threading.Lock()
 
     # --- lifecycle ---------------------------------------------------------------------------
     def __enter__(self) -> LiveServer:
@@ -215,21 +221,40 @@ class LiveServer:
             self.wake.clear()
             for key, payload in self.slots.drain() + self.queue.drain():
                 self._take(key, payload)
+            for task, history in self.histories.drain():
+                self._send(self.model.caught_up(task, history, self._watched, time.time_ns()))
+            for task in self.model.wanted:
+                threading.Thread(target=self._ask_history, args=(task,), name="live-history",
+                                 daemon=True).start()
+            self.model.wanted.clear()
             if time.monotonic() >= next_stats:
                 next_stats = time.monotonic() + STATS_PERIOD_S
                 self._send([Emit(BRIDGE, self.interest.stats())] if self.interest.watched(BRIDGE) else [])
 
-    def _take(self, key: str, payload: bytes) -> None:
-        known = len(self.model.cameras)
+    def _watched(self, topic: str) -> bool:
+        seen = self.interest.watched(topic)
+        if not seen:
+            self.interest.count(topic, False)
+        return seen
 
-        def watched(topic: str) -> bool:
-            seen = self.interest.watched(topic)
-            if not seen:
-                self.interest.count(topic, False)
-            return seen
+    def _ask_history(self, task: tuple[str, str]) -> None:
+        """Ask a task's manager for the task so far (once per task the view joined late)."""
+        from agents.history import ask_history
 
         try:
-            emits = self.model.take(key, payload, watched, time.time_ns())
+            with self._asking:  # one asker at a time: one stamper, gap-free sequence numbers
+                history = ask_history(self._history_io, task[0])
+        except Exception as e:  # a view that cannot catch up shows no filter for that task
+            history = f"could not ask: {e}"
+        if isinstance(history, str):
+            _log.info("no filter for task %s of %s: %s", task[1], task[0], history)
+        self.histories.put((task, history))
+        self.wake.set()
+
+    def _take(self, key: str, payload: bytes) -> None:
+        known = len(self.model.cameras)
+        try:
+            emits = self.model.take(key, payload, self._watched, time.time_ns())
         except Exception:  # one sample the bridge cannot show must not end the view
             _log.exception("could not bridge a sample on %s", key)
             return

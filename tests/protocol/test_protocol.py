@@ -106,6 +106,13 @@ SAMPLES: dict[type[p.Message], dict[str, Any]] = {
         executed_mm=(50.0, 0.0, 0.0), decision="correction", command_mm=(1.0, 2.0, 3.0),
         xi=(0.1, 0.2, 0.3),
     ),
+    p.HistoryRequest: dict(from_step=170),
+    p.TaskHistory: dict(
+        manager_id="mgr", from_step=0, next_step=1,
+        start={**HEADER, "kind": "task_start", "manager_id": "mgr", "task_id": "task-1", "servo": {}},
+        steps=[{**HEADER, "kind": "fusion_step", "manager_id": "mgr", "task_id": "task-1", "step": 0,
+                "observations": [], "executed_mm": None, "decision": "test", "command_mm": None}],
+    ),
     p.TaskControl: dict(manager_id="mgr", action="pause"),
     p.TaskControlAck: dict(manager_id="mgr", task_id="task-1", paused=True, iteration=3),
     p.QueryLog: dict(
