@@ -25,9 +25,9 @@ FRAME = 8 << 20
 """Bytes of one encoded camera frame (a raw 1280x960 BGR frame is 3.7 MB)."""
 HISTORY_PAGE = BIG // 4
 """Bytes of the fusion steps one TaskHistory page carries at most, so that the page, and the
-QueryLog that copies it for the recorder, stay within BIG. A step of four views is about 1.5 kB
-(tests/recordings/test_history.py measures it): a page holds some 170 of them, and a 200-step
-task comes in two pages; a task's history is as long as the task, its pages are not."""
+QueryLog that copies it for the recorder, stay within BIG. A step of four views is about 0.93 kB
+(tests/recordings/test_history.py measures it): a 200-step task is 187 kB, one page; a page
+holds some 280 such steps. A task's history is as long as the task, its pages are not."""
 PACE = 1000.0
 """Messages per second on one concrete key. The fastest honest pace is one move, measurement
 and frame per iteration at about 5 ms (bench/bench_cell.py): 200/s; the limits leave 5x room."""

@@ -25,10 +25,11 @@ from protocol.codec import encode
 from protocol.key_rules import HISTORY_PAGE
 
 MAX_HISTORY_STEPS = 8192
-"""Steps of one task a manager keeps for late joiners (about 12 MB at 1.5 kB a step; the
-longest tasks measured take a few hundred); past it the history says it is incomplete."""
+"""Steps of one task a manager keeps for late joiners (about 8 MB at 0.93 kB a step of four
+views; the longest tasks measured take a few hundred); past it the history says it is
+incomplete."""
 MAX_HISTORY_PAGES = 256
-"""Pages an asker gathers at most (a page holds at least one step, typically some 170)."""
+"""Pages an asker gathers at most (a page holds at least one step, typically some 280)."""
 
 
 class FollowError(ValueError):

@@ -219,6 +219,42 @@ def test_the_mirror_holds_the_managers_filter_and_places_the_estimated_goal() ->
     assert {e.id for e in update.entities} == {"tool", "target", "goal", "estimated goal"}
 
 
+def test_a_view_that_joins_late_asks_once_and_mirrors_as_if_it_had_heard_every_step() -> None:
+    """A view that hears the task from step 4 on names the task once (not per step), holds the
+    steps heard while its history is asked for, and from the history (steps 0-5) and those held
+    builds the mirror that a view fed every step holds, bit for bit; one that misses a step
+    stops mirroring and asks again."""
+    from agents.live.bridge import MAX_MIRRORS
+    from tests.agents.test_standby import published, task
+    from tests.recordings.test_history import bits
+
+    stamp = Stamper("manager")
+    steps, _ = published(stamp, FusionServo(ServoConfig()), 12, seed=5)
+    start, key = task(stamp), ("manager", "t1")
+
+    def feed(model: LiveModel, *msgs) -> list:
+        return [e for m in msgs for e in model.take(
+            (KEYS.manager_task if isinstance(m, TaskStart) else KEYS.manager_fusion)("manager"),
+            encode(m), everything, NOW)]
+
+    heard_all, late = LiveModel(KEYS), LiveModel(KEYS)
+    feed(heard_all, start, *steps)
+    assert feed(late, *steps[4:7]) == [] and late.wanted == [key] and not late.mirrors
+    late.wanted.clear()
+    emits = late.caught_up(key, (start, steps[:6]), everything, NOW)
+    assert [e.message["step"] for e in emits if e.topic == FILTER] == [6]
+    filters = [e.message for e in feed(late, *steps[7:]) if e.topic == FILTER]
+    assert late.wanted == [] and filters[-1] == heard_all.filter_json(heard_all.mirrors[key], steps[-1])
+    assert bits(late.mirrors[key].servo) == bits(heard_all.mirrors[key].servo)
+    gap = LiveModel(KEYS)
+    feed(gap, start, *steps[:3], *steps[4:6])
+    assert key not in gap.mirrors and gap.wanted == [key]  # asked again, once
+    gap.caught_up(key, "manager gone", everything, NOW)
+    feed(gap, *steps[6:])
+    assert gap.wanted == [key] and key not in gap.mirrors  # given up: not asked per step
+    assert MAX_MIRRORS >= 1
+
+
 def _matrix(q) -> np.ndarray:
     x, y, z, w = q.x, q.y, q.z, q.w
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
