@@ -27,7 +27,9 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from agents.cell.launcher import free_tcp_port, spawn, terminate, wait_listening
 from agents.io.zenoh_session import NetworkConfig, open_session, wait_connected
-from protocol import Inform, QueryLog, decode, decode_as
+from agents.live.access import Listening
+from agents.live.server import LiveServer
+from protocol import Inform, Keys, QueryLog, decode, decode_as
 from sim.scenario import load_scenario
 from tests.agents.live.foxglove_client import FoxgloveClient
 from tests.conftest import wait_until
@@ -58,6 +60,8 @@ class LiveCell:
     def __init__(self, live_port: int) -> None:
         self.url = f"ws://127.0.0.1:{live_port}"
         self.informs: dict[int, Inform] = {}
+        self.session: zenoh.Session | None = None  # the test's own, on the cell's router
+        self.keys = Keys()
 
     def on_measure(self, sample: zenoh.Sample) -> None:
         log = decode_as(sample.payload.to_bytes(), QueryLog)
@@ -114,6 +118,7 @@ def live_cell(tmp_path: Path, *, finish: bool = True) -> Iterator[LiveCell]:
         net = NetworkConfig(connect=[endpoint], listen=[endpoint], root=root)
         with open_session(net) as session:
             assert wait_connected(session, 10.0)
+            cell.session, cell.keys = session, net.keys
             sub = session.declare_subscriber(net.keys.log("manager", "measure"), cell.on_measure)
             try:
                 yield cell
@@ -130,7 +135,7 @@ def live_cell(tmp_path: Path, *, finish: bool = True) -> Iterator[LiveCell]:
 
 def test_a_viewer_sees_each_frame_with_the_units_measurement_and_injects_a_fault(tmp_path: Path) -> None:
     with live_cell(tmp_path) as cell, FoxgloveClient(cell.url) as viewer:
-        viewer.subscribe([IMAGE, NOTES, "/events", "/bridge"])
+        viewer.subscribe([IMAGE, NOTES, "/events", "/bridge", "/filter"])
 
         def matched() -> dict[int, ImageAnnotations]:
             return cell.matched([p for _, p in list(viewer.received[IMAGE])],
@@ -164,11 +169,28 @@ def test_a_viewer_sees_each_frame_with_the_units_measurement_and_injects_a_fault
 
         wait_until(lambda: quiet_for(1.0), 10.0, "the paused manager to stop measuring")
         held = len(cell.informs)
-        resumed = viewer.call("/netfusion/resume", {})
-        assert resumed["answers"][0]["paused"] is False
-        assert resumed["answers"][0]["iteration"] <= paused["answers"][0]["iteration"] + 1
-        wait_until(lambda: len(cell.informs) > held, 10.0, "the resumed manager to measure")
-        assert viewer.wait_for(lambda: logged(events(), "resume: resumed after"), 10.0)
+        # A second view joins mid-task (in this process, on the test's session): at the next
+        # step it asks the manager for the task so far, and mirrors its filter bit for bit.
+        late_at = Listening("127.0.0.1", free_tcp_port())
+        with LiveServer(cell.session, cell.keys, late_at, viewer_id="view-late") as late, \
+                FoxgloveClient(late_at.url) as late_viewer:
+            late_viewer.subscribe(["/filter"])
+            resumed = viewer.call("/netfusion/resume", {})
+            assert resumed["answers"][0]["paused"] is False
+            assert resumed["answers"][0]["iteration"] <= paused["answers"][0]["iteration"] + 1
+            wait_until(lambda: len(cell.informs) > held, 10.0, "the resumed manager to measure")
+            assert viewer.wait_for(lambda: logged(events(), "resume: resumed after"), 10.0)
+            assert late_viewer.wait_for(lambda: late_viewer.received["/filter"], 10.0), "no late filter"
+            first = json.loads(late_viewer.received["/filter"][0][1])
+            assert first["step"] > 3 and late.model.wanted == [] and not late.model.given_up
+
+            def same_step() -> dict | None:
+                return next((f for f in (json.loads(p) for _, p in list(viewer.received["/filter"]))
+                             if f["step"] == first["step"]), None)
+
+            assert viewer.wait_for(lambda: same_step() is not None, 10.0)
+            mirrored = ("xi", "xi_sigma", "remaining_mm", "distance_sigma_mm", "nis", "iteration", "phase")
+            assert {k: first[k] for k in mirrored} == {k: same_step()[k] for k in mirrored}
         # Subscription-driven: the unwatched cameras' channels were never encoded, only skipped.
         assert viewer.wait_for(lambda: len(viewer.received["/bridge"]) >= 2, 10.0)
         stats = json.loads(viewer.received["/bridge"][-1][1])
