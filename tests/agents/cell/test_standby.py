@@ -23,8 +23,12 @@ import pytest
 
 from agents.cell.launcher import Cell
 from agents.cell.runner import STANDBY, CellOutcome, Watcher
+from agents.io.runtime import AgentIO
+from agents.io.zenoh_session import open_session
+from protocol import TaskControl, TaskControlAck
 from recordings.check import check_recording
 from tests.agents.cell.test_cell import cell, records, scenario_file, wait_iteration, with_changes
+from tests.conftest import wait_until
 
 pytestmark = pytest.mark.cell
 
@@ -54,14 +58,50 @@ class Takeover:
     replay_mismatches: list[str]
 
 
-def run_takeover(run_dir: Path, mode: str = "in_flight") -> Takeover:
+def join_late(cell_: Cell, watcher: Watcher, scenario: str) -> bool:
+    """Start the standby mid-task: once the manager's test moves are behind, pause it, start
+    the standby, which hears none of the steps so far and asks for them (its log says it
+    caught up), and resume (False: the task ended first)."""
+    corrected, take = threading.Event(), watcher.take
+
+    def on_message(msg) -> None:
+        take(msg)
+        if getattr(msg, "decision", None) == "correction":
+            corrected.set()
+
+    watcher.take = on_message
+    if not corrected.wait(60.0) or watcher.done.is_set():
+        return False
+    with open_session(cell_.net) as session:
+        io = AgentIO(session, cell_.net.keys, "inject", "test-pause")
+
+        def control(action: str) -> None:
+            got = io.ask(cell_.net.keys.manager_control("manager"),
+                         io.make(TaskControl, manager_id="manager", action=action), TaskControlAck,
+                         timeout_s=5.0, topic="control")
+            assert got and got[0][1].paused is (action == "pause"), got
+
+        control("pause")
+        cell_.start(STANDBY, ["manager", "--scenario", scenario, "--id", STANDBY, "--standby", "manager"])
+        log = cell_.log_path(STANDBY)
+        wait_until(lambda: log.is_file() and "catching up with manager manager: in step" in log.read_text(),
+                   20.0, "the late standby to catch up")
+        control("resume")
+    return True
+
+
+def run_takeover(run_dir: Path, mode: str = "in_flight", *, late: bool = False) -> Takeover:
     """One cell with a standby; the manager SIGKILLed after KILL_AT_ITERATION corrections, at
-    the moment `mode` names."""
+    the moment `mode` names. `late`: the standby starts mid-task (`join_late`), and the manager
+    is killed at the first correction after it caught up."""
     scenario = with_changes(scenario_file(SCENARIO), contracts={
         **scenario_file(SCENARIO).contracts.model_dump(), "min_move_interval_ms": 10})
     killed: list[bool] = []
+    written: list[str] = []
 
     def kill(cell_: Cell, watcher: Watcher) -> None:
+        if late and not join_late(cell_, watcher, written[0]):
+            return
         if mode == "after_move":
             if wait_iteration(watcher, KILL_AT_ITERATION):
                 cell_.kill("manager")
@@ -71,8 +111,9 @@ def run_takeover(run_dir: Path, mode: str = "in_flight") -> Takeover:
 
         def on_message(msg) -> None:  # on the subscriber's thread: the kill follows the step
             take(msg)
-            late = getattr(msg, "decision", None) == "correction" and msg.step >= 3 + KILL_AT_ITERATION
-            if late and not heard.is_set():
+            due = getattr(msg, "decision", None) == "correction" and (
+                late or msg.step >= 3 + KILL_AT_ITERATION)
+            if due and not heard.is_set():
                 os.kill(pid, signal.SIGKILL)
                 heard.set()
 
@@ -80,7 +121,8 @@ def run_takeover(run_dir: Path, mode: str = "in_flight") -> Takeover:
         if heard.wait(60.0) and not watcher.done.is_set():
             killed.append(True)
 
-    out = cell(scenario, run_dir, during=kill, standby=True)
+    out = cell(scenario, run_dir, during=kill, standby=not late,
+               before_manager=lambda _cell, _alive, path: written.append(path))
     assert out.recording is not None
     path = Path(out.recording)
     events = [e for e in out.events if e["kind"] == "takeover"]
@@ -123,8 +165,10 @@ def assert_taken_over(t: Takeover) -> None:
     assert t.replay_ok, t.replay_mismatches
 
 
-def test_standby_takes_over_a_killed_manager_mid_task(tmp_path: Path) -> None:
-    t = run_takeover(tmp_path / "run", "in_flight")
+def test_standby_started_mid_task_catches_up_and_takes_over_a_killed_manager(tmp_path: Path) -> None:
+    """The standby starts after the test moves (the manager paused meanwhile): it catches up
+    from the manager's history, and takes over with no test move made again."""
+    t = run_takeover(tmp_path / "run", "in_flight", late=True)
     print(f"takeover {t.takeover_ms} ms; {t.detail}; {t.outcome.reason}; "
           f"{t.outcome.wall_time_s:.1f} s")
     assert_taken_over(t)
@@ -133,13 +177,14 @@ def test_standby_takes_over_a_killed_manager_mid_task(tmp_path: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description="SIGKILL the active manager mid-task N times.")
     parser.add_argument("--runs", type=int, default=20)
+    parser.add_argument("--late", action="store_true", help="the standby starts mid-task")
     args = parser.parse_args()
     good, times, failures = 0, [], []
     with tempfile.TemporaryDirectory() as tmp:
         for n in range(args.runs):
             t0 = time.monotonic()
             mode = MODES[n % len(MODES)]
-            t = run_takeover(Path(tmp) / f"run-{n}", mode)
+            t = run_takeover(Path(tmp) / f"run-{n}", mode, late=args.late)
             try:
                 assert_taken_over(t)
                 good += 1
