@@ -49,3 +49,9 @@ def test_only_the_key_rules_speakers_may_speak() -> None:
     assert allowed(acl, "sim", "put") == {K.pattern("cam_frame"), K.pattern("cam_features"),
                                           K.sim_truth()}
     assert allowed(acl, "recorder", "put") == set() and allowed(acl, "watch", "put") == set()
+    # a task's history: the live view and a standby (as watchers) ask, the manager answers
+    history = key_expr(K, "manager_history")
+    assert all(history in allowed(acl, who, "query") for who in ("view", "manager", "watch"))
+    assert history in allowed(acl, "manager", "declare_queryable")
+    for who in ("sim", "inject", unit_identity("unit-a")):
+        assert history not in allowed(acl, who, "query"), who
