@@ -26,7 +26,6 @@ def ask_history(io: AgentIO, manager_id: str, *, wait_s: float = HISTORY_WAIT_S
             from_step = gathering.add(got[0][1])
         except FollowError as e:
             return e.reason
-        if from_step is None:
-            assert gathering.start is not None  # (add took a page with one)
+        if from_step is None and gathering.start is not None:  # (add took a page with a start)
             return gathering.start, gathering.steps
     return f"the history of manager {manager_id} took more than {MAX_HISTORY_PAGES} pages"

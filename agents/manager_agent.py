@@ -195,6 +195,7 @@ class ManagerAgent:
         self.io.serve(k.manager_history(self.io.id), HistoryRequest, self._on_history)
 
     def _on_history(self, request, msg: HistoryRequest) -> None:
+        """One page of the current task so far (recordings.follow.History)."""
         self.io.reply(request, TaskHistory, manager_id=self.io.id, **self.history.page(msg.from_step))
 
     def _on_control(self, request, msg: TaskControl) -> None:

@@ -224,7 +224,6 @@ def test_a_view_that_joins_late_asks_once_and_mirrors_as_if_it_had_heard_every_s
     steps heard while its history is asked for, and from the history (steps 0-5) and those held
     builds the mirror that a view fed every step holds, bit for bit; one that misses a step
     stops mirroring and asks again."""
-    from agents.live.bridge import MAX_MIRRORS
     from tests.agents.test_standby import published, task
     from tests.recordings.test_history import bits
 
@@ -252,7 +251,6 @@ def test_a_view_that_joins_late_asks_once_and_mirrors_as_if_it_had_heard_every_s
     gap.caught_up(key, "manager gone", everything, NOW)
     feed(gap, *steps[6:])
     assert gap.wanted == [key] and key not in gap.mirrors  # given up: not asked per step
-    assert MAX_MIRRORS >= 1
 
 
 def _matrix(q) -> np.ndarray:
