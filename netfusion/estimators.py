@@ -34,6 +34,37 @@ class StepReport:
 
     used: np.ndarray  # (..., J) bool
     nis: np.ndarray  # (..., J)
+    supplied: np.ndarray | None = None  # (..., J) bool: whose share its own unit computed
+
+
+@dataclass(frozen=True)
+class Supplied:
+    """The views' shares of an update as their own units computed them (decentralised fusion),
+    each with the prior it was computed at, shapes (J, ...); `given` marks the views that sent one."""
+
+    given: np.ndarray  # (J,) bool
+    info: np.ndarray  # (J, 3, 3) I_j
+    vector: np.ndarray  # (J, 3) i_j
+    nis: np.ndarray  # (J,)
+    at_xi: np.ndarray  # (J, 3) the prior's xi
+    at_cov: np.ndarray  # (J, 3, 3) and its covariance
+    at_offset_px: np.ndarray  # (J, 2) the goal offset's image it took (nan: the parallel model's)
+    at_model_px2: np.ndarray  # (J,) the residual's model error it allowed for (0: none)
+
+    def valid_at(
+        self, xi: np.ndarray, P: np.ndarray, goal_offset_xi: np.ndarray,
+        goal_offset_px: np.ndarray | None, model_px2: np.ndarray | None,
+    ) -> np.ndarray:
+        """(J,) the given shares computed at exactly this prior: the others are stale (the goal
+        was placed anew, or the unit missed a step) and the fusion unit computes them itself."""
+        del goal_offset_xi  # fixed by the configuration, the same for every step
+        J = self.given.shape[-1]
+        offset = np.full((J, 2), np.nan) if goal_offset_px is None else goal_offset_px
+        model = np.zeros(J) if model_px2 is None else model_px2
+        at = self.at_offset_px
+        same_offset = np.all((offset == at) | (np.isnan(offset) & np.isnan(at)), -1)
+        return (self.given & np.all(self.at_xi == xi, -1) & np.all(self.at_cov == P, (-2, -1))
+                & same_offset & (self.at_model_px2 == model))
 
 
 class Estimator(Protocol):
@@ -81,12 +112,14 @@ class Estimator(Protocol):
         goal_offset_xi: np.ndarray,
         goal_offset_px: np.ndarray | None = None,
         model_px2: np.ndarray | None = None,
+        supplied: Supplied | None = None,
     ) -> tuple[FilterState, Views, StepReport]:
         """One update from the views' residuals (eq. 4): `moved_xi` is the move executed since
         the last update (None before the first), `goal_offset_px` the pinhole images of the goal
         offset where known (nan: project it with the test moves), `model_px2` (..., J) the
         variance per image axis of each residual's own model error where the caller knows it
-        (for the innovation test; None: none)."""
+        (for the innovation test; None: none), `supplied` the views' shares as their own units
+        computed them, where they did (decentralised fusion)."""
         ...
 
 
@@ -224,7 +257,11 @@ class PaperEstimator:
         goal_offset_xi: np.ndarray,
         goal_offset_px: np.ndarray | None = None,
         model_px2: np.ndarray | None = None,
+        supplied: Supplied | None = None,
     ) -> tuple[FilterState, Views, StepReport]:
+        if supplied is not None:
+            raise ValueError("the paper's filter has no per-view shares: decentralised fusion needs "
+                             "the netfusion estimator")
         del moved_xi, model_px2  # the paper lumps the executed motion into the random walk, and
         # has no innovation test
         F = views.fit.projections
@@ -362,12 +399,48 @@ class NetfusionEstimator:
         goal_offset_xi: np.ndarray,
         goal_offset_px: np.ndarray | None = None,
         model_px2: np.ndarray | None = None,
+        supplied: Supplied | None = None,
     ) -> tuple[FilterState, Views, StepReport]:
-        c = self.config
-        xi, P = state.xi, state.P
-        if moved_xi is not None:
-            Q = self.motion_error(moved_xi)[..., None, None] * np.eye(3)
-            xi, P = kalman.predict(xi, P, Q, shift=-moved_xi)
+        xi, P = self.prior(state, moved_xi)
+        I_j, i_j, nis = self.contributions(
+            views, xi, P, tool_px=tool_px, target_px=target_px, goal_offset_xi=goal_offset_xi,
+            goal_offset_px=goal_offset_px, model_px2=model_px2,
+        )
+        given = None
+        if supplied is not None:
+            # Where a view's own unit computed its share at the prior used here, the sum takes
+            # its figures (decentralised fusion); elsewhere the fusion unit's own.
+            given = supplied.valid_at(xi, P, goal_offset_xi, goal_offset_px, model_px2)
+            w = given[..., None]
+            I_j = np.where(w[..., None], supplied.info, I_j)
+            i_j = np.where(w, supplied.vector, i_j)
+            nis = np.where(given, supplied.nis, nis)
+        state, views, report = self.combine(xi, P, views, usable=usable, info=I_j, vector=i_j, nis=nis)
+        return state, views, replace(report, supplied=given)
+
+    def prior(self, state: FilterState, moved_xi: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The known-motion prediction: xi less the executed move, P grown by its model error."""
+        if moved_xi is None:
+            return state.xi, state.P
+        Q = self.motion_error(moved_xi)[..., None, None] * np.eye(3)
+        return kalman.predict(state.xi, state.P, Q, shift=-moved_xi)
+
+    def contributions(
+        self,
+        views: Views,
+        xi: np.ndarray,
+        P: np.ndarray,
+        *,
+        tool_px: np.ndarray,
+        target_px: np.ndarray,
+        goal_offset_xi: np.ndarray,
+        goal_offset_px: np.ndarray | None = None,
+        model_px2: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each view's share of the update at the prior (xi, P): its information (I_j, i_j)
+        (eq. 8 in information form, with its own R_j) and its NIS against the prior. Every
+        figure of view j depends on view j's model and residual only, so a unit can compute its
+        own (netfusion.view_model) and the fusion unit sum them."""
         F = views.fit.projections
         z = goal_residual(tool_px, target_px, F, goal_offset_xi, goal_offset_px)
         # A learnt projection's error reaches the residual through what it projects: the
@@ -382,8 +455,25 @@ class NetfusionEstimator:
         # sign of a fault. The update's weights stay the views' noise.
         R_test = R if model_px2 is None else R + model_px2[..., None, None] * np.eye(2)
         nis = kalman.nis(xi[..., None, :], P[..., None, :, :], F, z, R_test)
-        fits = usable & (nis < c.gate)
         I_j, i_j = kalman.information_contribution(F, z, R)
+        return I_j, i_j, nis
+
+    def combine(
+        self,
+        xi: np.ndarray,
+        P: np.ndarray,
+        views: Views,
+        *,
+        usable: np.ndarray,
+        info: np.ndarray,
+        vector: np.ndarray,
+        nis: np.ndarray,
+    ) -> tuple[FilterState, Views, StepReport]:
+        """The fusion unit's part: gate the views' contributions by their NIS, decide which
+        enter and which are faulty (this needs all of them), and sum the used ones."""
+        c = self.config
+        I_j, i_j = info, vector
+        fits = usable & (nis < c.gate)
         # Views that fit must still determine xi on their own; if they do not, the filter rather
         # than the views is off, and all usable views are taken.
         determined = _determined(I_j, fits)[..., None]

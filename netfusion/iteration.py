@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from netfusion.estimators import Estimator, FilterState
+from netfusion.estimators import Estimator, FilterState, Supplied
 from netfusion.fusion import correction
 from netfusion.views import Views
 
@@ -24,6 +24,7 @@ class Iteration:
     sigma_mm: np.ndarray  # (...,) its 1-sigma, sqrt(trace(D P D^T))
     image_motion_px: np.ndarray  # (...,) largest tool motion over the used views in the last move
     nis: np.ndarray | None = None  # (..., J) each view's NIS in this update (for the live view)
+    supplied: np.ndarray | None = None  # (..., J) views whose share their own unit computed
 
 
 def learn(
@@ -65,6 +66,7 @@ def iterate(
     max_step_mm: float,
     goal_offset_px: np.ndarray | None = None,
     model_px2: np.ndarray | None = None,
+    supplied: Supplied | None = None,
 ) -> Iteration:
     """Fuse the views' residuals into xi (eqs. 7-8) and command the down-scaled correction."""
     state, views, report = estimator.step(
@@ -77,6 +79,7 @@ def iterate(
         goal_offset_xi=goal_offset_xi,
         goal_offset_px=goal_offset_px,
         model_px2=model_px2,
+        **({} if supplied is None else {"supplied": supplied}),
     )
     if image_motion is None:
         motion_px = np.full(usable.shape[:-1], np.nan)
@@ -94,4 +97,5 @@ def iterate(
         sigma_mm=sigma,
         image_motion_px=motion_px,
         nis=report.nis,
+        supplied=report.supplied,
     )

@@ -27,7 +27,13 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from netfusion.errors import ObservationError
-from netfusion.estimators import AnyEstimatorConfig, FilterState, NetfusionFilterConfig
+from netfusion.estimators import (
+    AnyEstimatorConfig,
+    FilterState,
+    NetfusionEstimator,
+    NetfusionFilterConfig,
+    Supplied,
+)
 from netfusion.fusion import (
     PAPER_TEST_MOVES_MM,
     fusion_condition,
@@ -39,6 +45,7 @@ from netfusion.iteration import iterate, learn
 from netfusion.projective import DLT_MIN_POINTS, Located, ProjectiveModel, fit_projective, locate
 from netfusion.stats import chi2_quantile
 from netfusion.termination import Criterion, fired, parse_criterion
+from netfusion.view_model import Contribution, ViewPrior, ViewStep
 from netfusion.views import Views
 
 Vec3 = tuple[float, float, float]
@@ -234,6 +241,9 @@ class FusionServo:
         self._done: Done | None = None
         self.used: tuple[str, ...] = ()
         self.nis: dict[str, float] = {}  # each view's NIS at the last fusion (read-only)
+        self.supplied: tuple[str, ...] = ()  # views whose share their own unit computed (read-only)
+        self._steps = 0  # calls of `step`, for the units' own models (`view_step`)
+        self._fused_at: dict[str, int] = {}  # the last step that fused each camera
         self._pinhole: dict[str, np.ndarray] = {}  # pinhole images of the goal offset, per camera
         # How well the goal is known (mm^2): zero without an offset, None until it is placed.
         self._goal_cov: np.ndarray | None = None if np.any(self._goal_xi) else np.zeros((3, 3))
@@ -287,11 +297,21 @@ class FusionServo:
         return (h.estimate_mm[-1], h.total_sigma_mm[-1]) if h.estimate_mm else (np.nan, np.nan)
 
     # --- the state machine ---------------------------------------------------------------------
-    def step(self, observations: Mapping[str, Observation], *, executed_mm: Vec3 | None = None) -> Command:
+    def step(
+        self,
+        observations: Mapping[str, Observation],
+        *,
+        executed_mm: Vec3 | None = None,
+        contributions: Mapping[str, tuple[Contribution, ViewPrior]] | None = None,
+    ) -> Command:
         """Take the cameras' view after the last command was executed; return the next command.
 
         `executed_mm` is the displacement the robot reports it executed (odometry), when it
-        differs from the command (for example clipped at a joint limit).
+        differs from the command (for example clipped at a joint limit). `contributions` are the
+        views' shares of the update as their own units computed them (decentralised fusion),
+        each with the prior it was computed at (`view_prior`): a share computed at the prior
+        this step uses is summed instead of the servo's own figure for that view (the two agree
+        to rounding); any other is ignored.
         """
         if self._done is not None:
             return self._done
@@ -301,6 +321,8 @@ class FusionServo:
                 raise ObservationError(f"executed move must be a finite 3-vector, got {executed_mm}")
             self._pending = replace(self._pending, displacement_mm=tuple(done.tolist()))
         seen_now = {cam: _checked(cam, obs) for cam, obs in observations.items()}
+        self._fused_at.update(dict.fromkeys(seen_now, self._steps))
+        self._steps += 1
         self._admit(seen_now)
         tool, target, seen, noise = self._stack(seen_now, observations)
         motion, both = self._learn_last_move(tool, seen)
@@ -347,12 +369,71 @@ class FusionServo:
             max_step_mm=self.config.max_step_mm,
             goal_offset_px=self._goal_offset_px(),
             model_px2=self._offset_model_px2(fits, usable),
+            supplied=self._supplied(contributions),
         )
         self._filter, self._views, self._unfused_xi = it.filter, it.views, np.zeros(3)
+        given = np.zeros(len(self._ids), bool) if it.supplied is None else it.supplied
+        self.supplied = tuple(i for i, g in zip(self._ids, given, strict=True) if g)
         self.used = tuple(i for i, u in zip(self._ids, it.used, strict=True) if u)
         self.nis = {i: float(n) for i, n in zip(self._ids, np.ravel(it.nis), strict=True)}
         self._record(it, was_correction)
         return self._decide(it.command_mm)
+
+    # --- decentralised fusion: what a unit's own model is told, and its shares taken in ---
+    def view_step(self, camera: str, executed_mm: Vec3 | None = None) -> ViewStep:
+        """What `camera`'s own model (netfusion.view_model) must be told before the next step,
+        whose executed move is `executed_mm` (None: as commanded), to learn what this servo's
+        view of it will."""
+        moved = None
+        if self._pending is not None:
+            d = self._pending.displacement_mm if executed_mm is None else executed_mm
+            moved = np.linalg.solve(self._D, np.asarray(d, dtype=float))
+        j = self._ids.index(camera) if camera in self._ids else None
+        return ViewStep(
+            index=self._steps, last_fused=self._fused_at.get(camera, -1), epoch=self._retests,
+            moved_xi=moved, test_move=self._pending is not None and self._pending.kind == "test",
+            faulty=bool(self._views.faulty[j]) if j is not None else False,
+        )
+
+    def view_prior(self, camera: str, executed_mm: Vec3 | None = None) -> ViewPrior | None:
+        """The prior at which the next step will fuse `camera`'s residual where placing the goal
+        does not move it (None: this estimator has no per-view shares). The goal offset's
+        pinhole image is the one placed so far; the parallel model's error is not allowed for
+        (it is known only from this step's pinhole fits), so a step that allows for it, or
+        places the goal anew, computes that view's share itself."""
+        if not isinstance(self._estimator, NetfusionEstimator):
+            return None
+        if self._filter is None:
+            state, moved = self._estimator.initial(()), None
+        else:
+            state, moved = self._filter, self._unfused_xi
+            if self._pending is not None:
+                d = self._pending.displacement_mm if executed_mm is None else executed_mm
+                moved = moved + np.linalg.solve(self._D, np.asarray(d, dtype=float))
+        xi, P = self._estimator.prior(state, moved)
+        offset = np.asarray(self._pinhole.get(camera, (np.nan, np.nan)), dtype=float)
+        return ViewPrior(xi=xi, P=P, goal_offset_xi=self._goal_xi, offset_px=offset, model_px2=0.0)
+
+    def _supplied(
+        self, contributions: Mapping[str, tuple[Contribution, ViewPrior]] | None
+    ) -> Supplied | None:
+        """The units' shares stacked over this servo's views (None: none given)."""
+        if contributions is None:
+            return None
+        J = len(self._ids)
+        given = np.zeros(J, bool)
+        info, vector, nis = np.zeros((J, 3, 3)), np.zeros((J, 3)), np.zeros(J)
+        at_xi, at_cov = np.full((J, 3), np.nan), np.full((J, 3, 3), np.nan)
+        at_offset, at_model = np.full((J, 2), np.nan), np.full(J, np.nan)
+        for j, cam in enumerate(self._ids):
+            if cam in contributions:
+                share, prior = contributions[cam]
+                given[j] = True
+                info[j], vector[j], nis[j] = share.info, share.vector, share.nis
+                at_xi[j], at_cov[j] = prior.xi, prior.P
+                at_offset[j], at_model[j] = prior.offset_px, prior.model_px2
+        return Supplied(given=given, info=info, vector=vector, nis=nis, at_xi=at_xi, at_cov=at_cov,
+                        at_offset_px=at_offset, at_model_px2=at_model)
 
     def _admit(self, seen_now: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> None:
         new = [cam for cam in seen_now if cam not in self._ids]
