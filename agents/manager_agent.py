@@ -26,6 +26,7 @@ from agents.io.zenoh_session import NetworkConfig, open_session
 from agents.standby import Followed, Follower, resume
 from netfusion.errors import ConfigError
 from netfusion.servo import SERVO_VERSION, Done, FusionServo, Move, Observation
+from netfusion.view_model import Contribution, ViewPrior
 from protocol import (
     AcceptProposal,
     Agree,
@@ -48,6 +49,7 @@ from protocol import (
     RejectProposal,
     ResetCommand,
     ResetResult,
+    ShareRequest,
     TakeOver,
     TakeOverResult,
     TaskCode,
@@ -60,7 +62,7 @@ from protocol import (
 from protocol.base import ProtocolError
 from protocol.keys import check_id
 from protocol.telemetry import MAX_RESULT_EVENTS, MAX_TELEMETRY_EVENTS
-from recordings.follow import step_record
+from recordings.follow import contribution_of, step_record
 from sim.scenario import Scenario
 
 MIN_CONTRACTORS = 2  # the fusion equation needs two views
@@ -312,7 +314,13 @@ class ManagerAgent:
         active = self._active()
         timeout_ms = self.terms.measure_timeout_ms
         requests = []
-        for unit, (contract, _) in active.items():
+        self._shares: dict[str, tuple[Contribution, ViewPrior]] = {}
+        priors: dict[str, ViewPrior] = {}
+        estimator = self.scenario.servo.estimator.model_dump(mode="json")
+        for unit, (contract, camera) in active.items():
+            share = None
+            if self.scenario.fusion == "decentralised":
+                share, priors[camera] = self._share_request(camera, estimator)
             req = self.io.make(
                 MeasureRequest,
                 contract_id=contract,
@@ -320,6 +328,7 @@ class ManagerAgent:
                 newer_than_ns=self.settled_ns,
                 frames=frames,
                 timeout_ms=timeout_ms,
+                share=share,
             )
             requests.append((self.io.keys.sensor_measure(unit), req))
         answers = self.io.ask_many(requests, (Inform, Failure), timeout_s=timeout_ms / 1000, topic="measure")
@@ -331,6 +340,8 @@ class ManagerAgent:
             if informs and informs[0].target_px is not None:
                 m = informs[0]
                 observations[camera] = Observation(m.tool_px, m.target_px, m.noise_px)
+                if m.share is not None and camera in priors:
+                    self._shares[camera] = (contribution_of(m.share), priors[camera])
                 self.apply(self.book.on_measure_ok(unit))
                 continue
             failure = next((m for _, m in got if isinstance(m, Failure)), None)
@@ -344,6 +355,23 @@ class ManagerAgent:
             if code is not FailureCode.TOOL_UNKNOWN or self.reveals >= MAX_REVEALS:
                 self.apply(self.book.on_measure_failure(unit, why, now, code))
         return observations, failures
+
+    def _share_request(self, camera: str, estimator: dict) -> tuple[ShareRequest, ViewPrior]:
+        """Decentralised fusion: what `camera`'s unit must be told to step its own view model as
+        the servo will step its view, and the prior to compute its share at."""
+        executed = self.executed
+        told = self.servo.view_step(camera, executed)
+        prior = self.servo.view_prior(camera, executed)
+        offset = prior.offset_px
+        return ShareRequest(
+            step=told.index, last_fused=told.last_fused, epoch=told.epoch,
+            moved_xi=None if told.moved_xi is None else tuple(map(float, told.moved_xi)),
+            test_move=told.test_move, faulty=told.faulty,
+            prior_xi=tuple(map(float, prior.xi)), prior_cov=tuple(map(float, np.ravel(prior.P))),
+            goal_offset_xi=tuple(map(float, prior.goal_offset_xi)),
+            offset_px=tuple(map(float, offset)) if np.all(np.isfinite(offset)) else None,
+            model_px2=prior.model_px2, estimator=estimator,
+        ), prior
 
     def _reveal_tool(self) -> str | None:
         """Move the tool up and back so that units find it from its motion; an error or None."""
@@ -366,7 +394,10 @@ class ManagerAgent:
     def _fuse(self, observations: dict[str, Observation]) -> Move | Done:
         """One servo step, published with its inputs so a recording can be re-run offline."""
         executed, self.executed = self.executed, None
-        command = self.servo.step(observations, executed_mm=executed)
+        decentral = self.scenario.fusion == "decentralised"
+        # Decentralised: the units' shares of the update, each at the prior its unit was sent.
+        shares = {c: s for c, s in self._shares.items() if c in observations} if decentral else None
+        command = self.servo.step(observations, executed_mm=executed, contributions=shares)
         self.io.publish(
             self.io.keys.manager_fusion(self.io.id),
             FusionStep,
@@ -375,7 +406,7 @@ class ManagerAgent:
             step=self.steps,
             command_id=self.last_command,
             world_id=self.world_id or "",
-            **step_record(self.servo, command, observations, executed),
+            **step_record(self.servo, command, observations, executed, shares),
         )
         self.steps += 1
         return command

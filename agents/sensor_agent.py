@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 import zenoh
+from pydantic import ValidationError
 
 from agents.contract_net.common import Refusal
 from agents.contract_net.responder import Ability, ContractSide
@@ -39,6 +40,8 @@ from agents.vision.frames import (
 )
 from agents.vision.tracking import ImageInputError, PositionNoise, Track
 from agents.vision.view_tracker import view_tracker
+from netfusion.estimators import NetfusionFilterConfig
+from netfusion.view_model import ViewModel, ViewPrior, ViewStep
 from protocol import (
     AcceptProposal,
     CallForProposals,
@@ -53,8 +56,9 @@ from protocol import (
     RejectProposal,
     SensorFault,
     UnitDescription,
+    ViewShare,
 )
-from protocol.base import ProtocolError
+from protocol.base import ProtocolError, Vec2
 from protocol.contract_net import Failure, FailureCode
 from protocol.faults import effective
 from sim.feature_faults import FeatureFault, apply_fault
@@ -94,6 +98,8 @@ class SensorAgent:
         self.world_id: str | None = None  # of the last frame: a new one means a reset scene
         self.resets = 0
         self.imager = threading.Thread(target=self._track_images, name="track", daemon=True)
+        # Decentralised fusion: (contract, estimator configuration, this view's own model).
+        self.view_model: tuple[str, object, ViewModel] | None = None
 
     def start(self) -> None:
         k, uid = self.io.keys, self.io.id
@@ -352,6 +358,11 @@ class SensorAgent:
         # A still object's tracker bias repeats in every frame: only the frame noise averages.
         floor = 0.0 if self.tracking is None else self.tracking.min_noise_px
         sigma = stated_noise_px(result, self._noise_px(), floor)
+        tool_px = (float(tool[0]), float(tool[1]))
+        target_px = None if target is None else (float(target[0]), float(target[1]))
+        share = None
+        if request.share is not None and target_px is not None:
+            share = self._share(request, tool_px, target_px, sigma)
         self.io.reply(
             query,
             Inform,
@@ -360,12 +371,46 @@ class SensorAgent:
             camera_id=self.spec.id,
             frame_seq=result.frame_seq,
             capture_ns=result.capture_ns,
-            tool_px=(float(tool[0]), float(tool[1])),
-            target_px=None if target is None else (float(target[0]), float(target[1])),
+            tool_px=tool_px,
+            target_px=target_px,
             noise_px=sigma,
             quality=self.side.ability.quality,
             frames_used=result.frames_used,
+            share=share,
         )
+
+    def _share(self, request: MeasureRequest, tool_px: Vec2, target_px: Vec2,
+               noise_px: float | None) -> ViewShare | None:
+        """Decentralised fusion: step this unit's own view model as the manager's servo steps
+        its view, and answer with its share of the update at the prior sent (None: the
+        estimator has no per-view shares). Only the measuring thread calls it."""
+        ask = request.share
+        known = self.view_model
+        if (known is None or known[0] != request.contract_id or known[1] != ask.estimator
+                or ask.step < known[2].index):
+            # A new contract or task (its steps count from 0 again): a model that knows nothing.
+            try:
+                config = NetfusionFilterConfig.model_validate(ask.estimator)
+            except ValidationError:
+                return None
+            known = (request.contract_id, ask.estimator, ViewModel.empty(config))
+        told = ViewStep(
+            index=ask.step, last_fused=ask.last_fused, epoch=ask.epoch,
+            moved_xi=None if ask.moved_xi is None else np.asarray(ask.moved_xi, dtype=float),
+            test_move=ask.test_move, faulty=ask.faulty,
+        )
+        tool, target = np.asarray(tool_px, dtype=float), np.asarray(target_px, dtype=float)
+        model = known[2].observe(told, tool, target, noise_px)
+        self.view_model = (known[0], known[1], model)
+        prior = ViewPrior(
+            xi=np.asarray(ask.prior_xi, dtype=float), P=np.reshape(ask.prior_cov, (3, 3)),
+            goal_offset_xi=np.asarray(ask.goal_offset_xi, dtype=float),
+            offset_px=np.full(2, np.nan) if ask.offset_px is None else np.asarray(ask.offset_px, dtype=float),
+            model_px2=ask.model_px2,
+        )
+        got = model.contribution(prior, tool, target)
+        return ViewShare(info=tuple(map(float, np.ravel(got.info))), vector=tuple(map(float, got.vector)),
+                         nis=got.nis)
 
 
     def _fail(self, query: Request, request: MeasureRequest, why: Unmeasured) -> None:

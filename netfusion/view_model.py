@@ -91,7 +91,13 @@ class ViewModel:
     ) -> ViewModel:
         """The model after a step in which the view saw its tool and target (px), with its
         sensor's 1-sigma (None: none given)."""
-        model = self._settled(step.last_fused)
+        if self.in_flight is not None and step.index == self.in_flight.index:
+            # Asked again in the same step (the first answer was not fused): make it afresh.
+            views, last_tool, epoch = self.before
+            model = replace(self, views=views, last_tool=last_tool, epoch=epoch, index=step.index - 1,
+                            before=None, in_flight=None)
+        else:
+            model = self._settled(step.last_fused)
         views, last_tool, epoch = model.views, model.last_tool, model.epoch
         if step.index > model.index + 1:
             missed = replace(step, moved_xi=np.zeros(3), test_move=False)

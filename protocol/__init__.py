@@ -39,7 +39,7 @@ from protocol.faults import (
     describe_params,
     fault_params,
 )
-from protocol.fusion_log import FusionStep, TaskStart, ViewObservation
+from protocol.fusion_log import FusionStep, StepShare, TaskStart, ViewObservation
 from protocol.image_codec import MAX_IMAGE_BYTES, decode_image_frame, encode_image_frame
 from protocol.keys import LAYOUT, Keys, check_id
 from protocol.measurement import (
@@ -49,6 +49,8 @@ from protocol.measurement import (
     Inform,
     MeasureReply,
     MeasureRequest,
+    ShareRequest,
+    ViewShare,
 )
 from protocol.presence import UnitDescription, UnitState
 from protocol.registry import BY_KIND, MESSAGE_TYPES, kind_of
@@ -135,7 +137,9 @@ __all__ = [
     "ResetRefusal",
     "ResetResult",
     "SensorFault",
+    "ShareRequest",
     "Stamper",
+    "StepShare",
     "TakeOver",
     "TakeOverResult",
     "TaskCode",
@@ -150,6 +154,7 @@ __all__ = [
     "Vec2",
     "Vec3",
     "ViewObservation",
+    "ViewShare",
     "build",
     "check_id",
     "decode",

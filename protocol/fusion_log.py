@@ -19,6 +19,15 @@ class ViewObservation(Record):
     noise_px: NonNegFloat | None = None
 
 
+class StepShare(Record):
+    """A unit's share of a fusion step as the manager received it (decentralised fusion)."""
+
+    camera_id: Ident
+    info: tuple[float, float, float, float, float, float, float, float, float]
+    vector: Vec3
+    nis: NonNegFloat
+
+
 class TaskStart(Message):
     """A task begins; `servo` is the fusion configuration (netfusion's ServoConfig as JSON)."""
 
@@ -61,3 +70,8 @@ class FusionStep(Message):
     done_verified: bool = False
     done_unverified: Reason = ""
     """Where done and not verified: why not."""
+    shares: tuple[StepShare, ...] = ()
+    """Decentralised fusion: the units' shares the servo was given (empty: central fusion)."""
+    supplied: tuple[Ident, ...] = ()
+    """Cameras whose share the fused state summed as their unit computed it (the others' the
+    servo computed itself: see netfusion.servo.FusionServo.view_prior)."""

@@ -4,15 +4,52 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import Field
+from pydantic import Field, JsonValue
 
-from protocol.base import Ident, Label, Message, NonNegFloat, NonNegInt, PosInt, Unit, Vec2
+from protocol.base import Ident, Label, Message, NonNegFloat, NonNegInt, PosInt, Record, Unit, Vec2, Vec3
 from protocol.contract_net import Failure
 
 MAX_FRAMES_PER_MEASUREMENT = 100
 
 ImageEncoding = Literal["png", "jpeg", "bgr8"]
 """bgr8 is raw row-major 8-bit BGR (width*height*3 bytes), for senders that skip compression."""
+
+
+Mat3 = tuple[float, float, float, float, float, float, float, float, float]
+"""A 3x3 matrix, row by row."""
+
+
+class ShareRequest(Record):
+    """Decentralised fusion: what a unit's own view model is told before a fusion step
+    (netfusion.view_model.ViewStep), and the prior at which it computes its share
+    (netfusion.view_model.ViewPrior)."""
+
+    step: NonNegInt
+    last_fused: Annotated[int, Field(ge=-1)]
+    """The last step that fused this unit's observation (-1: none)."""
+    epoch: NonNegInt
+    """Sets of test moves made again so far: each starts the projections afresh."""
+    moved_xi: Vec3 | None
+    """The move executed since the last step, in test-move coefficients (None: none)."""
+    test_move: bool
+    faulty: bool
+    """The manager's verdict on the view."""
+    prior_xi: Vec3
+    prior_cov: Mat3
+    goal_offset_xi: Vec3
+    offset_px: Vec2 | None
+    """The goal offset's pinhole image in this view (None: the parallel model's)."""
+    model_px2: NonNegFloat
+    estimator: JsonValue
+    """The fusion's estimator configuration (netfusion's NetfusionFilterConfig as JSON)."""
+
+
+class ViewShare(Record):
+    """A unit's share of one fusion update: its information (I_j, i_j) and its NIS (eq. 8)."""
+
+    info: Mat3
+    vector: Vec3
+    nis: NonNegFloat
 
 
 class MeasureRequest(Message):
@@ -24,6 +61,8 @@ class MeasureRequest(Message):
     newer_than_ns: NonNegInt
     frames: Annotated[int, Field(ge=1, le=MAX_FRAMES_PER_MEASUREMENT)] = 1
     timeout_ms: PosInt
+    share: ShareRequest | None = None
+    """Decentralised fusion: the unit also answers with its share of the update (None: central)."""
 
 
 class Inform(Message):
@@ -40,6 +79,8 @@ class Inform(Message):
     noise_px: NonNegFloat | None
     quality: Unit
     frames_used: PosInt
+    share: ViewShare | None = None
+    """Where asked (decentralised fusion): the unit's share of the update at the prior sent."""
 
     @property
     def residual_px(self) -> Vec2 | None:

@@ -11,10 +11,15 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
+import numpy as np
 from pydantic import ValidationError
 
 from netfusion.servo import SERVO_VERSION, Command, Done, FusionServo, Observation, ServoConfig, Vec3
-from protocol import FusionStep, TaskStart, ViewObservation
+from netfusion.view_model import Contribution, ViewPrior
+from protocol import FusionStep, StepShare, TaskStart, ViewObservation, ViewShare
+
+Shares = Mapping[str, tuple[Contribution, ViewPrior]]
+"""The units' shares of a step by camera, each with the prior it was computed at."""
 
 
 class FollowError(ValueError):
@@ -43,11 +48,17 @@ def servo_for(start: TaskStart) -> FusionServo:
 
 
 def step_record(servo: FusionServo, command: Command, observations: Mapping[str, Observation],
-                executed_mm: Vec3 | None) -> dict[str, object]:
+                executed_mm: Vec3 | None, shares: Shares | None = None) -> dict[str, object]:
     """The FusionStep fields of one servo step (its inputs, its decision, the estimate after
     it) that `follow` re-runs: what the manager publishes (with its header and ids)."""
     f = servo.estimate
     return dict(
+        shares=tuple(
+            StepShare(camera_id=c, info=tuple(map(float, np.ravel(s.info))),
+                      vector=tuple(map(float, s.vector)), nis=float(s.nis))
+            for c, (s, _) in (shares or {}).items()
+        ),
+        supplied=servo.supplied if shares is not None else (),
         observations=tuple(
             ViewObservation(camera_id=c, tool_px=o.tool_px, target_px=o.target_px, noise_px=o.noise_px)
             for c, o in observations.items()
@@ -76,6 +87,24 @@ def inputs(step: FusionStep) -> tuple[dict[str, Observation], Vec3 | None]:
     return obs, step.executed_mm
 
 
+def shares_of(servo: FusionServo, step: FusionStep) -> Shares | None:
+    """The units' shares `step` recorded, each at the prior `servo` (in step before it) gave
+    its unit: the one the manager sent (None: a step of central fusion)."""
+    if not step.shares:
+        return None
+    out = {}
+    for s in step.shares:
+        prior = servo.view_prior(s.camera_id, step.executed_mm)
+        if prior is not None:
+            out[s.camera_id] = (contribution_of(s), prior)
+    return out
+
+
+def contribution_of(share: ViewShare | StepShare) -> Contribution:
+    """A unit's share as it travels (an Inform's, or a FusionStep's record of it) for the servo."""
+    return Contribution(info=np.reshape(share.info, (3, 3)), vector=np.asarray(share.vector), nis=share.nis)
+
+
 def decision(command: Command) -> tuple[object, ...]:
     """A servo's decision as a step records it."""
     if isinstance(command, Done):
@@ -91,17 +120,21 @@ def recorded(step: FusionStep) -> tuple[object, ...]:
     return step.decision, step.command_mm, step.reason
 
 
-def follow(servo: FusionServo, step: FusionStep) -> tuple[Command, str]:
+def follow(servo: FusionServo, step: FusionStep, *, central: bool = False) -> tuple[Command, str]:
     """Feed `servo` the inputs of `step`; its decision, and '' where it reproduced the step's
-    decision and estimate bit for bit, else what differs."""
+    decision and estimate bit for bit, else what differs. The units' shares a step of
+    decentralised fusion recorded are fed too, unless `central` (fuse them centrally)."""
     obs, executed = inputs(step)
-    command = servo.step(obs, executed_mm=executed)
+    shares = None if central else shares_of(servo, step)
+    command = servo.step(obs, executed_mm=executed, contributions=shares)
     got, want = decision(command), recorded(step)
     est = servo.estimate
     xi = None if est is None else tuple(map(float, est.xi))
-    if got != want or xi != step.xi or servo.pinhole_offset != step.pinhole_offset:
+    supplied_differs = shares is not None and servo.supplied != step.supplied
+    if got != want or xi != step.xi or servo.pinhole_offset != step.pinhole_offset or supplied_differs:
         task = (step.manager_id, step.task_id)
         return command, (f"step {step.step} of {task}: recorded {want} xi {step.xi} pinhole "
-                         f"{step.pinhole_offset}, re-run {got} xi {xi} pinhole {servo.pinhole_offset}")
+                         f"{step.pinhole_offset} shares from {step.supplied}, re-run {got} xi {xi} "
+                         f"pinhole {servo.pinhole_offset} shares from {servo.supplied}")
     return command, ""
 

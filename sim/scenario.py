@@ -240,6 +240,11 @@ class Scenario(_Model):
     robot: RobotSpec = RobotSpec()
     target: TargetSpec = TargetSpec()
     servo: ServoConfig = ServoConfig()
+    fusion: Literal["central", "decentralised"] = Field(
+        "central", description="where each view's share of the update is computed: 'central', by "
+        "the manager; 'decentralised', by each sensor unit from its own view model, the manager "
+        "summing the shares (netfusion.view_model)"
+    )
     contracts: ContractSpec = ContractSpec()
     measurement: MeasurementSpec = MeasurementSpec()
     faults: tuple[ScriptedFault, ...] = ()
@@ -294,6 +299,9 @@ def refusals(s: Scenario) -> list[tuple[str, str]]:
     seeing = [c.id for c in s.cameras if c.sees_target]
     if s.random_views is not None:  # every drawn view sees the target (sim.rigs checks it)
         seeing = s.random_views.ids()
+    if s.fusion == "decentralised" and s.servo.estimator.kind != "netfusion":
+        out.append(("fusion", f"decentralised fusion needs the netfusion estimator (per-view "
+                    f"shares of the update), got {s.servo.estimator.kind!r}"))
     need = max(2, s.servo.min_cameras)
     if len(seeing) < need:
         out.append(("cameras", f"the fusion needs at least {need} cameras that see the target, "
