@@ -316,11 +316,10 @@ class ManagerAgent:
         requests = []
         self._shares: dict[str, tuple[Contribution, ViewPrior]] = {}
         priors: dict[str, ViewPrior] = {}
-        estimator = self.scenario.servo.estimator.model_dump(mode="json")
+        if self.scenario.fusion == "decentralised":
+            priors = self.servo.view_priors((c for _, c in active.values()), self.executed)
         for unit, (contract, camera) in active.items():
-            share = None
-            if self.scenario.fusion == "decentralised":
-                share, priors[camera] = self._share_request(camera, estimator)
+            share = self._share_request(camera, priors[camera]) if camera in priors else None
             req = self.io.make(
                 MeasureRequest,
                 contract_id=contract,
@@ -356,13 +355,14 @@ class ManagerAgent:
                 self.apply(self.book.on_measure_failure(unit, why, now, code))
         return observations, failures
 
-    def _share_request(self, camera: str, estimator: dict) -> tuple[ShareRequest, ViewPrior]:
+    def _share_request(self, camera: str, prior: ViewPrior) -> ShareRequest:
         """Decentralised fusion: what `camera`'s unit must be told to step its own view model as
         the servo will step its view, and the prior to compute its share at."""
-        executed = self.executed
-        told = self.servo.view_step(camera, executed)
-        prior = self.servo.view_prior(camera, executed)
+        told = self.servo.view_step(camera, self.executed)
         offset = prior.offset_px
+        estimator = None
+        if told.last_fused == -1:  # a unit's model can start only while the servo's view is new
+            estimator = self.scenario.servo.estimator.model_dump(mode="json")
         return ShareRequest(
             step=told.index, last_fused=told.last_fused, epoch=told.epoch,
             moved_xi=None if told.moved_xi is None else tuple(map(float, told.moved_xi)),
@@ -371,7 +371,7 @@ class ManagerAgent:
             goal_offset_xi=tuple(map(float, prior.goal_offset_xi)),
             offset_px=tuple(map(float, offset)) if np.all(np.isfinite(offset)) else None,
             model_px2=prior.model_px2, estimator=estimator,
-        ), prior
+        )
 
     def _reveal_tool(self) -> str | None:
         """Move the tool up and back so that units find it from its motion; an error or None."""

@@ -98,8 +98,8 @@ class SensorAgent:
         self.world_id: str | None = None  # of the last frame: a new one means a reset scene
         self.resets = 0
         self.imager = threading.Thread(target=self._track_images, name="track", daemon=True)
-        # Decentralised fusion: (contract, estimator configuration, this view's own model).
-        self.view_model: tuple[str, object, ViewModel] | None = None
+        # Decentralised fusion: (contract, this view's own model).
+        self.view_model: tuple[str, ViewModel] | None = None
 
     def start(self) -> None:
         k, uid = self.io.keys, self.io.id
@@ -386,22 +386,25 @@ class SensorAgent:
         estimator has no per-view shares). Only the measuring thread calls it."""
         ask = request.share
         known = self.view_model
-        if (known is None or known[0] != request.contract_id or known[1] != ask.estimator
-                or ask.step < known[2].index):
-            # A new contract or task (its steps count from 0 again): a model that knows nothing.
+        if known is None or known[0] != request.contract_id or ask.step < known[1].index:
+            # A new contract or task (its steps count from 0 again): a model that knows nothing,
+            # in step with the servo's view only while that one knows nothing either.
+            self.view_model = None
+            if ask.last_fused != -1 or ask.estimator is None:
+                return None
             try:
                 config = NetfusionFilterConfig.model_validate(ask.estimator)
             except ValidationError:
                 return None
-            known = (request.contract_id, ask.estimator, ViewModel.empty(config))
+            known = (request.contract_id, ViewModel.empty(config))
         told = ViewStep(
             index=ask.step, last_fused=ask.last_fused, epoch=ask.epoch,
             moved_xi=None if ask.moved_xi is None else np.asarray(ask.moved_xi, dtype=float),
             test_move=ask.test_move, faulty=ask.faulty,
         )
         tool, target = np.asarray(tool_px, dtype=float), np.asarray(target_px, dtype=float)
-        model = known[2].observe(told, tool, target, noise_px)
-        self.view_model = (known[0], known[1], model)
+        model = known[1].observe(told, tool, target, noise_px)
+        self.view_model = (known[0], model)
         prior = ViewPrior(
             xi=np.asarray(ask.prior_xi, dtype=float), P=np.reshape(ask.prior_cov, (3, 3)),
             goal_offset_xi=np.asarray(ask.goal_offset_xi, dtype=float),

@@ -5,6 +5,11 @@ Cameras are generated on a ring around the scene. Units start in batches (the ma
 two cores), each batch waited for by its liveliness tokens before the next one starts.
 
     python bench/bench_scale64.py [--cameras 64] [--contractors 8] [--batch 8]
+        [--fusion central|decentralised]
+
+The manager's CPU time per iteration (user + system, from the kernel's accounting, between its
+first and last telemetry of the servo phases) says whether its work grows with the units fused:
+with `--contractors` equal to `--cameras` every unit is fused.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import math
+import os
 import statistics
 import tempfile
 import threading
@@ -31,7 +37,7 @@ RING_RADIUS_MM = 2000.0
 RING_HEIGHT_MM = 700.0
 
 
-def ring_scenario(cameras: int, max_contractors: int) -> Scenario:
+def ring_scenario(cameras: int, max_contractors: int, fusion: str = "central") -> Scenario:
     """The default scenario with `cameras` cameras evenly spaced on a ring around its scene."""
     base = load_scenario(None).model_dump(mode="json")
     centre = np.array([50.0, 300.0, 80.0])
@@ -41,9 +47,20 @@ def ring_scenario(cameras: int, max_contractors: int) -> Scenario:
         eye = centre + np.array([RING_RADIUS_MM * math.cos(a), RING_RADIUS_MM * math.sin(a),
                                  RING_HEIGHT_MM])
         ring.append({"id": f"ring-{i:02d}", "eye_mm": eye.tolist(), "look_at_mm": centre.tolist()})
-    base.update(cameras=ring, faults=[], name=f"ring{cameras}")
+    base.update(cameras=ring, faults=[], name=f"ring{cameras}", fusion=fusion)
     base["contracts"] = {**base["contracts"], "max_contractors": max_contractors}
     return parse_scenario(base, f"ring of {cameras}")
+
+
+def cpu_s(pid: int | None) -> float:
+    """User plus system CPU time of a process so far (s), from the kernel's stat file."""
+    if pid is None:
+        return float("nan")
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def rss_mb(pid: int) -> float:
@@ -61,6 +78,8 @@ class Listener:
         self.alive: set[str] = set()
         self.query_ms: dict[str, list[float]] = {}
         self.telemetry: list[Telemetry] = []
+        self.manager_pid: int | None = None
+        self.manager_cpu: list[float] = []  # the manager's CPU time at each telemetry heard
         self.result: TaskResult | None = None
         self.done = threading.Event()
         self.lock = threading.Lock()
@@ -81,6 +100,7 @@ class Listener:
         with self.lock:
             if isinstance(msg, Telemetry):
                 self.telemetry.append(msg)
+                self.manager_cpu.append(cpu_s(self.manager_pid))
             else:
                 self.result = msg
                 self.done.set()
@@ -120,8 +140,9 @@ def main() -> int:
     parser.add_argument("--contractors", type=int, default=8)
     parser.add_argument("--batch", type=int, default=8, help="units started at once")
     parser.add_argument("--gets", type=int, default=200, help="raw get round trips to time")
+    parser.add_argument("--fusion", choices=("central", "decentralised"), default="central")
     args = parser.parse_args()
-    sc = ring_scenario(args.cameras, args.contractors)
+    sc = ring_scenario(args.cameras, args.contractors, args.fusion)
     with tempfile.TemporaryDirectory(prefix="scale64-") as tmp:
         run = Path(tmp)
         path = str(write_scenario(sc, run))
@@ -147,7 +168,8 @@ def main() -> int:
             idle_get = raw_get_ms(s, k.sensor_describe(f"unit-{sc.cameras[0].id}"), args.gets)
             idle_rss = {n: rss_mb(cell.process(n).pid) for n in cell.names}
             t_task = time.monotonic()
-            cell.start("manager", ["manager", "--scenario", path])
+            manager = cell.start("manager", ["manager", "--scenario", path])
+            listener.manager_pid = manager.pid
             busy_get: list[float] = []
             peak_rss: dict[str, float] = {}
             while not listener.done.wait(0.5):
@@ -162,8 +184,12 @@ def main() -> int:
                 sub.undeclare()
         with listener.lock:
             tel, result, queries = list(listener.telemetry), listener.result, listener.query_ms
+            cpu = list(listener.manager_cpu)
     stamps = [t.stamp_ns for t in tel if t.phase != "staffing"]
     iteration_ms = [(b - a) / 1e6 for a, b in itertools.pairwise(stamps)]
+    servo_cpu = [c for t, c in zip(tel, cpu, strict=True) if t.phase != "staffing"]
+    cpu_ms = (1e3 * (servo_cpu[-1] - servo_cpu[0]) / (len(servo_cpu) - 1)
+              if len(servo_cpu) > 1 else float("nan"))
     units = [n for n in peak_rss if n.startswith("sensor-")]
     print(f"{len(sc.cameras)} sensor units, max_contractors {args.contractors}, "
           f"started in batches of {args.batch} in {startup_s:.1f} s")
@@ -176,6 +202,8 @@ def main() -> int:
     for topic in sorted(queries):
         print(f"  manager {topic:<8} exchange       {summary(queries[topic])}")
     print(f"  iteration (telemetry to telemetry) {summary(iteration_ms)}")
+    print(f"  manager CPU per iteration ({args.fusion} fusion, {len(servo_cpu) - 1} iterations): "
+          f"{cpu_ms:.2f} ms")
     print("memory, RSS (MiB): idle -> peak during the task")
     for name in ("router", "sim", "manager"):
         print(f"  {name:<8} {idle_rss.get(name, float('nan')):7.1f} -> {peak_rss.get(name, 0):7.1f}")

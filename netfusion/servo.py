@@ -18,7 +18,7 @@ model of the test moves, as in the paper.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import Literal
@@ -401,8 +401,12 @@ class FusionServo:
         pinhole image is the one placed so far; the parallel model's error is not allowed for
         (it is known only from this step's pinhole fits), so a step that allows for it, or
         places the goal anew, computes that view's share itself."""
+        return self.view_priors((camera,), executed_mm).get(camera)
+
+    def view_priors(self, cameras: Iterable[str], executed_mm: Vec3 | None = None) -> dict[str, ViewPrior]:
+        """`view_prior` of each of `cameras`, the fusion's prior predicted once."""
         if not isinstance(self._estimator, NetfusionEstimator):
-            return None
+            return {}
         if self._filter is None:
             state, moved = self._estimator.initial(()), None
         else:
@@ -411,8 +415,11 @@ class FusionServo:
                 d = self._pending.displacement_mm if executed_mm is None else executed_mm
                 moved = moved + np.linalg.solve(self._D, np.asarray(d, dtype=float))
         xi, P = self._estimator.prior(state, moved)
-        offset = np.asarray(self._pinhole.get(camera, (np.nan, np.nan)), dtype=float)
-        return ViewPrior(xi=xi, P=P, goal_offset_xi=self._goal_xi, offset_px=offset, model_px2=0.0)
+        return {
+            cam: ViewPrior(xi=xi, P=P, goal_offset_xi=self._goal_xi, model_px2=0.0,
+                           offset_px=np.asarray(self._pinhole.get(cam, (np.nan, np.nan)), dtype=float))
+            for cam in cameras
+        }
 
     def _supplied(
         self, contributions: Mapping[str, tuple[Contribution, ViewPrior]] | None

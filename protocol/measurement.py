@@ -40,8 +40,11 @@ class ShareRequest(Record):
     offset_px: Vec2 | None
     """The goal offset's pinhole image in this view (None: the parallel model's)."""
     model_px2: NonNegFloat
-    estimator: JsonValue
-    """The fusion's estimator configuration (netfusion's NetfusionFilterConfig as JSON)."""
+    estimator: JsonValue = None
+    """The fusion's estimator configuration (netfusion's NetfusionFilterConfig as JSON), sent
+    while the servo has not fused the view (`last_fused` -1): only then can a unit's model start
+    in step with the servo's view of it. A unit without a model (restarted, or new to the task
+    later) answers without a share, and the manager computes that view's share itself."""
 
 
 class ViewShare(Record):
