@@ -321,6 +321,7 @@ class FusionServo:
                 raise ObservationError(f"executed move must be a finite 3-vector, got {executed_mm}")
             self._pending = replace(self._pending, displacement_mm=tuple(done.tolist()))
         seen_now = {cam: _checked(cam, obs) for cam, obs in observations.items()}
+        self.supplied = ()  # this step's, where it fuses
         self._fused_at.update(dict.fromkeys(seen_now, self._steps))
         self._steps += 1
         self._admit(seen_now)

@@ -4,6 +4,8 @@ central update."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -124,3 +126,30 @@ def test_a_view_step_before_any_move_teaches_nothing() -> None:
     model = model.observe(step, np.array([1.0, 2.0]), np.array([3.0, 4.0]), None)
     assert not model.views.fit.learnt[0]
     assert model.views.noise.n[0] == 1
+
+
+def test_a_share_computed_at_another_prior_is_not_summed() -> None:
+    """A unit's share at a prior the step does not use (the goal placed anew, a stale model's
+    answer) is ignored: the servo computes that view's share itself, and decides as central."""
+    rng = np.random.default_rng(3)
+    cams = paper_pinholes()
+    central, decentral = FusionServo(ServoConfig()), FusionServo(ServoConfig())
+    models = {cid: ViewModel.empty(NetfusionFilterConfig()) for cid in cams}
+    tool = np.array([150.0, -120.0, 90.0])
+    for _ in range(5):  # three test moves, then two fusions
+        obs = observe(cams, tool, np.zeros(3), lambda: rng.normal(0.0, 0.5, 2))
+        shares = {}
+        for cid, o in obs.items():
+            told, prior = decentral.view_step(cid), decentral.view_prior(cid)
+            tool_px, target_px = np.array(o.tool_px), np.array(o.target_px)
+            models[cid] = models[cid].observe(told, tool_px, target_px, o.noise_px)
+            share = models[cid].contribution(prior, tool_px, target_px)
+            if cid == "xy":  # computed at a prior shifted by a rounding step: stale
+                prior = replace(prior, xi=np.nextafter(prior.xi, np.inf))
+                share = models[cid].contribution(prior, tool_px, target_px)
+            shares[cid] = (share, prior)
+        a, b = central.step(obs), decentral.step(obs, contributions=shares)
+        assert _decision(a) == _decision(b)
+        tool = tool + np.asarray(a.displacement_mm)
+    assert set(decentral.supplied) == {"xz", "yz"}
+    np.testing.assert_allclose(decentral.estimate.xi, central.estimate.xi, atol=1e-9)
