@@ -364,7 +364,7 @@ class ManagerAgent:
         if told.last_fused == -1:  # a unit's model can start only while the servo's view is new
             estimator = self.scenario.servo.estimator.model_dump(mode="json")
         return ShareRequest(
-            step=told.index, last_fused=told.last_fused, epoch=told.epoch,
+            task_id=self.task_id, step=told.index, last_fused=told.last_fused, epoch=told.epoch,
             moved_xi=None if told.moved_xi is None else tuple(map(float, told.moved_xi)),
             test_move=told.test_move, faulty=told.faulty,
             prior_xi=tuple(map(float, prior.xi)), prior_cov=tuple(map(float, np.ravel(prior.P))),

@@ -98,7 +98,7 @@ class SensorAgent:
         self.world_id: str | None = None  # of the last frame: a new one means a reset scene
         self.resets = 0
         self.imager = threading.Thread(target=self._track_images, name="track", daemon=True)
-        # Decentralised fusion: (contract, this view's own model).
+        # Decentralised fusion: (task, this view's own model).
         self.view_model: tuple[str, ViewModel] | None = None
 
     def start(self) -> None:
@@ -386,9 +386,11 @@ class SensorAgent:
         estimator has no per-view shares). Only the measuring thread calls it."""
         ask = request.share
         known = self.view_model
-        if known is None or known[0] != request.contract_id or ask.step < known[1].index:
-            # A new contract or task (its steps count from 0 again): a model that knows nothing,
-            # in step with the servo's view only while that one knows nothing either.
+        if known is None or known[0] != ask.task_id or ask.step < known[1].index:
+            # A new task (or the same one begun again: its steps count from 0 again): a model
+            # that knows nothing, in step with the servo's view only while that one knows
+            # nothing either. A new contract in the same task (a standby's, or one awarded
+            # again) continues the model: the steps it missed are made as unseen.
             self.view_model = None
             if ask.last_fused != -1 or ask.estimator is None:
                 return None
@@ -396,7 +398,7 @@ class SensorAgent:
                 config = NetfusionFilterConfig.model_validate(ask.estimator)
             except ValidationError:
                 return None
-            known = (request.contract_id, ViewModel.empty(config))
+            known = (ask.task_id, ViewModel.empty(config))
         told = ViewStep(
             index=ask.step, last_fused=ask.last_fused, epoch=ask.epoch,
             moved_xi=None if ask.moved_xi is None else np.asarray(ask.moved_xi, dtype=float),

@@ -8,7 +8,7 @@ measurement reply to the move request), the move round trip, and the rest of the
 and bookkeeping). When the task has ended, the floor is measured in the same run, through the
 same router: `get` round trips from this process to the echo process of bench_zenoh.
 
-    python bench/bench_cell.py [--runs 1] [--gets 1000] [--pacing-ms 0]
+    python bench/bench_cell.py [--runs 1] [--gets 1000] [--pacing-ms 0] [--fusion central]
 """
 
 from __future__ import annotations
@@ -53,11 +53,13 @@ class IterationTimes:
         return self.measure_ms + self.fuse_ms + self.move_ms
 
 
-def paced_scenario(pacing_ms: float) -> Scenario:
-    """The default scenario with the manager's minimum time between moves set to `pacing_ms`."""
+def paced_scenario(pacing_ms: float, fusion: str = "central") -> Scenario:
+    """The default scenario with the manager's minimum time between moves set to `pacing_ms`,
+    fused `fusion` (central, or decentralised: each unit computes its own share)."""
     data = load_scenario(None).model_dump(mode="json")
     data["contracts"] = {**data["contracts"], "min_move_interval_ms": pacing_ms}
-    return parse_scenario(data, f"default, moves paced at {pacing_ms:g} ms")
+    data["fusion"] = fusion
+    return parse_scenario(data, f"default, moves paced at {pacing_ms:g} ms, {fusion} fusion")
 
 
 def served_ms(query_log: dict) -> float:
@@ -171,8 +173,9 @@ def main() -> int:
     parser.add_argument("--runs", type=int, default=1, help="cells run one after another")
     parser.add_argument("--gets", type=int, default=1000, help="floor round trips per run")
     parser.add_argument("--pacing-ms", type=float, default=0.0, help="min_move_interval_ms")
+    parser.add_argument("--fusion", choices=("central", "decentralised"), default="central")
     args = parser.parse_args()
-    scenario = paced_scenario(args.pacing_ms)
+    scenario = paced_scenario(args.pacing_ms, args.fusion)
     steps: list[IterationTimes] = []
     floors: dict[str, list[float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -188,7 +191,7 @@ def main() -> int:
             for name, ms in floor.items():
                 floors.setdefault(name, []).extend(ms)
     print(
-        f"{len(scenario.cameras)} sensor units, pacing {args.pacing_ms:g} ms; "
+        f"{len(scenario.cameras)} sensor units, pacing {args.pacing_ms:g} ms, {args.fusion} fusion; "
         f"medians over {len(steps)} iterations (ms):"
     )
     parts = {

@@ -24,6 +24,9 @@ class ShareRequest(Record):
     (netfusion.view_model.ViewStep), and the prior at which it computes its share
     (netfusion.view_model.ViewPrior)."""
 
+    task_id: Ident
+    """The task whose servo the unit's model follows: a standby that takes it over continues
+    the same steps, so the unit's model continues too."""
     step: NonNegInt
     last_fused: Annotated[int, Field(ge=-1)]
     """The last step that fused this unit's observation (-1: none)."""
