@@ -26,7 +26,7 @@ from agents.io.zenoh_session import NetworkConfig, open_session
 from agents.standby import Followed, Follower, resume
 from netfusion.errors import ConfigError
 from netfusion.servo import SERVO_VERSION, Done, FusionServo, Move, Observation
-from netfusion.view_model import Contribution, ViewPrior
+from netfusion.view_model import Contribution, ViewPrior, ViewStep
 from protocol import (
     AcceptProposal,
     Agree,
@@ -316,10 +316,13 @@ class ManagerAgent:
         requests = []
         self._shares: dict[str, tuple[Contribution, ViewPrior]] = {}
         priors: dict[str, ViewPrior] = {}
+        told: dict[str, ViewStep] = {}
         if self.scenario.fusion == "decentralised":
-            priors = self.servo.view_priors((c for _, c in active.values()), self.executed)
+            cameras = [c for _, c in active.values()]
+            priors = self.servo.view_priors(cameras, self.executed)
+            told = self.servo.view_steps(cameras, self.executed)
         for unit, (contract, camera) in active.items():
-            share = self._share_request(camera, priors[camera]) if camera in priors else None
+            share = self._share_request(told[camera], priors[camera]) if camera in priors else None
             req = self.io.make(
                 MeasureRequest,
                 contract_id=contract,
@@ -355,10 +358,9 @@ class ManagerAgent:
                 self.apply(self.book.on_measure_failure(unit, why, now, code))
         return observations, failures
 
-    def _share_request(self, camera: str, prior: ViewPrior) -> ShareRequest:
-        """Decentralised fusion: what `camera`'s unit must be told to step its own view model as
-        the servo will step its view, and the prior to compute its share at."""
-        told = self.servo.view_step(camera, self.executed)
+    def _share_request(self, told: ViewStep, prior: ViewPrior) -> ShareRequest:
+        """Decentralised fusion: what a unit must be told to step its own view model as the
+        servo will step its view (`told`), and the prior to compute its share at."""
         offset = prior.offset_px
         estimator = None
         if told.last_fused == -1:  # a unit's model can start only while the servo's view is new

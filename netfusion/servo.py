@@ -385,16 +385,21 @@ class FusionServo:
         """What `camera`'s own model (netfusion.view_model) must be told before the next step,
         whose executed move is `executed_mm` (None: as commanded), to learn what this servo's
         view of it will."""
+        return self.view_steps((camera,), executed_mm)[camera]
+
+    def view_steps(self, cameras: Iterable[str], executed_mm: Vec3 | None = None) -> dict[str, ViewStep]:
+        """`view_step` of each of `cameras`, the executed move solved once."""
         moved = None
         if self._pending is not None:
             d = self._pending.displacement_mm if executed_mm is None else executed_mm
             moved = np.linalg.solve(self._D, np.asarray(d, dtype=float))
-        j = self._ids.index(camera) if camera in self._ids else None
-        return ViewStep(
-            index=self._steps, last_fused=self._fused_at.get(camera, -1), epoch=self._retests,
-            moved_xi=moved, test_move=self._pending is not None and self._pending.kind == "test",
-            faulty=bool(self._views.faulty[j]) if j is not None else False,
-        )
+        test_move = self._pending is not None and self._pending.kind == "test"
+        faulty = dict(zip(self._ids, self._views.faulty.tolist(), strict=True))
+        return {
+            cam: ViewStep(index=self._steps, last_fused=self._fused_at.get(cam, -1), epoch=self._retests,
+                          moved_xi=moved, test_move=test_move, faulty=bool(faulty.get(cam, False)))
+            for cam in cameras
+        }
 
     def view_prior(self, camera: str, executed_mm: Vec3 | None = None) -> ViewPrior | None:
         """The prior at which the next step will fuse `camera`'s residual where placing the goal
