@@ -39,7 +39,14 @@ from protocol.faults import (
     describe_params,
     fault_params,
 )
-from protocol.fusion_log import FusionStep, HistoryRequest, TaskHistory, TaskStart, ViewObservation
+from protocol.fusion_log import (
+    FusionStep,
+    HistoryRequest,
+    StepShare,
+    TaskHistory,
+    TaskStart,
+    ViewObservation,
+)
 from protocol.image_codec import MAX_IMAGE_BYTES, decode_image_frame, encode_image_frame
 from protocol.keys import LAYOUT, Keys, check_id
 from protocol.measurement import (
@@ -49,6 +56,8 @@ from protocol.measurement import (
     Inform,
     MeasureReply,
     MeasureRequest,
+    ShareRequest,
+    ViewShare,
 )
 from protocol.presence import UnitDescription, UnitState
 from protocol.registry import BY_KIND, MESSAGE_TYPES, kind_of
@@ -138,7 +147,9 @@ __all__ = [
     "ResetResult",
     "SearchVolume",
     "SensorFault",
+    "ShareRequest",
     "Stamper",
+    "StepShare",
     "TakeOver",
     "TakeOverResult",
     "TargetFound",
@@ -158,6 +169,7 @@ __all__ = [
     "Vec2",
     "Vec3",
     "ViewObservation",
+    "ViewShare",
     "build",
     "check_id",
     "decode",
