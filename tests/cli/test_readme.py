@@ -112,6 +112,16 @@ NOT_RUN: dict[str, str] = {
     "python bench/bench_target_selection.py --name cam0:347,268": "renders and surveys the apriltag "
         "scenario; tests/agents/vision/test_target_select.py finds its hole the same way",
     "python bench/bench_target_selection.py --box cam0:327,248,368,289": "as --name, with a box",
+    "netfusion experiment --scenario pybullet --target-in cam0 --runs 16": "16 whole rendered cells "
+        "(minutes): the README's measured target-selection figures",
+    "netfusion up pybullet --target-in cam0:U,V": "a rendered cell with a survey (30 s); the search "
+        "itself runs on rendered frames in tests/agents/vision/test_target_select.py",
+    "netfusion replay --check": "names the verb; tests/recordings and the cell tests run it on "
+        "recordings of both fusion modes",
+    "python -m tests.agents.cell.test_standby --runs 4 --late": "4 cells in a row with the standby "
+        "started late; the suite's one standby cell starts it late",
+    "python bench/bench_scale64.py --fusion central '|' decentralised": "64 unit processes (minutes, "
+        "GBs): a benchmark, not a test",
     "netfusion up --standby": "tests/agents/cell/test_standby.py runs run_cell(standby=True), as up "
                               "--standby does, and SIGKILLs the manager mid-task",
     "netfusion manager --standby manager --id manager-b --scenario S": "the standby's own command line: "
