@@ -384,10 +384,12 @@ class ManagerAgent:
             failures.append(code)
             # Not yet found: the reveal moves show it. A unit that has not found it after all
             # of them fails like any other, so that a spare takes its place or the task ends.
-            # Before the first fusion step, a tool found by its motion and not yet tracked (no
-            # tool) is the same: its unit tracks it within a few frames of the reveal, where
-            # cancelling it cost every fresh cell a round of tenders that all refused.
-            unseen = code is FailureCode.TOOL_UNKNOWN or (code is FailureCode.NO_TOOL and self.steps == 0)
+            # After a reveal and before the first fusion step, a tool found by its motion and not
+            # yet tracked (no tool) is the same: its unit tracks it within a few frames of the
+            # reveal, where cancelling it cost every fresh cell a round of tenders that all
+            # refused. Without a reveal, no tool is a unit that cannot see it: failed at once.
+            unseen = code is FailureCode.TOOL_UNKNOWN or (
+                code is FailureCode.NO_TOOL and self.steps == 0 and self.reveals > 0)
             if not unseen or self.reveals >= MAX_REVEALS:
                 self.apply(self.book.on_measure_failure(unit, why, now, code))
         return observations, failures

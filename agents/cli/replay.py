@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 import threading
 from pathlib import Path
@@ -21,7 +20,6 @@ from agents.io.zenoh_session import (
 from recordings import RecordingError
 from recordings.replay import message_count, replay
 
-CHECK_MODULE = "recordings.check"
 """Where the offline re-run of the fusion lives: `run_check(path) -> exit code`."""
 
 
@@ -61,14 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _check(path: Path) -> int:
-    try:
-        module = importlib.import_module(CHECK_MODULE)
-    except ModuleNotFoundError as exc:
-        if exc.name != CHECK_MODULE:
-            raise
-        print("netfusion replay: --check is not available yet", file=sys.stderr)
-        return EXIT_USAGE
-    return int(module.run_check(path))
+    from recordings.check import run_check  # only this verb's form needs the offline fusion
+
+    return int(run_check(path))
 
 
 def _wait_for_subscriber(
