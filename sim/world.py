@@ -448,16 +448,21 @@ class PybulletWorld:
             0.0 if search is None else search.found_mm)
         if blocked and on_top and search is not None and search.radius_mm > 0:
             tries = spiral_offsets(search.radius_mm, search.pitch_mm)
+            skipped = 0
             for k, (dx, dy) in enumerate(tries, start=1):
                 above = np.array([start[0] + dx, start[1] + dy, contact[2] + search.lift_mm])
-                if self._step_towards(np.asarray(self.tcp_mm()) * MM + (0, 0, search.lift_mm * MM)) \
-                        or self._step_towards(above * MM):
-                    stop = f"{stop}; the spiral search stopped at try {k}: joint limit or contact"
+                moved = self._step_aside(above, search.lift_mm)
+                if moved == "stopped: joint limit":
+                    stop = f"{stop}; the spiral search stopped at try {k}: joint limit"
                     break
+                if moved:  # held by contact on the way (a peg caught on the hole's edge): next try
+                    skipped += 1
+                    continue
                 # A quarter more than found_mm: a descent that ends a little short of its
                 # setpoint (the settle's tolerance) still shows the sink.
+                at = np.asarray(self.tcp_mm())
                 stop, peak, peak_step, steps = self._descend(
-                    above, search.lift_mm + 1.25 * search.found_mm, max_force_n, push_n, steps,
+                    at, at[2] - contact[2] + 1.25 * search.found_mm, max_force_n, push_n, steps,
                     peak, peak_step)
                 here = np.asarray(self.tcp_mm())
                 if contact[2] - here[2] >= search.found_mm:
@@ -469,11 +474,24 @@ class PybulletWorld:
                             f"({dx:+.1f}, {dy:+.1f}) mm from where the descent began")
                     break
             else:
-                stop = (f"{stop}; the spiral search found no hole in {len(tries)} tries "
+                held = f" ({skipped} held by contact on the way)" if skipped else ""
+                stop = (f"{stop}; the spiral search found no hole in {len(tries)} tries{held} "
                         f"to {search.radius_mm:g} mm")
             blocked = stop.startswith(("stopped: contact", "stopped: blocked"))
         self._command(self.joint_angles())
         return self._insert_answer(stop, blocked, peak, peak_step)
+
+    def _step_aside(self, above: np.ndarray, lift_mm: float) -> str:
+        """Lift by lift_mm, then step to `above` (mm); where contact holds the step (a peg caught
+        on the hole's edge), lift as far again and step once more. Why it stopped, or ''."""
+        for k in (1, 2):
+            up = np.asarray(self.tcp_mm()) + np.array([0.0, 0.0, k * lift_mm])
+            if (why := self._step_towards(up * MM)) == "stopped: joint limit":
+                return why
+            target = above + np.array([0.0, 0.0, (k - 1) * lift_mm])
+            if not (why := self._step_towards(target * MM)) or why == "stopped: joint limit":
+                return why
+        return why
 
     def _descend(self, start: np.ndarray, depth_mm: float, max_force_n: float, push_n: float,
                  steps: int, peak: float = 0.0, peak_step: int = 0) -> tuple[str, float, int, int]:
