@@ -116,8 +116,6 @@ NOT_RUN: dict[str, str] = {
         "(minutes): the README's measured target-selection figures",
     "netfusion up pybullet --target-in cam0:U,V": "a rendered cell with a survey (30 s); the search "
         "itself runs on rendered frames in tests/agents/vision/test_target_select.py",
-    "netfusion replay --check": "names the verb; tests/recordings and the cell tests run it on "
-        "recordings of both fusion modes",
     "python -m tests.agents.cell.test_standby --runs 4 --late": "4 cells in a row with the standby "
         "started late; the suite's one standby cell starts it late",
     "python bench/bench_scale64.py --fusion central '|' decentralised": "64 unit processes (minutes, "
