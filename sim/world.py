@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import tempfile
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Literal
 
 import numpy as np
@@ -34,6 +35,17 @@ HOME_Q = PumaSpec().home_q
 PEG_DOWN = p.getQuaternionFromEuler((np.pi, 0.0, 0.0))
 MM = 1e-3
 CONTACT_TOLERANCE_MM = 0.05
+class StepStop(StrEnum):
+    """What stopped one waypoint of a move (NONE: it was reached)."""
+
+    NONE = ""
+    LIMIT = "limit"
+    CONTACT = "contact"
+
+
+STEP_STOPS = {StepStop.NONE: "", StepStop.LIMIT: "stopped: joint limit",
+              StepStop.CONTACT: "stopped: blocked by contact"}
+"""The move's stated reason for each stop."""
 WAYPOINT_STEPS = 6
 """Physics steps between the guarded descent's waypoints (0.05 mm apart at 2 mm/s)."""
 DEFAULT_ENVELOPE = SafetyEnvelope(max_step_mm=300.0, workspace_min_mm=(200.0, -450.0, 5.0),
@@ -367,12 +379,16 @@ class PybulletWorld:
         return MoveAnswer(True, reason, t3(self._tcp_m() / MM - start), self.tcp_fk_mm())
 
     def _step_towards(self, waypoint_m: np.ndarray) -> str:
+        return STEP_STOPS[self._step_code(waypoint_m)]
+
+    def _step_code(self, waypoint_m: np.ndarray) -> StepStop:
+        """One waypoint of a move: reached, or stopped by a joint limit or by contact."""
         q = self._ik(waypoint_m)
         if not self._within_limits(q):
-            return "stopped: joint limit"
+            return StepStop.LIMIT
         if not self._settle(q) and self._contact_force() > 0:
-            return "stopped: blocked by contact"
-        return ""
+            return StepStop.CONTACT
+        return StepStop.NONE
 
     def _contact_force(self) -> float:
         """Magnitude of the total force (normal and friction) that everything in contact with
@@ -452,10 +468,10 @@ class PybulletWorld:
             for k, (dx, dy) in enumerate(tries, start=1):
                 above = np.array([start[0] + dx, start[1] + dy, contact[2] + search.lift_mm])
                 moved = self._step_aside(above, search.lift_mm)
-                if moved == "stopped: joint limit":
+                if moved is StepStop.LIMIT:
                     stop = f"{stop}; the spiral search stopped at try {k}: joint limit"
                     break
-                if moved:  # held by contact on the way (a peg caught on the hole's edge): next try
+                if moved is StepStop.CONTACT:  # held on the way (caught on the hole's edge): next try
                     skipped += 1
                     continue
                 # A quarter more than found_mm: a descent that ends a little short of its
@@ -481,17 +497,18 @@ class PybulletWorld:
         self._command(self.joint_angles())
         return self._insert_answer(stop, blocked, peak, peak_step)
 
-    def _step_aside(self, above: np.ndarray, lift_mm: float) -> str:
+    def _step_aside(self, above: np.ndarray, lift_mm: float) -> StepStop:
         """Lift by lift_mm, then step to `above` (mm); where contact holds the step (a peg caught
-        on the hole's edge), lift as far again and step once more. Why it stopped, or ''."""
+        on the hole's edge), lift as far again and step once more. What stopped it, if anything."""
+        code = StepStop.NONE
         for k in (1, 2):
             up = np.asarray(self.tcp_mm()) + np.array([0.0, 0.0, k * lift_mm])
-            if (why := self._step_towards(up * MM)) == "stopped: joint limit":
-                return why
+            if (code := self._step_code(up * MM)) is StepStop.LIMIT:
+                return code
             target = above + np.array([0.0, 0.0, (k - 1) * lift_mm])
-            if not (why := self._step_towards(target * MM)) or why == "stopped: joint limit":
-                return why
-        return why
+            if (code := self._step_code(target * MM)) is not StepStop.CONTACT:
+                return code
+        return code
 
     def _descend(self, start: np.ndarray, depth_mm: float, max_force_n: float, push_n: float,
                  steps: int, peak: float = 0.0, peak_step: int = 0) -> tuple[str, float, int, int]:
