@@ -112,8 +112,8 @@ NOT_RUN: dict[str, str] = {
     "python bench/bench_target_selection.py --name cam0:347,268": "renders and surveys the apriltag "
         "scenario; tests/agents/vision/test_target_select.py finds its hole the same way",
     "python bench/bench_target_selection.py --box cam0:327,248,368,289": "as --name, with a box",
-    "netfusion experiment --scenario pybullet --target-in cam0 --runs 16": "16 whole rendered cells "
-        "(minutes): the README's measured target-selection figures",
+    "netfusion experiment --scenario pybullet --target-in cam0 --runs 64 --seed 1": "64 whole rendered "
+        "cells (minutes): the README's measured target-selection figures",
     "netfusion up pybullet --target-in cam0:U,V": "a rendered cell with a survey (30 s); the search "
         "itself runs on rendered frames in tests/agents/vision/test_target_select.py",
     "python -m tests.agents.cell.test_standby --runs 4 --late": "4 cells in a row with the standby "
