@@ -850,6 +850,7 @@ class ManagerAgent:
         self.io.publish(
             self.io.keys.manager_result(self.io.id),
             TaskResult,
+            must_arrive=True,
             manager_id=self.io.id,
             task_id=self.task_id,
             success=success,

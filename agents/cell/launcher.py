@@ -19,11 +19,14 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, TYPE_CHECKING, Self
 
+from agents.cell.forked import ForkedProcess, ZygoteError, shared_zygote
 from agents.io.zenoh_session import NetworkConfig
 
 if TYPE_CHECKING:
     from agents.cell.security import Profile
 
+Child = subprocess.Popen[bytes] | ForkedProcess
+"""A process of the cell: started fresh, or forked from the zygote."""
 _PROJECT_ROOT = Path(__file__).resolve().parents[2]
 """Folder holding the top-level packages, put on the children's PYTHONPATH."""
 
@@ -66,6 +69,9 @@ def tcp_address(endpoint: str) -> tuple[str, int]:
 def child_environment(env: Mapping[str, str] | None = None) -> dict[str, str]:
     """This process's environment plus `env`, with the project importable by `python -m`."""
     merged = {**os.environ, **(env or {})}
+    # An agent's linear algebra is a few small matrices; OpenBLAS's worker threads only spin,
+    # taking the cores from the other processes of the cell (0.1 s of CPU each at start-up).
+    merged.setdefault("OPENBLAS_NUM_THREADS", "1")
     paths = [str(_PROJECT_ROOT), *filter(None, merged.get("PYTHONPATH", "").split(os.pathsep))]
     merged["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
     return merged
@@ -114,7 +120,7 @@ def spawn(
 
 
 def wait_listening(
-    host: str, port: int, timeout_s: float, process: subprocess.Popen[bytes] | None = None
+    host: str, port: int, timeout_s: float, process: Child | None = None
 ) -> None:
     """Return once host:port accepts TCP; CellError at the timeout or if `process` dies."""
     deadline = time.monotonic() + timeout_s
@@ -132,7 +138,7 @@ def wait_listening(
             time.sleep(0.02)
 
 
-def terminate(process: subprocess.Popen[bytes], grace_s: float) -> int:
+def terminate(process: Child, grace_s: float) -> int:
     """SIGTERM by PID, wait up to `grace_s`, then SIGKILL; returns the exit code."""
     if process.poll() is None:
         os.kill(process.pid, signal.SIGTERM)
@@ -161,11 +167,15 @@ class Processes:
         env: Mapping[str, str] | None = None,
         log_dir: str | Path | None = None,
         grace_s: float = 5.0,
+        preload: bool = True,
     ) -> None:
         self.env = dict(env or {})
         self._log_dir = None if log_dir is None else Path(log_dir)
         self._grace_s = grace_s
-        self._processes: dict[str, subprocess.Popen[bytes]] = {}
+        self._processes: dict[str, Child] = {}
+        # Agents with a log file are forked from a pre-imported interpreter (agents.cell.zygote)
+        # where one can start; `preload=False` starts each as a fresh interpreter.
+        self.preload = preload and self._log_dir is not None
         self._restore_sigterm = False
 
     def __enter__(self) -> Self:
@@ -192,7 +202,7 @@ class Processes:
         """Every process name started so far, in start order."""
         return list(self._processes)
 
-    def process(self, name: str) -> subprocess.Popen[bytes]:
+    def process(self, name: str) -> Child:
         """The process started under `name` (KeyError if none)."""
         return self._processes[name]
 
@@ -208,15 +218,30 @@ class Processes:
         tail = path.read_text(errors="replace").splitlines()[-lines:]
         return "".join(f"\n  {name}: {line}" for line in tail)
 
-    def start(self, name: str, argv: Sequence[str]) -> subprocess.Popen[bytes]:
+    def start(self, name: str, argv: Sequence[str]) -> Child:
         """Start (or restart, once the old one ended) process `name` running `netfusion *argv`."""
-        return self.start_command(name, netfusion_command(argv))
+        zygote = shared_zygote(child_environment()) if self.preload else None
+        if zygote is None:
+            return self.start_command(name, netfusion_command(argv))
+        self._check_restart(name)
+        log = self.log_path(name)
+        assert log is not None
+        log.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            process: Child = zygote.fork(netfusion_command(argv), argv, child_environment(self.env), log)
+        except ZygoteError:
+            return self.start_command(name, netfusion_command(argv))
+        self._processes[name] = process
+        return process
 
-    def start_command(self, name: str, command: Sequence[str]) -> subprocess.Popen[bytes]:
-        """Start process `name` running any `command` (with the project importable)."""
+    def _check_restart(self, name: str) -> None:
         old = self._processes.get(name)
         if old is not None and old.poll() is None:
             raise CellError(f"{name} is still running (pid {old.pid})")
+
+    def start_command(self, name: str, command: Sequence[str]) -> Child:
+        """Start process `name` running any `command` (with the project importable)."""
+        self._check_restart(name)
         if self._log_dir is not None:
             self._log_dir.mkdir(parents=True, exist_ok=True)
         process = spawn_command(command, env=self.env, log_path=self.log_path(name))
@@ -270,12 +295,14 @@ class Cell(Processes):
         router_timeout_s: float = 15.0,
         grace_s: float = 5.0,
         profile: Profile | None = None,
+        preload: bool = True,
     ) -> None:
         self.port = free_tcp_port() if port is None else port
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.net = NetworkConfig(connect=[self.endpoint], listen=[self.endpoint], root=root)
         super().__init__(
-            env={**(env or {}), **network_environment(self.net)}, log_dir=log_dir, grace_s=grace_s
+            env={**(env or {}), **network_environment(self.net)}, log_dir=log_dir, grace_s=grace_s,
+            preload=preload,
         )
         self.profile = profile
         if profile is not None:
@@ -304,7 +331,7 @@ class Cell(Processes):
             raise
         return self
 
-    def start(self, name: str, argv: Sequence[str]) -> subprocess.Popen[bytes]:
+    def start(self, name: str, argv: Sequence[str]) -> Child:
         """As `Processes.start`; in a secure cell with `name`'s own Zenoh file."""
         if self.profile is not None:
             argv = [*argv, "--zenoh-config", str(self.profile.of_process(name, list(argv)))]
@@ -321,7 +348,7 @@ def _exit_on_sigterm(signum: int, frame: object) -> None:
     raise SystemExit(128 + signum)
 
 
-def _end_together(processes: Sequence[subprocess.Popen[bytes]], grace_s: float) -> None:
+def _end_together(processes: Sequence[Child], grace_s: float) -> None:
     """SIGTERM all by PID at once so they wind down in parallel, then SIGKILL the stragglers."""
     running = [p for p in processes if p.poll() is None]
     for process in running:

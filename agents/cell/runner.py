@@ -15,6 +15,7 @@ import threading
 import time
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import asdict, dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -248,9 +249,9 @@ def run_cell(
         cell.start_manager(["--scenario", cell.scenario_file, *(["--task", task_id] if task_id else [])])
         if during is not None:
             during(cell.cell, watcher)
-        finished = _await_result(watcher, cell.cell, cell.limit(timeout_s))
+        awaited = _await_result(watcher, cell.cell, cell.limit(timeout_s))
         cell.stop()
-    return _outcome(watcher, cell, finished, timeout_s, cell.t0)
+    return _outcome(watcher, cell, awaited, timeout_s, cell.t0)
 
 
 def run_tasks(
@@ -281,7 +282,7 @@ def run_tasks(
         # The manager's first word is a reset: the robot must be there to take it.
         _await(cell.watch[2], cell.cell.net.keys.alive("sim", "sim"), cell.limit(timeout_s))
         cell.start_manager(["--scenario", cell.scenario_file, "--tasks", str(task_file)])
-        ended: list[bool] = []
+        ended: list[Awaited] = []
         since = cell.t0
         for i, task in enumerate(tasks):
             watcher = watchers.by_task[task.task_id]
@@ -289,13 +290,14 @@ def run_tasks(
             if on_task is not None:
                 on_task(i, _outcome(watcher, cell, ended[-1], timeout_s, since), watcher.truth_at_end)
             since = watcher.ended_s or since
-            if not ended[-1]:
+            if ended[-1] is not Awaited.RESULT:
                 break
         cell.stop()
     outcomes, since = [], cell.t0
     for i, task in enumerate(tasks):
         w = watchers.by_task[task.task_id]
-        outcomes.append(_outcome(w, cell, i < len(ended) and ended[i], timeout_s, since))
+        outcomes.append(_outcome(w, cell, ended[i] if i < len(ended) else Awaited.NOT_REACHED, timeout_s,
+                                 since))
         since = w.ended_s or since
     return outcomes
 
@@ -391,7 +393,7 @@ class _StandingCell:
         self._cell.__exit__(None, None, None)
 
 
-def _outcome(watcher: Watcher, cell: _StandingCell, finished: bool, timeout_s: float | None,
+def _outcome(watcher: Watcher, cell: _StandingCell, awaited: Awaited, timeout_s: float | None,
              since_s: float) -> CellOutcome:
     """A task's outcome from what its watcher heard and how the cell ended."""
     result, truth = watcher.result, watcher.truth_at_end
@@ -401,9 +403,14 @@ def _outcome(watcher: Watcher, cell: _StandingCell, finished: bool, timeout_s: f
         axis = float(np.linalg.norm(np.subtract(truth.tcp_mm, truth.goal_mm)[:2]))
     crashed = cell.crashed
     if result is None:
-        timed_out = not finished and not crashed
-        limit = cell.limit(timeout_s)
-        reason = f"no task result within {limit:g} s" if timed_out else "no task result"
+        if crashed or awaited in (Awaited.RESULT, Awaited.SIM_CRASHED):
+            reason = "no task result"
+        elif awaited is Awaited.NOT_REACHED:
+            reason = "no task result: an earlier task of its cell ended the cell"
+        elif awaited is Awaited.MANAGER_ENDED:
+            reason = f"no task result heard; the manager ended (waited {RESULT_GRACE_S:g} s more)"
+        else:
+            reason = f"no task result within {cell.limit(timeout_s):g} s"
         success, iterations, events = False, 0, []
         code, sigma, verified = None, None, False
     else:
@@ -437,7 +444,19 @@ def _mean_interval(times: Sequence[float]) -> float | None:
     return (times[-1] - times[0]) / (len(times) - 1) if len(times) >= 2 else None
 
 
-def _await_result(watcher: Watcher, cell: Processes, limit_s: float) -> bool:
+class Awaited(StrEnum):
+    """How the wait for a task's result ended."""
+
+    RESULT = "result"
+    TIMEOUT = "timeout"
+    SIM_CRASHED = "sim crashed"
+    MANAGER_ENDED = "manager ended"
+    """Every manager ended and no result reached the watcher."""
+    NOT_REACHED = "not reached"
+    """A task of a cell of tasks after one that ended the cell."""
+
+
+def _await_result(watcher: Watcher, cell: Processes, limit_s: float) -> Awaited:
     """Wait for the task's result; give up early when the sim crashed (not when it was
     stopped by a signal): without the robot no task can end well, and waiting for the
     manager's deadlines would only hide why. A manager that ended has sent every result it
@@ -445,12 +464,14 @@ def _await_result(watcher: Watcher, cell: Processes, limit_s: float) -> bool:
     deadline = time.monotonic() + limit_s
     while not watcher.done.wait(min(0.2, max(deadline - time.monotonic(), 0.0))):
         code = cell.process("sim").poll() if "sim" in cell.names else None
-        if (code is not None and code > 0) or time.monotonic() >= deadline:
-            return False
+        if code is not None and code > 0:
+            return Awaited.SIM_CRASHED
+        if time.monotonic() >= deadline:
+            return Awaited.TIMEOUT
         managers = _managers(cell)
         if managers and all(cell.process(n).poll() is not None for n in managers):
-            return watcher.done.wait(RESULT_GRACE_S)
-    return True
+            return Awaited.RESULT if watcher.done.wait(RESULT_GRACE_S) else Awaited.MANAGER_ENDED
+    return Awaited.RESULT
 
 
 def _crashed(cell: Processes) -> list[str]:

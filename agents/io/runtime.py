@@ -59,13 +59,19 @@ class AgentIO:
         with self._lock:
             return self.stamper.make(cls, **fields)
 
-    def publish(self, key: str, cls: type[M], **fields: Any) -> M | None:
+    def publish(self, key: str, cls: type[M], *, must_arrive: bool = False, **fields: Any) -> M | None:
         """Build, encode and put a message; None if it cannot be built or encoded. That is
         logged (the first time per kind), counted in `unsent`, and the agent goes on: what
-        others sent it, copied into its own message, must not end it."""
+        others sent it, copied into its own message, must not end it. `must_arrive`: a queue
+        that is full makes the put wait (Zenoh's congestion control BLOCK) instead of dropping
+        it, for a message sent once whose loss nothing repairs (a task's result)."""
         try:
             msg = self.make(cls, **fields)
-            self.session.put(key, encode(msg))
+            if must_arrive:
+                self.session.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK,
+                                 priority=zenoh.Priority.DATA_HIGH)
+            else:
+                self.session.put(key, encode(msg))
         except ProtocolError as e:
             with self._lock:
                 self.unsent += 1

@@ -663,16 +663,24 @@ def test_replay_check_reproduces_both_cells(rendered: CellRun, kinematic: CellRu
 
 @pytest.mark.cell
 def test_record_recover_rewrites_a_cut_recording(kinematic: CellRun, tmp_path: Path) -> None:
-    """`netfusion record --recover CUT --out FIXED` on the first half of a recording: a complete,
-    indexed file of what survived."""
+    """`netfusion record --recover CUT --out FIXED` on a recording cut short inside the record
+    after its first chunk: a complete, indexed file of what survived. (Cut where a chunk ends,
+    not at half the file: how many chunks a run writes depends on how long it ran, and a run
+    of under a second writes one.)"""
     whole = kinematic.recording.read_bytes()
+    with kinematic.recording.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.chunk_indexes and summary.statistics is not None
+    first = min(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
     cut, fixed = tmp_path / "cut.mcap", tmp_path / "fixed.mcap"
-    cut.write_bytes(whole[: len(whole) // 2])
+    cut.write_bytes(whole[: first.chunk_start_offset + first.chunk_length + 5])
     ran = run(["netfusion", "record", "--recover", str(cut), "--out", str(fixed)], tmp_path,
               environment(tmp_path))
     assert ran.code == EXIT_OK, ran.output
     found = re.fullmatch(r"recovered (\d+) messages on \d+ channels from .* to .*", ran.output[0])
     assert found and int(found.group(1)) > 0, ran.output
+    # the cut kept the first chunk: what the rest held (and the summary) is lost
+    assert int(found.group(1)) <= summary.statistics.message_count
     with fixed.open("rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics is not None
