@@ -57,8 +57,11 @@ def _run_child(request: dict[str, object], keep: tuple[int, ...]) -> None:
     code = 1
     try:
         signal.set_wakeup_fd(-1)
-        for signum in (signal.SIGCHLD, signal.SIGTERM, signal.SIGINT, signal.SIGPIPE):
-            signal.signal(signum, signal.SIG_DFL)
+        # as a fresh interpreter has them (SIGPIPE stays ignored, as Python starts: a socket
+        # written to after its peer closed must be an error, not the end of the process)
+        signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         for fd in keep:
             os.close(fd)
         os.setsid()  # its own session, as subprocess's start_new_session gives a fresh agent

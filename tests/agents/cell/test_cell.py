@@ -21,7 +21,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from agents.cell.launcher import Cell, Processes, free_tcp_port, netfusion_command
-from agents.cell.runner import CellOutcome, Watcher, _await_result, _crashed, run_cell
+from agents.cell.runner import Awaited, CellOutcome, Watcher, _await_result, _crashed, run_cell
 from netfusion.montecarlo import FixedTask, MonteCarloConfig, evaluate, simulate
 from protocol import RefuseCode
 from recordings import find_gaps, read_json
@@ -310,6 +310,6 @@ def test_a_crashed_sim_ends_the_wait_and_is_named_in_the_reason(tmp_path: Path) 
         procs.start_command("sim", [sys.executable, "-c", "raise SystemExit('scenario broke the sim')"])
         procs.start_command("sensor-cam0", [sys.executable, "-c", "import time; time.sleep(30)"])
         t0 = time.monotonic()
-        assert _await_result(Watcher(), procs, 60.0) is False
+        assert _await_result(Watcher(), procs, 60.0) is Awaited.SIM_CRASHED
         assert time.monotonic() - t0 < 10.0
         assert _crashed(procs) == ["sim exited with code 1:\n  sim: scenario broke the sim"]

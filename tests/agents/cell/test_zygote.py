@@ -69,6 +69,37 @@ def test_the_environment_asked_for_and_signals_by_pid_reach_the_forked_agent(
     assert child.wait(10.0) == -signal.SIGKILL
 
 
+def _signals(pid: int) -> dict[str, str]:
+    """The signals a process ignores and catches (/proc masks)."""
+    status = Path(f"/proc/{pid}/status").read_text().splitlines()
+    return {k: v.strip() for k, _, v in (line.partition(":") for line in status)
+            if k in ("SigIgn", "SigCgt")}
+
+
+def test_a_forked_agent_handles_signals_as_a_fresh_one(zygote, tmp_path: Path) -> None:
+    """SIGPIPE ignored (as Python starts; at its default a TLS router died writing to a probe
+    that had closed), SIGTERM and SIGINT as the verb installs them: the masks of a forked
+    router and a fresh one are the same."""
+    masks = []
+    for forked in (True, False):
+        port = free_tcp_port()
+        env = child_environment({"NETFUSION_LISTEN": f"tcp/127.0.0.1:{port}", "NETFUSION_ROOT": "zyg"})
+        argv = ["router", "--no-register"]
+        log = tmp_path / f"{forked}.log"
+        if forked:
+            child = zygote.fork(netfusion_command(argv), argv, env, log)
+        else:
+            with log.open("ab") as out:
+                child = subprocess.Popen(netfusion_command(argv), env=env, stdout=out, stderr=out)
+        try:
+            wait_listening("127.0.0.1", port, 20.0, child)
+            masks.append(_signals(child.pid))
+        finally:
+            os.kill(child.pid, signal.SIGTERM)
+            assert child.wait(10.0) == 0
+    assert masks[0] == masks[1], masks
+
+
 def test_the_zygote_holds_no_module_of_the_world() -> None:
     probe = ("import sys, agents.cell.zygote as z\n"
              "for m in z.PRELOAD: __import__(m)\n"
