@@ -182,6 +182,7 @@ class ManagerAgent:
         self.unsent_events: DropOldest[Event] = DropOldest(MAX_TELEMETRY_EVENTS)
         self.unsent_dropped = 0  # unsent_events.dropped at the last Telemetry
         self.settled_ns = 0
+        self.judged_ns: dict[str, int] = {}  # unit -> the newest frame it measured or failed on
         self.executed: tuple[float, float, float] | None = None
         self.last_tender = -np.inf
         self.fruitless_rounds = 0  # rounds in a row that gained nothing: they back off
@@ -357,7 +358,8 @@ class ManagerAgent:
                 MeasureRequest,
                 contract_id=contract,
                 unit_id=unit,
-                newer_than_ns=self.settled_ns,
+                # frames a unit judged already give the same answer again: ask for newer ones
+                newer_than_ns=max(self.settled_ns, self.judged_ns.get(unit, 0)),
                 frames=frames,
                 timeout_ms=timeout_ms,
                 share=share,
@@ -379,8 +381,12 @@ class ManagerAgent:
             failure = next((m for _, m in got if isinstance(m, Failure)), None)
             code: FailureCode | None = None
             why = "no target in the measurement" if informs else f"no reply in {timeout_ms} ms"
+            if informs:
+                self.judged_ns[unit] = informs[0].capture_ns
             if failure is not None:
                 code, why = failure.code, failure.reason
+                if failure.capture_ns is not None:
+                    self.judged_ns[unit] = failure.capture_ns
             failures.append(code)
             # Not yet found: the reveal moves show it. A unit that has not found it after all
             # of them fails like any other, so that a spare takes its place or the task ends.

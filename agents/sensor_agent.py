@@ -386,6 +386,11 @@ class SensorAgent:
         source = None if self.source is None else self.source.refusal(time.monotonic())
         if result is NO_FRAME and source is not None:  # no frame came: say why
             result = Unmeasured(source.as_failure, source.reason)
+        elif result is NO_FRAME:  # none came: what the unit saw last is the answer
+            with self.lock:
+                short = self.side.sight_shortfall()
+            if short is not None:
+                result = Unmeasured(short.as_failure, short.reason)
         if isinstance(result, Unmeasured):
             if result.code is FailureCode.FROZEN:  # the unit gives its contract up
                 with self.lock:
@@ -393,7 +398,7 @@ class SensorAgent:
                 if failure is not None:
                     query.answer(failure)
                     return
-            self._fail(query, request, result)
+            self._fail(query, request, result, max((f.capture_ns for f in frames), default=None))
             return
         with self.lock:
             faulty = apply_fault(self.fault, _arr(result.tool_px), _arr(result.target_px), self.rng)
@@ -401,7 +406,7 @@ class SensorAgent:
             return  # a dead unit does not answer: the manager sees no reply
         tool, target = faulty
         if tool is None:
-            self._fail(query, request, TOOL_LOST)
+            self._fail(query, request, TOOL_LOST, result.capture_ns)
             return
         # A still object's tracker bias repeats in every frame: only the frame noise averages.
         floor = 0.0 if self.tracking is None else self.tracking.min_noise_px
@@ -541,9 +546,11 @@ class SensorAgent:
         self.io.reply(request, Failure, contract_id=msg.contract_id, unit_id=self.io.id, code=code,
                       reason=why)
 
-    def _fail(self, query: Request, request: MeasureRequest, why: Unmeasured) -> None:
+    def _fail(self, query: Request, request: MeasureRequest, why: Unmeasured,
+              capture_ns: int | None = None) -> None:
+        """Answer a measurement's failure; `capture_ns`: the newest frame judged, if one was."""
         self.io.reply(query, Failure, contract_id=request.contract_id, unit_id=self.io.id,
-                      code=why.code, reason=why.reason)
+                      code=why.code, reason=why.reason, capture_ns=capture_ns)
 
 
 def _arr(p: tuple[float, float] | None) -> np.ndarray | None:

@@ -166,6 +166,10 @@ class Failure(Message):
     unit_id: Ident
     code: FailureCode
     reason: Reason
+    capture_ns: NonNegInt | None = None
+    """A measurement's failure: the capture stamp of the newest frame the unit judged (None:
+    it judged none). Asked again, the same frames give the same answer: a retry asks for
+    frames newer than this one."""
 
 
 ProposalReply = Propose | Refuse

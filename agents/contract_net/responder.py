@@ -62,6 +62,10 @@ class Ability:
         return shortfall(self.sees_tool, self.sees_target, needs)
 
 
+SIGHT = (RefuseCode.NO_TOOL, RefuseCode.NO_TARGET, RefuseCode.NO_TOOL_OR_TARGET)
+"""Shortfalls of what a unit saw in its frames (not of its tracking or its source)."""
+
+
 @dataclass(frozen=True)
 class Held:
     """The one contract a unit holds."""
@@ -192,7 +196,10 @@ class ContractSide:
             short = self.ability.cannot_serve(self.offers.get(held.conversation_id, BOTH))
             # A stalled source may deliver again within the request's deadline (a sim that
             # renders nothing during a long move): the request waits for a frame like any other.
-            if short is not None and short.code is RefuseCode.SOURCE_STALLED:
+            # What the unit saw is of frames older than those asked for: the newer ones are
+            # judged (see `sight_shortfall`), else asking again at once met the same answer
+            # again and again until a frame came.
+            if short is not None and short.code in (RefuseCode.SOURCE_STALLED, *SIGHT):
                 short = None
             why = None if short is None else (short.as_failure, short.reason)
         if why is None:
@@ -203,6 +210,14 @@ class ContractSide:
             reason=why[1],
         )
         return replace(self, seq=out.seq), failure
+
+    def sight_shortfall(self) -> Refusal | None:
+        """What the unit last saw falls short of its contract's needs (the tool or the target
+        not seen), for a measurement no newer frame came for; None if it does not."""
+        held = self.contract
+        short = None if held is None else self.ability.cannot_serve(
+            self.offers.get(held.conversation_id, BOTH))
+        return short if short is not None and short.code in SIGHT else None
 
     def report_failure(
         self, code: FailureCode, reason: str, now_ns: int

@@ -32,6 +32,7 @@ from protocol import (
     CallForProposals,
     CameraFault,
     Cancel,
+    EventKind,
     FeatureFrame,
     ImageFrame,
     InsertCommand,
@@ -429,8 +430,13 @@ def assert_huge_refusals_cut(tel: list[Telemetry], logs: dict[str, str]) -> None
     """Every huge refusal reached the manager's events cut to its bound, with the marker; some
     Telemetry carried several of them (what once made it too big to send)."""
     events = [e for t in tel for e in t.events if e.unit_id in HUGE_REASONS]
+    # Each is heard: its refusal, or (the four replies of one call travel one after another, a
+    # megabyte among them) a reply past the round's deadline, told as such.
     assert {e.unit_id for e in events} == set(HUGE_REASONS), {e.unit_id for e in events}
-    for e in events:
+    refusals = [e for e in events if e.kind is EventKind.REFUSE]
+    assert {e.kind for e in events} <= {EventKind.REFUSE, EventKind.LATE}, events
+    assert refusals, events
+    for e in refusals:
         assert e.detail.startswith(e.unit_id) and len(e.detail) <= MAX_REASON_CHARS, e.detail[:80]
         assert re.search(r"…\[truncated \d+ chars\]$", e.detail), e.detail[-40:]
     assert max(sum(e.unit_id in HUGE_REASONS for e in t.events) for t in tel) >= 2

@@ -458,9 +458,16 @@ def test_responder_holds_one_contract_and_screens_measurements() -> None:
     assert isinstance(refuse, Refuse) and refuse.code is RefuseCode.BUSY
     own = cfp.model_copy(update={"manager_id": "mgr", "conversation_id": "mgr.r2"})
     assert isinstance(side.on_cfp(own, 3)[1], Propose)  # its own manager may re-award
+    # What a blind unit saw is of older frames than those asked for: the newer ones are judged,
+    # and where none comes its last sight is the answer.
     blind = side.with_ability(Ability(True, False, True, 0.5, 1.0))
-    _, failure = blind.screen_measure(measure_for("u0", "mgr.c1"), 4)
-    assert failure is not None and failure.code is FailureCode.NO_TARGET
+    assert blind.screen_measure(measure_for("u0", "mgr.c1"), 4)[1] is None
+    short = blind.sight_shortfall()
+    assert short is not None and short.as_failure is FailureCode.NO_TARGET
+    assert side.sight_shortfall() is None
+    unhealthy = side.with_ability(Ability(True, True, False, 0.5, 1.0))
+    _, failure = unhealthy.screen_measure(measure_for("u0", "mgr.c1"), 4)
+    assert failure is not None and failure.code is FailureCode.TRACKING
     cancel = Cancel(sender="mgr", seq=1, stamp_ns=5, contract_id="mgr.c1", unit_id="u0", reason="x")
     idle, ack = side.on_request(cancel, 5)
     assert idle.contract is None and ack.accepted and ack.contract_id == "mgr.c1"

@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import socket
 import subprocess
 import threading
@@ -28,6 +29,7 @@ from agents.cell.launcher import (
     wait_listening,
 )
 from agents.cell.runner import DEFAULT_PORT, pick_port
+from agents.cli import EXIT_INTERRUPTED
 from agents.io.zenoh_session import (
     CELLS_ENV,
     CellEntry,
@@ -45,6 +47,7 @@ from agents.io.zenoh_session import (
 )
 from protocol import FaultAck, Stamper, encode
 from sim.scenario import load_scenario, parse_scenario
+from tests.conftest import wait_until
 
 
 def entry(pid: int, started: float, root: str = "nf", port: int = 7447) -> CellEntry:
@@ -305,7 +308,8 @@ def test_inject_without_flags_reaches_the_newest_of_two_cells(
     tmp_path: Path, registry: Path, ups: list[subprocess.Popen]
 ) -> None:
     """`netfusion up`, then at once a second one with paced moves: an inject with no network
-    flags reaches the second cell (its sim applies the fault), not the first."""
+    flags reaches the second cell (its sim applies the fault), not the first; interrupted, both
+    cells end and leave the registry."""
     env = _env(registry)
     runs = [tmp_path / "first", tmp_path / "second"]
     first_lines: list[str] = []
@@ -333,12 +337,14 @@ def test_inject_without_flags_reaches_the_newest_of_two_cells(
     done = _run(["inject", "cam-xz", "noisy", "sigma_px=20"], env)
     assert done.returncode == 0, done.stdout + done.stderr
     assert f"via {cells[1]['endpoint']}" in done.stdout
-    second_rc = ups[1].wait(120.0)
-    ups[0].wait(120.0)
-    outcome = json.loads((tmp_path / "second.json").read_text())
-    assert outcome["iterations"] > 0, outcome
     applied = "camera cam-xz: fault noisy {'sigma_px': 20.0}"
-    assert applied in (runs[1] / "logs" / "sim.log").read_text()
+    second_sim = runs[1] / "logs" / "sim.log"
+    wait_until(lambda: applied in second_sim.read_text(), 20.0, "the second cell's sim to apply it")
+    # Shown where it went: the paced tasks need not run to their end. Interrupted, each cell
+    # ends its processes and leaves the registry.
+    for process in ups:
+        os.kill(process.pid, signal.SIGINT)
+    codes = [process.wait(60.0) for process in ups]
     assert applied not in (runs[0] / "logs" / "sim.log").read_text()
-    assert second_rc in (0, 1), second_rc  # the noisy camera may cost the task; not the cell
+    assert all(code in (0, 1, EXIT_INTERRUPTED) for code in codes), codes
     assert read_cells(registry) == []
