@@ -6,11 +6,29 @@ from __future__ import annotations
 import atexit
 import contextlib
 import json
+import os
+import signal
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+
+
+def _exists(pid: int) -> bool:
+    """Whether `pid` still runs: a zombie nobody reaps (an init that does not) has ended."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True  # no /proc here: it answers signals, so it is there
+    return stat.rpartition(")")[2].split()[:1] != ["Z"]
 
 
 class ZygoteError(RuntimeError):
@@ -33,13 +51,20 @@ class ForkedProcess:
         self._ended.set()
 
     def poll(self) -> int | None:
-        if self.returncode is None and not self._zygote.alive:
-            self._end(-9)  # its zygote is gone, and with it the only one told how it ended
+        if self.returncode is None and not self._zygote.alive and not _exists(self.pid):
+            # its zygote is gone, and with it the only one told how it ended: it ended, and
+            # how is not known (while it runs on, it is running: signals still reach it)
+            self._end(-signal.SIGKILL)
         return self.returncode
 
     def wait(self, timeout: float | None = None) -> int:
-        if not self._ended.wait(timeout) and self.poll() is None:
-            raise subprocess.TimeoutExpired(self.args, timeout or 0.0)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self._ended.wait(0.1 if deadline is None else
+                                   min(0.1, max(deadline - time.monotonic(), 0.0))):
+            if self.poll() is not None:
+                break
+            if deadline is not None and time.monotonic() >= deadline:
+                raise subprocess.TimeoutExpired(self.args, timeout or 0.0)
         assert self.returncode is not None
         return self.returncode
 

@@ -146,3 +146,24 @@ def test_when_its_owner_goes_the_zygote_ends_every_child(tmp_path: Path) -> None
         z.close()  # its input closes, as when its owner is killed
     wait_until(lambda: not any(_alive(p) for p in pids), 15.0, "the zygote's children to end")
     assert z._process.returncode == 0
+
+
+def test_a_child_outlives_a_killed_zygote_as_running_and_ends_by_its_pid(tmp_path: Path) -> None:
+    """SIGKILL the zygote: its child runs on and is seen running (its signals still reach it);
+    ended by its PID, it is seen ended, though how is no longer known."""
+    z = Zygote(child_environment())
+    port = free_tcp_port()
+    env = child_environment({"NETFUSION_LISTEN": f"tcp/127.0.0.1:{port}", "NETFUSION_ROOT": "zyg"})
+    argv = ["router", "--no-register"]
+    child = z.fork(netfusion_command(argv), argv, env, tmp_path / "r.log")
+    try:
+        wait_listening("127.0.0.1", port, 20.0, child)
+        os.kill(z._process.pid, signal.SIGKILL)
+        z._process.wait(10.0)
+        wait_until(lambda: not z.alive, 10.0, "the reader to see the zygote gone")
+        assert child.poll() is None and _alive(child.pid)
+    finally:
+        os.kill(child.pid, signal.SIGTERM)
+    assert child.wait(15.0) == -signal.SIGKILL  # ended; its code went with the zygote
+    assert not _alive(child.pid)
+    z.close()
