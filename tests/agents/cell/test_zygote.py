@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from agents.cell.forked import Zygote
+from agents.cell.forked import Zygote, _exists
 from agents.cell.launcher import child_environment, free_tcp_port, netfusion_command, wait_listening
 from agents.cell.zygote import WORLD_MODULES
 from tests.conftest import wait_until
@@ -165,5 +165,5 @@ def test_a_child_outlives_a_killed_zygote_as_running_and_ends_by_its_pid(tmp_pat
     finally:
         os.kill(child.pid, signal.SIGTERM)
     assert child.wait(15.0) == -signal.SIGKILL  # ended; its code went with the zygote
-    assert not _alive(child.pid)
+    assert not _exists(child.pid)  # gone, or a zombie left to an init that does not reap
     z.close()
