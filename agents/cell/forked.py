@@ -6,7 +6,6 @@ from __future__ import annotations
 import atexit
 import contextlib
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -15,15 +14,13 @@ import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from agents.io.zenoh_session import pid_alive
+
 
 def _exists(pid: int) -> bool:
     """Whether `pid` still runs: a zombie nobody reaps (an init that does not) has ended."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+    if not pid_alive(pid):
         return False
-    except PermissionError:
-        return True
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
     except OSError:

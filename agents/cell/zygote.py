@@ -197,7 +197,6 @@ def serve() -> int:
                     _run_child(request, (out, wake_r, wake_w))
                 children.add(pid)
                 _say(out, {"pid": pid})
-        _reap(out, children)
 
 
 if __name__ == "__main__":

@@ -193,7 +193,7 @@ class ContractSide:
             why = (FailureCode.NOT_HELD,
                    f"contract {request.contract_id} is not held (holding {held.contract_id})")
         else:
-            short = self.ability.cannot_serve(self.offers.get(held.conversation_id, BOTH))
+            short = self._shortfall(held)
             # A stalled source may deliver again within the request's deadline (a sim that
             # renders nothing during a long move): the request waits for a frame like any other.
             # What the unit saw is of frames older than those asked for: the newer ones are
@@ -214,10 +214,12 @@ class ContractSide:
     def sight_shortfall(self) -> Refusal | None:
         """What the unit last saw falls short of its contract's needs (the tool or the target
         not seen), for a measurement no newer frame came for; None if it does not."""
-        held = self.contract
-        short = None if held is None else self.ability.cannot_serve(
-            self.offers.get(held.conversation_id, BOTH))
+        short = None if self.contract is None else self._shortfall(self.contract)
         return short if short is not None and short.code in SIGHT else None
+
+    def _shortfall(self, held: Held) -> Refusal | None:
+        """Why the ability falls short of what the held contract's offer needs."""
+        return self.ability.cannot_serve(self.offers.get(held.conversation_id, BOTH))
 
     def report_failure(
         self, code: FailureCode, reason: str, now_ns: int

@@ -20,6 +20,9 @@ from protocol.key_rules import RateGate, refusal, size_refusal
 M = TypeVar("M", bound=Message)
 
 
+_MUST_ARRIVE = {"congestion_control": zenoh.CongestionControl.BLOCK, "priority": zenoh.Priority.DATA_HIGH}
+"""Put options of a message whose loss nothing repairs: a full queue waits instead of dropping it."""
+
 class Request:
     """A query being answered; replies go out on the queryable's own (concrete) key, so that
     replies of several units to one wildcard query stay distinct."""
@@ -67,11 +70,8 @@ class AgentIO:
         it, for a message sent once whose loss nothing repairs (a task's result)."""
         try:
             msg = self.make(cls, **fields)
-            if must_arrive:
-                self.session.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK,
-                                 priority=zenoh.Priority.DATA_HIGH)
-            else:
-                self.session.put(key, encode(msg))
+            options = _MUST_ARRIVE if must_arrive else {}
+            self.session.put(key, encode(msg), **options)
         except ProtocolError as e:
             with self._lock:
                 self.unsent += 1

@@ -16,6 +16,7 @@ import pytest
 from agents.cell.forked import Zygote, _exists
 from agents.cell.launcher import child_environment, free_tcp_port, netfusion_command, wait_listening
 from agents.cell.zygote import WORLD_MODULES
+from agents.io.zenoh_session import pid_alive
 from tests.conftest import wait_until
 
 pytestmark = pytest.mark.cell  # starts a zygote and forks processes from it
@@ -28,14 +29,6 @@ def zygote():
         yield z
     finally:
         z.close()
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
 
 
 def test_a_forked_verb_has_its_own_pid_log_environment_and_exit_code(zygote, tmp_path: Path) -> None:
@@ -141,10 +134,10 @@ def test_when_its_owner_goes_the_zygote_ends_every_child(tmp_path: Path) -> None
                                      "NETFUSION_ROOT": f"zyg{i}"})
             pids.append(z.fork(["netfusion"], ["router", "--no-register"], env,
                                tmp_path / f"r{i}.log").pid)
-        assert all(_alive(p) for p in pids)
+        assert all(pid_alive(p) for p in pids)
     finally:
         z.close()  # its input closes, as when its owner is killed
-    wait_until(lambda: not any(_alive(p) for p in pids), 15.0, "the zygote's children to end")
+    wait_until(lambda: not any(pid_alive(p) for p in pids), 15.0, "the zygote's children to end")
     assert z._process.returncode == 0
 
 
@@ -161,7 +154,7 @@ def test_a_child_outlives_a_killed_zygote_as_running_and_ends_by_its_pid(tmp_pat
         os.kill(z._process.pid, signal.SIGKILL)
         z._process.wait(10.0)
         wait_until(lambda: not z.alive, 10.0, "the reader to see the zygote gone")
-        assert child.poll() is None and _alive(child.pid)
+        assert child.poll() is None and pid_alive(child.pid)
     finally:
         os.kill(child.pid, signal.SIGTERM)
     assert child.wait(15.0) == -signal.SIGKILL  # ended; its code went with the zygote
