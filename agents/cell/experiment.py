@@ -2,17 +2,22 @@
 processes, with the robot start and the target drawn from a seed; what every run reached, read
 from ground truth and from the manager's recorded fusion steps.
 
-Planning and summarising are pure; `run_experiment` is the shell that runs the cells in turn.
+Planning and summarising are pure; `run_experiment` is the shell that runs the cells, in turn or
+several at once.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 import uuid
 from collections import Counter
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
+from itertools import pairwise
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -499,6 +504,26 @@ def task_of(plan: RunPlan, hint: TargetHint | None = None) -> TaskSetUp:
                      target_mm=plan.target_mm, target_hint=hint)
 
 
+def cell_jobs(plans: Sequence[RunPlan], jobs: int, fresh_cells: bool) -> list[list[RunPlan]]:
+    """The cells an experiment runs, each a list of the runs it serves in turn: with
+    `fresh_cells` one per run, else one per rig (`rig_groups`). Where fewer rigs than `jobs`
+    would leave cells idle, a rig's runs are cut into up to `jobs` consecutive shares, a cell
+    each (the shipped scene's 64 runs on two cells: runs 0-31 and 32-63)."""
+    if jobs < 1:
+        raise ConfigError(f"jobs must be at least 1, got {jobs}")
+    if fresh_cells:
+        return [[plan] for plan in plans]
+    groups = rig_groups(plans)
+    if len(groups) >= jobs:
+        return groups
+    out: list[list[RunPlan]] = []
+    for group in groups:
+        shares = min(jobs, len(group))
+        bounds = [round(i * len(group) / shares) for i in range(shares + 1)]
+        out += [list(group[a:b]) for a, b in pairwise(bounds)]
+    return out
+
+
 def run_experiment(
     scenario: Scenario,
     out_dir: Path,
@@ -509,23 +534,30 @@ def run_experiment(
     found_mm: float = DEFAULT_FOUND_MM,
     timeout_s: float | None = None,
     fresh_cells: bool = False,
+    jobs: int = 1,
     on_run: Callable[[RunRecord], None] | None = None,
 ) -> Experiment:
-    """Run the planned tasks one after another. By default the runs that share a rig share a
-    cell (`rig_groups`): its processes start once, and the robot is reset to each run's start
-    and target before its task (`run_tasks`); the cell's folder holds the recording of all its
-    tasks, and each run's folder its scenario. With `fresh_cells` every run is a fresh cell on
-    a fresh port and key root, recorded into its own folder. `on_run` hears each run as it
-    ends (a shared cell's recording is read once the cell has ended: the records returned are
-    the final ones)."""
+    """Run the planned tasks. By default the runs that share a rig share a cell (`cell_jobs`):
+    its processes start once, and the robot is reset to each run's start and target before its
+    task (`run_tasks`); the cell's folder holds the recording of all its tasks, and each run's
+    folder its scenario. With `fresh_cells` every run is a fresh cell on a fresh port and key
+    root, recorded into its own folder. `jobs` cells run at once, each on its own port and key
+    root (1: one after another). `on_run` hears each run as it ends, from one thread at a time
+    (a shared cell's recording is read once the cell has ended: the records returned are the
+    final ones, in run order)."""
     if not np.isfinite(found_mm) or found_mm <= 0:
         raise ConfigError(f"the hole-found distance must be above 0 mm, got {found_mm}")
     plans = plan_runs(scenario, runs, seed, jitter_mm)
-    records: list[RunRecord] = []
-    tasks: list[RecordedTask] = []
+    cells = cell_jobs(plans, jobs, fresh_cells)
     t0 = time.monotonic()
-
     steps_of = _read_once()
+    heard_lock, read_lock = threading.Lock(), threading.Lock()
+    cancel = threading.Event()
+
+    def tell(record: RunRecord) -> None:
+        if on_run is not None:
+            with heard_lock:
+                on_run(record)
 
     def record_of(plan: RunPlan, out: CellOutcome, truth: Truth | None, task: RecordedTask,
                   error: str | None, run_dir: Path, *, judged: bool = True) -> RunRecord:
@@ -535,62 +567,106 @@ def run_experiment(
                        recording_error=error)
         r.run_dir, r.task_id = str(run_dir), task_of(plan).task_id
         if judged:
-            r.healthy_cancelled = healthy_cancelled(derive_scenario(scenario, plan), out, r.task_id,
-                                                    steps_of)
-            if scenario.target_hint is not None and out.recording:
-                try:
-                    steps = steps_of(out.recording, r.task_id)
-                except RecordingError:
-                    steps = []
-                r.target_errors_px = named_target_errors(derive_scenario(scenario, plan), steps,
-                                                         scenario.target_hint.camera)
+            with read_lock:  # one reading of each recording, shared by its runs
+                r.healthy_cancelled = healthy_cancelled(derive_scenario(scenario, plan), out,
+                                                        r.task_id, steps_of)
+                if scenario.target_hint is not None and out.recording:
+                    try:
+                        steps = steps_of(out.recording, r.task_id)
+                    except RecordingError:
+                        steps = []
+                    r.target_errors_px = named_target_errors(derive_scenario(scenario, plan),
+                                                             steps, scenario.target_hint.camera)
         return r
 
-    if fresh_cells:
-        for plan in plans:
+    def fresh(plan: RunPlan) -> list[tuple[RunRecord, RecordedTask]]:
+        run_dir = out_dir / f"run{plan.index:03d}"
+        out, truth = _fresh_cell(derive_scenario(scenario, plan), run_dir, task_of(plan).task_id,
+                                 timeout_s, cancel)
+        found, error = _recorded(out.recording)
+        task = found.get(task_of(plan).task_id, RecordedTask())
+        record = record_of(plan, out, truth, task, error, run_dir)
+        tell(record)
+        return [(record, task)]
+
+    def shared(k: int, group: list[RunPlan]) -> list[tuple[RunRecord, RecordedTask]]:
+        cell_dir = out_dir / f"cell{k:03d}"
+        for plan in group:  # each run repeats from its own folder, as a fresh cell
+            (out_dir / f"run{plan.index:03d}").mkdir(parents=True, exist_ok=True)
+            write_scenario(derive_scenario(scenario, plan), out_dir / f"run{plan.index:03d}")
+        cell = derive_scenario(scenario, group[0]).model_copy(
+            update={"name": f"{scenario.name}-cell{k:03d}"})
+        truths: dict[int, Truth | None] = {}
+
+        def heard(i: int, out: CellOutcome, truth: Truth | None) -> None:
+            truths[i] = truth
+            plan = group[i]
+            tell(record_of(plan, out, truth, RecordedTask(), None,
+                           out_dir / f"run{plan.index:03d}", judged=False))
+
+        tasks_of = [task_of(p, derive_scenario(scenario, p).target_hint) for p in group]
+        outs = run_tasks(cell, cell_dir, tasks_of, port=_fresh_port(),
+                         root=f"nfx{uuid.uuid4().hex[:8]}", timeout_s=timeout_s, on_task=heard,
+                         cancel=cancel)
+        recorded, error = _recorded(outs[0].recording)
+        done = []
+        for i, (plan, out) in enumerate(zip(group, outs, strict=True)):
+            task = recorded.get(task_of(plan).task_id, RecordedTask())
             run_dir = out_dir / f"run{plan.index:03d}"
-            out, truth = _fresh_cell(derive_scenario(scenario, plan), run_dir, task_of(plan).task_id,
-                                     timeout_s)
-            found, error = _recorded(out.recording)
-            task = found.get(task_of(plan).task_id, RecordedTask())
-            records.append(record_of(plan, out, truth, task, error, run_dir))
-            tasks.append(task)
-            if on_run is not None:
-                on_run(records[-1])
+            done.append((record_of(plan, out, truths.get(i), task, error, run_dir), task))
+        return done
+
+    def job(k: int) -> list[tuple[RunRecord, RecordedTask]]:
+        return fresh(cells[k][0]) if fresh_cells else shared(k, cells[k])
+
+    if jobs == 1:
+        results = [job(k) for k in range(len(cells))]
     else:
-        for k, group in enumerate(rig_groups(plans)):
-            cell_dir = out_dir / f"cell{k:03d}"
-            for plan in group:  # each run repeats from its own folder, as a fresh cell
-                (out_dir / f"run{plan.index:03d}").mkdir(parents=True, exist_ok=True)
-                write_scenario(derive_scenario(scenario, plan), out_dir / f"run{plan.index:03d}")
-            cell = derive_scenario(scenario, group[0]).model_copy(
-                update={"name": f"{scenario.name}-cell{k:03d}"})
-
-            truths: dict[int, Truth | None] = {}
-
-            def heard(i: int, out: CellOutcome, truth: Truth | None, group=group, truths=truths) -> None:
-                truths[i] = truth
-                if on_run is not None:
-                    plan = group[i]
-                    on_run(record_of(plan, out, truth, RecordedTask(), None,
-                                     out_dir / f"run{plan.index:03d}", judged=False))
-
-            tasks_of = [task_of(p, derive_scenario(scenario, p).target_hint) for p in group]
-            outs = run_tasks(cell, cell_dir, tasks_of, port=free_tcp_port(),
-                             root=f"nfx{uuid.uuid4().hex[:8]}", timeout_s=timeout_s, on_task=heard)
-            recorded, error = _recorded(outs[0].recording)
-            for i, (plan, out) in enumerate(zip(group, outs, strict=True)):
-                task = recorded.get(task_of(plan).task_id, RecordedTask())
-                run_dir = out_dir / f"run{plan.index:03d}"
-                records.append(record_of(plan, out, truths.get(i), task, error, run_dir))
-                tasks.append(task)
+        results = _in_parallel(job, len(cells), jobs, cancel)
+    pairs = sorted((pair for done in results for pair in done), key=lambda p: p[0].index)
+    records, tasks = [r for r, _ in pairs], [t for _, t in pairs]
     summary = summarise(records, found_mm, time.monotonic() - t0)
     rv = None if scenario.random_views is None else scenario.random_views.model_dump(mode="json")
     return Experiment(scenario.name, seed, jitter_mm, records, tasks, summary, rv)
 
 
+_T = TypeVar("_T")
+
+
+def _in_parallel(job: Callable[[int], _T], count: int, jobs: int, cancel: threading.Event) -> list[_T]:
+    """job(0) ... job(count - 1), `jobs` at a time, in that order. Whatever ends this thread's
+    wait (Ctrl-C, SIGTERM's SystemExit, a job's error) sets `cancel`, which ends every running
+    cell within a moment; the jobs not yet begun never begin, and the exception goes on once
+    every cell has ended (their processes are gone then)."""
+    with ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="cell") as pool:
+        futures = [pool.submit(job, k) for k in range(count)]
+        try:
+            for f in as_completed(futures):  # the first error, not the first job's
+                f.result()
+            return [f.result() for f in futures]
+        except BaseException:
+            cancel.set()
+            for f in futures:
+                f.cancel()
+            raise
+
+
+_port_lock = threading.Lock()
+_ports_given: set[int] = set()
+
+
+def _fresh_port() -> int:
+    """A free port no other cell of this process was given (cells start side by side)."""
+    with _port_lock:
+        while (port := free_tcp_port()) in _ports_given:
+            pass
+        _ports_given.add(port)
+        return port
+
+
 def _fresh_cell(
-    scenario: Scenario, run_dir: Path, task_id: str, timeout_s: float | None
+    scenario: Scenario, run_dir: Path, task_id: str, timeout_s: float | None,
+    cancel: threading.Event | None = None,
 ) -> tuple[CellOutcome, Truth | None]:
     """One run as a cell of its own processes; its outcome and the truth where it ended."""
     watchers: list[Watcher] = []
@@ -598,8 +674,8 @@ def _fresh_cell(
     def keep(_cell: Cell, watcher: Watcher) -> None:
         watchers.append(watcher)
 
-    out = run_cell(scenario, run_dir, port=free_tcp_port(), root=f"nfx{uuid.uuid4().hex[:8]}",
-                   timeout_s=timeout_s, during=keep, task_id=task_id)
+    out = run_cell(scenario, run_dir, port=_fresh_port(), root=f"nfx{uuid.uuid4().hex[:8]}",
+                   timeout_s=timeout_s, during=keep, task_id=task_id, cancel=cancel)
     return out, watchers[0].truth_at_end if watchers else None
 
 

@@ -231,13 +231,15 @@ def run_cell(
     secure: bool = False,
     before_manager: Callable[[Cell, set[str], str], None] | None = None,
     standby: bool = False,
+    cancel: threading.Event | None = None,
 ) -> CellOutcome:
     """Start router, recorder, sim, one sensor unit per camera and the manager (its task
     `task_id`, else the manager's default); wait for the task's result; end every process (the
     recorder last, so the recording is complete). `secure`: on a fresh secure profile written
     into the run folder (see `secure_profile`). `before_manager(cell, alive keys, scenario
     file)` may start more processes of the cell (the live view) before the task begins.
-    `standby`: a standby manager (`STANDBY`) follows the manager, ready to take its task over."""
+    `standby`: a standby manager (`STANDBY`) follows the manager, ready to take its task over.
+    Setting `cancel` (from another thread) ends the cell without waiting for the result."""
     watcher = Watcher(on_telemetry)
     with _StandingCell(scenario, run_dir, port=port, root=root, record=record, secure=secure,
                        watch=(watcher.sample, watcher.presence, watcher.alive),
@@ -249,7 +251,7 @@ def run_cell(
         cell.start_manager(["--scenario", cell.scenario_file, *(["--task", task_id] if task_id else [])])
         if during is not None:
             during(cell.cell, watcher)
-        awaited = _await_result(watcher, cell.cell, cell.limit(timeout_s))
+        awaited = _await_result(watcher, cell.cell, cell.limit(timeout_s), cancel)
         cell.stop()
     return _outcome(watcher, cell, awaited, timeout_s, cell.t0)
 
@@ -263,6 +265,7 @@ def run_tasks(
     root: str = "nf",
     timeout_s: float | None = None,
     on_task: Callable[[int, CellOutcome, Truth | None], None] | None = None,
+    cancel: threading.Event | None = None,
 ) -> list[CellOutcome]:
     """One cell for several tasks: router, recorder, sim and units start once, and one manager
     runs the tasks in turn, resetting the robot to each one's set-up (a fresh world, a new
@@ -270,7 +273,9 @@ def run_tasks(
     from the end of the one before (the first's holds the cell's start-up). A task without a
     result within its limit ends the cell: the tasks after it have none. `on_task` hears each
     task as it ends (its outcome as far as known then, and the truth where the servo said
-    done); the list returned is final (how the cell's processes ended is known only then)."""
+    done); the list returned is final (how the cell's processes ended is known only then).
+    Setting `cancel` (from another thread) ends the cell at once: its tasks not yet ended
+    have no result."""
     if not tasks:
         raise ValueError("a cell of tasks needs at least one task")
     watchers = TaskWatchers([t.task_id for t in tasks])
@@ -286,7 +291,7 @@ def run_tasks(
         since = cell.t0
         for i, task in enumerate(tasks):
             watcher = watchers.by_task[task.task_id]
-            ended.append(_await_result(watcher, cell.cell, cell.limit(timeout_s)))
+            ended.append(_await_result(watcher, cell.cell, cell.limit(timeout_s), cancel))
             if on_task is not None:
                 on_task(i, _outcome(watcher, cell, ended[-1], timeout_s, since), watcher.truth_at_end)
             since = watcher.ended_s or since
@@ -407,6 +412,8 @@ def _outcome(watcher: Watcher, cell: _StandingCell, awaited: Awaited, timeout_s:
             reason = "no task result"
         elif awaited is Awaited.NOT_REACHED:
             reason = "no task result: an earlier task of its cell ended the cell"
+        elif awaited is Awaited.CANCELLED:
+            reason = "no task result: the cell was stopped before it came"
         elif awaited is Awaited.MANAGER_ENDED:
             reason = f"no task result heard; the manager ended (waited {RESULT_GRACE_S:g} s more)"
         else:
@@ -454,15 +461,21 @@ class Awaited(StrEnum):
     """Every manager ended and no result reached the watcher."""
     NOT_REACHED = "not reached"
     """A task of a cell of tasks after one that ended the cell."""
+    CANCELLED = "cancelled"
+    """Whoever ran the cell stopped it before the result came."""
 
 
-def _await_result(watcher: Watcher, cell: Processes, limit_s: float) -> Awaited:
+def _await_result(watcher: Watcher, cell: Processes, limit_s: float,
+                  cancel: threading.Event | None = None) -> Awaited:
     """Wait for the task's result; give up early when the sim crashed (not when it was
     stopped by a signal): without the robot no task can end well, and waiting for the
     manager's deadlines would only hide why. A manager that ended has sent every result it
-    will: its last one is waited for a moment (it may still be on its way)."""
+    will: its last one is waited for a moment (it may still be on its way). `cancel` set ends
+    the wait within 0.2 s."""
     deadline = time.monotonic() + limit_s
     while not watcher.done.wait(min(0.2, max(deadline - time.monotonic(), 0.0))):
+        if cancel is not None and cancel.is_set():
+            return Awaited.CANCELLED
         code = cell.process("sim").poll() if "sim" in cell.names else None
         if code is not None and code > 0:
             return Awaited.SIM_CRASHED

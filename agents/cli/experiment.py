@@ -29,6 +29,9 @@ from sim.scenario import (
     shipped_names,
 )
 
+MAX_JOBS = 16
+"""Cells at once: each holds a router, a recorder, a sim, its units and a manager."""
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from agents.cell.experiment import DEFAULT_FOUND_MM, DEFAULT_JITTER_MM
@@ -91,6 +94,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "rigs (--views) get a cell each either way: a running cell's cameras are fixed",
     )
     parser.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        metavar="N",
+        help="run N cells at once, each on its own port and key root (default 1: one after "
+        "another). Runs of one rig are then cut into N consecutive shares, a cell each. A "
+        "rendered cell keeps about one core busy (its sim renders and steps the physics), so N "
+        "up to the number of cores shortens the experiment; each run's figures are those of a "
+        "run on a machine that busy",
+    )
+    parser.add_argument(
         "--target-in", metavar="CAMERA[:U,V|:X0,Y0,X1,Y1]",
         help="name the target in this camera only (a pixel or a box; the camera alone: each run "
         "at its target's true projection, as a user clicking it would); the other units find it "
@@ -104,6 +118,8 @@ def _check(args: argparse.Namespace) -> None:
     """What the experiment itself does not check (it checks runs, seed, jitter and distance)."""
     if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
         raise ConfigError(f"--timeout must be above 0 seconds, got {args.timeout}")
+    if not 1 <= args.jobs <= MAX_JOBS:
+        raise ConfigError(f"--jobs must be 1 to {MAX_JOBS} cells at once, got {args.jobs}")
     for name in ("json", "plot"):
         path = getattr(args, name)
         if path is not None and path.exists() and path.is_dir() == (name == "json"):
@@ -239,6 +255,7 @@ def run(args: argparse.Namespace) -> int:
         f"netfusion experiment: scenario {scenario.name!r}, {args.runs} runs, seed {args.seed}, "
         f"jitter +-{args.jitter_mm:g} mm, "
         + ("a fresh cell per run, " if args.fresh_cells else "cells shared by the runs of a rig, ")
+        + (f"{args.jobs} cells at once, " if args.jobs > 1 else "")
         + (f"{scenario.random_views.count} random views per run, " if scenario.random_views else "")
         + f"run folders in {out_dir}"
     )
@@ -258,6 +275,7 @@ def run(args: argparse.Namespace) -> int:
             found_mm=args.found_mm,
             timeout_s=args.timeout,
             fresh_cells=args.fresh_cells,
+            jobs=args.jobs,
             on_run=done,
         )
     finally:

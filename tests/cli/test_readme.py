@@ -24,12 +24,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+import yaml
 from mcap.reader import make_reader
 
 from agents.cell.launcher import child_environment, free_tcp_port, netfusion_command, terminate
 from agents.cli import EXIT_OK, VERBS, build_parser, main
 from agents.io.zenoh_session import NetworkConfig, open_session, wait_connected
 from recordings import read_json
+from sim.scenario import load_scenario, parse_scenario
 from tests.conftest import wait_until
 
 README = Path(__file__).resolve().parents[2] / "README.md"
@@ -436,14 +438,31 @@ def rendered(example: list[Shown], tmp_path_factory: pytest.TempPathFactory) -> 
     return run_example(up, injects, tmp_path_factory.mktemp("rendered"), {}, together=False)
 
 
+PACED_MOVE_MS = 400.0
+"""The kinematic cell's moves paced for the inject lines: unpaced, its whole task (about 1.2 s,
+its agents forked from a pre-imported interpreter) can end before an inject, a fresh interpreter,
+has started on a loaded machine; paced, it lasts about 6 s."""
+
+
+def paced_default(folder: Path) -> Path:
+    """The default scenario (its name too) with the manager's moves at least PACED_MOVE_MS apart."""
+    data = load_scenario().model_dump(mode="json")
+    data["contracts"]["min_move_interval_ms"] = PACED_MOVE_MS
+    path = folder / "default-paced.yaml"
+    path.write_text(yaml.safe_dump(parse_scenario(data, "paced").model_dump(mode="json")))
+    return path
+
+
 @pytest.fixture(scope="module")
 def kinematic(example: list[Shown], tmp_path_factory: pytest.TempPathFactory) -> CellRun:
-    """`netfusion up` (the default scenario) and the same inject lines with its camera, given as
-    it starts: its whole run (about 4 s) is shorter than the unknown camera's 5 s deadline."""
+    """`netfusion up FILE` (the default scenario, its moves paced) and the same inject lines with
+    its camera, given as it starts: its whole run (about 6 s) is about as long as the unknown
+    camera's 5 s deadline."""
     up, *injects = example
-    kinematic_up = Shown(("netfusion", "up"), up.line, up.output, up.exit_code, background=True)
-    return run_example(kinematic_up, injects, tmp_path_factory.mktemp("kinematic"), KINEMATIC,
-                       together=True)
+    folder = tmp_path_factory.mktemp("kinematic")
+    kinematic_up = Shown(("netfusion", "up", str(paced_default(folder))), up.line, up.output,
+                         up.exit_code, background=True)
+    return run_example(kinematic_up, injects, folder, KINEMATIC, together=True)
 
 
 def assert_up_as_described(cell: CellRun, scenario: str) -> None:
@@ -643,7 +662,19 @@ def test_rendered_cell_takes_the_readme_inject_lines(rendered: CellRun) -> None:
 
 
 @pytest.mark.cell
-def test_kinematic_cell_answers_the_same_inject_lines(kinematic: CellRun) -> None:
+def test_kinematic_cell_answers_the_same_inject_lines(kinematic: CellRun, tmp_path: Path) -> None:
+    # `netfusion up` as the README shows it, alone (its task is too short to inject into)
+    port = free_tcp_port()
+    argv, _ = with_port(Shown(("netfusion", "up"), "", [], 0), port)
+    plain = Background(argv, tmp_path, environment(tmp_path))
+    try:
+        ran = plain.finish(120.0)
+    finally:
+        plain.end()
+    assert ran.code == EXIT_OK, ran.output
+    assert ran.output[0] == f"netfusion up: router tcp/127.0.0.1:{port}, root 'nf'", ran.output
+    [folder] = list((tmp_path / "runs").iterdir())
+    assert re.fullmatch(r"default-\d{8}-\d{6}", folder.name), folder
     assert_up_as_described(kinematic, "default")
     assert_inject_lines(kinematic, KINEMATIC)
     assert_recording_shows_the_fault(kinematic, KINEMATIC["cam0"], "features")

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-from agents.cell.experiment import derive_scenario, plan_runs, read_task
+from agents.cell.experiment import cell_jobs, derive_scenario, plan_runs, read_task, run_experiment
 from agents.cell.launcher import free_tcp_port
 from agents.cell.runner import run_cell
 from agents.cli import EXIT_FAILED, EXIT_OK, EXIT_USAGE, main
@@ -98,6 +98,26 @@ def test_a_fault_on_the_command_line_is_a_scripted_fault() -> None:
         ScriptedFault.parse("frozen")
 
 
+@pytest.mark.parametrize(("jobs", "sizes"), [(1, [8]), (2, [4, 4]), (3, [3, 2, 3]), (20, [1] * 8)])
+def test_jobs_cut_one_rigs_runs_into_consecutive_shares(default: Scenario, jobs: int,
+                                                        sizes: list[int]) -> None:
+    plans = plan_runs(default, 8, seed=2, jitter_mm=20.0)
+    cells = cell_jobs(plans, jobs, fresh_cells=False)
+    assert [len(c) for c in cells] == sizes
+    assert [p.index for c in cells for p in c] == list(range(8))  # every run once, in order
+    assert cell_jobs(plans, jobs, fresh_cells=True) == [[p] for p in plans]
+
+
+def test_drawn_rigs_are_a_cell_each_whatever_the_jobs(default: Scenario) -> None:
+    from agents.cli.experiment import with_random_views
+
+    plans = plan_runs(with_random_views(default, 3), 4, seed=2, jitter_mm=20.0)
+    for jobs in (1, 2, 8):
+        assert cell_jobs(plans, jobs, fresh_cells=False) == [[p] for p in plans]
+    with pytest.raises(ConfigError, match="jobs"):
+        cell_jobs(plans, 0, fresh_cells=False)
+
+
 @pytest.mark.parametrize(
     "argv",
     [
@@ -116,6 +136,8 @@ def test_a_fault_on_the_command_line_is_a_scripted_fault() -> None:
         ["--views", "random"],
         ["--views", "fixed:3"],
         ["--views", "random:3", "--fault", "cam3:frozen@2"],
+        ["--jobs", "0"],
+        ["--jobs", "17"],
     ],
 )
 def test_bad_arguments_exit_2_before_any_cell_starts(tmp_path: Path, argv: list[str]) -> None:
@@ -124,11 +146,13 @@ def test_bad_arguments_exit_2_before_any_cell_starts(tmp_path: Path, argv: list[
 
 
 @pytest.mark.cell
-@pytest.mark.parametrize("fresh", [False, True], ids=["shared-cell", "fresh-cells"])
-def test_three_runs_of_the_default_give_rows_figures_and_exit_0(tmp_path: Path, fresh: bool) -> None:
+@pytest.mark.parametrize(("fresh", "jobs"), [(False, 1), (True, 1), (False, 2)],
+                         ids=["shared-cell", "fresh-cells", "two-cells-at-once"])
+def test_three_runs_of_the_default_give_rows_figures_and_exit_0(tmp_path: Path, fresh: bool,
+                                                                  jobs: int) -> None:
     out, plots = tmp_path / "exp.json", tmp_path / "plots"
     argv = ["experiment", "--runs", "3", "--seed", "5", "--jitter-mm", "20", "--quiet",
-            *(["--fresh-cells"] if fresh else [])]
+            "--jobs", str(jobs), *(["--fresh-cells"] if fresh else [])]
     rc = main([*argv, "--out", str(tmp_path / "runs"), "--json", str(out), "--plot", str(plots)])
     assert rc == EXIT_OK
     data = json.loads(out.read_text())
@@ -151,9 +175,11 @@ def test_three_runs_of_the_default_give_rows_figures_and_exit_0(tmp_path: Path, 
         end = task.truth_at_done
         assert end is not None
         assert np.allclose(np.subtract(end.tcp_mm, end.goal_mm), row["end_offset_mm"])
-    # one cell served the three runs (one recording, a task for each), or one cell each; every
-    # run in a world of its own
-    assert len({r["recording"] for r in rows}) == (3 if fresh else 1)
+    # one cell served the three runs (one recording, a task for each), or one cell each, or two
+    # cells side by side (runs 0 and 1 in one, 2 in the other); every run in a world of its own
+    assert len({r["recording"] for r in rows}) == (3 if fresh else jobs)
+    if jobs == 2:
+        assert rows[0]["recording"] == rows[1]["recording"] != rows[2]["recording"]
     assert len({r["run_dir"] for r in rows}) == 3
     worlds = {read_task(r["recording"], r["task_id"]).truth_at_done.world_id for r in rows}
     assert len(worlds) == 3
@@ -180,6 +206,44 @@ def test_a_run_that_fails_makes_the_experiment_exit_1(tmp_path: Path, default: S
     assert main([*argv, "--out", str(tmp_path / "runs")]) == EXIT_FAILED
     row = json.loads(out.read_text())["runs"][0]
     assert not row["success"] and "deadline" in row["reason"]
+
+
+class _StopError(Exception):
+    pass
+
+
+def _processes_under(folder: Path) -> list[int]:
+    """PIDs whose command line names a path under `folder` (a cell's agents name their scenario
+    file there, forked ones by their process title)."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            line = (proc / "cmdline").read_bytes().decode(errors="replace")
+            if proc.name.isdigit() and str(folder) in line:
+                pids.append(int(proc.name))
+        except OSError:
+            continue
+    return pids
+
+
+@pytest.mark.cell
+def test_stopping_an_experiment_of_two_cells_at_once_ends_both_and_leaves_no_process(
+    tmp_path: Path, default: Scenario
+) -> None:
+    """The first run heard raises (as Ctrl-C would in the waiting thread): the other cell is
+    mid-task then. The exception comes out, and no agent of either cell outlives the call."""
+    heard: list[int] = []
+
+    def on_run(record) -> None:
+        heard.append(record.index)
+        if len(heard) == 1:
+            raise _StopError
+
+    with pytest.raises(_StopError):
+        run_experiment(default, tmp_path / "runs", runs=8, seed=3, jobs=2, on_run=on_run)
+    assert len(heard) < 8  # the other cell did not go on with its runs
+    assert _processes_under(tmp_path) == []
+    assert len(list((tmp_path / "runs").glob("cell*/recording.mcap"))) == 2
 
 
 def test_a_rig_no_view_can_fit_exits_2_naming_the_ranges(tmp_path: Path, default: Scenario) -> None:
