@@ -10,10 +10,13 @@ on FIT_SEEDS). Measured (error / stated sigma per axis; 2D NEES, 2 when calibrat
 each view's mean of its 4 frames at a pose, with the figure the sensor unit states for it):
 
     set       object  frames  NEES  p99.7  >3sig   means  NEES  p99.7  >3sig
-    fitted    tool       412  1.48   2.99  0.36%     103  2.08   3.36  0.97%
-    fitted    target     644  2.09   3.97  1.86%     161  1.99   3.77  1.86%
-    held out  tool       172  1.37   2.32  0.00%      43  1.84   2.80  0.00%
-    held out  target     273  2.92   5.81  2.75%      69  2.40   4.59  1.45%
+    fitted    tool       660  1.50   2.97  0.30%     165  2.28   3.51  1.21%
+    fitted    target     672  2.00   4.05  2.53%     168  2.11   4.25  2.98%
+    held out  tool       264  1.69   2.67  0.00%      66  2.25   2.87  0.00%
+    held out  target     287  1.84   4.84  0.87%      72  2.00   4.53  1.39%
+
+(The target's centre is its filled outline's; weighted by contrast, as before, it was 0.60 px RMS
+off in u against 0.46 filled, over 40 held-out views.)
 
 Before (the fit's guessed factor; the unit's target figure its spread floored at 0.3 px, shrunk
 by the square root of the frames averaged): tool frames NEES 5.15, p99.7 6.79, 8.9 % beyond

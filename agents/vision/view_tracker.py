@@ -41,15 +41,15 @@ def filled_outline(mask: np.ndarray) -> np.ndarray:
     return filled
 
 
-MARKER_BIAS = (0.27, 1.40)
+MARKER_BIAS = (0.33, 0.40)
 """(t0, t1) of the marker centre's repeating error, per axis: t0 + t1 (1 - quality) r px, r the
 radius of a disc of the marker's area and quality its contrast mass against the first: what
-hides part of the rim (the arm passing over it) moves the centroid by up to its size. Fitted
-(maximum likelihood of the mean of each view's frames) once, over the set that fitted the ball's
-(`agents.vision.circle_fit.EDGE_BIAS_PER_PX`): 644 tracked frames in 161 views; 2D NEES 2.09 per frame
-(99.7th percentile of error / sigma per axis 3.97: heavier tails than a Gaussian's, from views
-that see the rim obliquely through blur), 1.99 for a view's mean; on 6 rigs held out 2.92 and
-2.40 (99.7th percentile 5.8 per frame)."""
+hides part of the rim (the arm passing over it) moves the centre by up to its size. Fitted
+(maximum likelihood of single frames) over the set that fitted the ball's
+(`agents.vision.circle_fit.EDGE_BIAS_PER_PX`), with the centre of the filled outline: 672
+tracked frames in 168 views; 2D NEES 2.00 per frame (99.7th percentile of error / sigma per axis
+4.05: heavier tails than a Gaussian's, from views that see the rim obliquely through blur), 2.11
+for a view's mean; on 6 rigs held out 1.84 and 2.00 (99.7th percentile 4.84 per frame)."""
 MARKER_FRAME_NOISE_PX = 0.15
 """The marker centre's frame-to-frame 1-sigma per axis: measured 0.06 RMS, 0.16 at the 99th
 percentile of views, over that set; the sensor unit takes its own spread where it is larger."""
@@ -180,8 +180,9 @@ def marker_contrast(window: np.ndarray, direction: np.ndarray) -> Marker | None:
 
     Each pixel's chroma along the hue less its chroma off the hue (so that another vivid colour,
     the red tool, scores low), and the white top-hat of that: what stands above its surroundings
-    in a structure smaller than CONTRAST_SE_PX. The weighted centroid of the top-hat's half-peak
-    blob around its maximum: blur spreads the marker's colour but keeps its centroid."""
+    in a structure smaller than CONTRAST_SE_PX. The centroid of the filled outer outline of the
+    top-hat's half-peak blob around its maximum (`filled_outline`): blur spreads the marker's
+    colour but keeps its centre; its mass is the top-hat's sum over the blob."""
     bgr = window.astype(np.float32)
     chroma = bgr - bgr.mean(axis=2, keepdims=True)
     along = chroma @ direction.astype(np.float32)
@@ -205,13 +206,16 @@ def marker_contrast(window: np.ndarray, direction: np.ndarray) -> Marker | None:
     around = (slice(max(0, py - reach), py + reach + 1), slice(max(0, px - reach), px + reach + 1))
     blob = np.zeros_like(strong, dtype=bool)
     blob[around] = np.isin(labels[around], bright)  # no farther than a marker's width
-    weights = np.where(blob, top, 0.0).astype(np.float32)
-    m = cv2.moments(weights)
-    if m["m00"] <= 0:
+    mass = float(top[blob].sum())
+    if mass <= 0:
         return None
+    # The centre is the filled outer outline's, unweighted: weighing by contrast drew it towards
+    # the rim's inner wall seen through the opening and towards its better lit sides (0.60 px RMS
+    # across the image, 0.46 filled, over 40 held-out drawn views).
+    m = cv2.moments(filled_outline(blob.astype(np.uint8) * 255), binaryImage=True)
     ys, xs = np.nonzero(blob)
     bbox = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
-    return Marker((m["m10"] / m["m00"], m["m01"] / m["m00"]), float(m["m00"]), int(blob.sum()), bbox)
+    return Marker((m["m10"] / m["m00"], m["m01"] / m["m00"]), mass, int(blob.sum()), bbox)
 
 
 class PointTracker(Protocol):
