@@ -168,6 +168,9 @@ class Located:
     cov_mm2: np.ndarray
     chi2: float
     dof: int
+    fit_cov_mm2: np.ndarray | None = None
+    """The part of `cov_mm2` that comes from the fits' own image covariances, not from the
+    pixels': an error the pixels share with any other use of them is not the fits' to answer for."""
 
 
 def locate(
@@ -180,14 +183,20 @@ def locate(
     to be known that much worse."""
     x = triangulate(models, pixels)
     for _ in range(iterations):
-        A, b, chi2 = np.zeros((3, 3)), np.zeros(3), 0.0
+        A, b, chi2, from_fits = np.zeros((3, 3)), np.zeros(3), 0.0, np.zeros((3, 3))
         for m, u, c in zip(models, np.asarray(pixels, dtype=float), pixel_cov, strict=True):
             J = m.point_jacobian(x)
-            W = np.linalg.inv(m.point_cov(x) + c)
+            fit_cov = m.point_cov(x)
+            W = np.linalg.inv(fit_cov + c)
             r = u - m.project(x)
             A, b, chi2 = A + J.T @ W @ J, b + J.T @ W @ r, chi2 + float(r @ W @ r)
+            from_fits += J.T @ W @ fit_cov @ W @ J
         step = np.linalg.solve(A, b)
         x = x + step
         if np.linalg.norm(step) < 1e-6:
             break
-    return Located(point_mm=x, cov_mm2=np.linalg.inv(A), chi2=chi2, dof=2 * len(models) - 3)
+    cov = np.linalg.inv(A)
+    # The estimator is linear in the pixels' and the fits' image errors: its covariance splits
+    # into their sandwiches, which sum to inv(A).
+    return Located(point_mm=x, cov_mm2=cov, chi2=chi2, dof=2 * len(models) - 3,
+                   fit_cov_mm2=cov @ from_fits @ cov)

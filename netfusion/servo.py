@@ -50,7 +50,7 @@ from netfusion.views import Views
 
 Vec3 = tuple[float, float, float]
 
-SERVO_VERSION = 5
+SERVO_VERSION = 6
 """The decisions' version: a recording is re-run (`replay --check`) only by the same one.
 2: the goal offset's pinhole images from the target placed by weighted least squares.
 3: the goal placed anew after test moves made again at the goal while its error keeps a claim
@@ -60,7 +60,10 @@ offset's perspective error.
 5: a set of test moves at the goal is made again only where the last one cut the goal's stated
 error by `goal_retest_gain`; where the goal's error keeps the claim off, the filter need only be
 within `filter_share` of it; the pinhole fits' image covariances by exact derivatives, not
-central differences (they agree to 1e-9 relative)."""
+central differences (they agree to 1e-9 relative).
+6: the pinhole images are refused for the parallel ones only where the fits' own share of the
+placement's error (not the tracked target's, which places either goal alike) outweighs the
+parallel model's."""
 
 class ServoConfig(BaseModel):
     """Everything the servo needs; defaults follow the paper, with netfusion's estimator."""
@@ -646,12 +649,13 @@ class FusionServo:
         from all of them after each set of test moves made at the goal (`replace_goal`,
         `goal_retests`): the fits, and the place, improve as the servo works (between sets the
         samples barely spread, and a fit's first-order covariance would trust them too much).
-        Where the placement's error is larger than the parallel model's (its images differ from
-        the pinhole ones by no more than the placement's own uncertainty explains) the parallel
-        images are taken; either way the goal's covariance is kept, for the
-        result's stated uncertainty. A change of the offset's images moves the goal alike in
-        every view: the filter's estimate moves with it (its least-squares image), so that the
-        step does not read the change as a measurement.
+        Where the fits' error is larger than the parallel model's (its images differ from the
+        pinhole ones by no more than the fits' own share of the placement's uncertainty explains:
+        the tracked target's error places either goal alike) the parallel images are taken;
+        either way the goal's covariance is kept, for the result's stated uncertainty. A change
+        of the offset's images moves the goal alike in every view: the filter's estimate moves
+        with it (its least-squares image), so that the step does not read the change as a
+        measurement.
         """
         c = self.config
         if c.offset_model != "pinhole" or not np.any(self._goal_xi):
@@ -673,9 +677,11 @@ class FusionServo:
         for j, image in pinhole.items():
             with_pinhole[j] = image
         # Parallel images err by the least-squares move of the goal between the two (less the
-        # placement's noise in it); pinhole ones by the placement's error: take the smaller.
+        # fits' noise in it); pinhole ones by the fits' error: take the smaller. The target's
+        # own image error places either goal alike (both servo to the tracked target), so only
+        # the fits' part of the placement's error counts against them.
         shift_mm = self._D @ self._goal_shift(with_pinhole - parallel, usable)
-        placement = np.trace(where.cov_mm2)
+        placement = np.trace(where.cov_mm2 if where.fit_cov_mm2 is None else where.fit_cov_mm2)
         before = self._goal_offset_images(parallel)
         if float(shift_mm @ shift_mm) - placement <= placement:
             self._goal_cov = where.cov_mm2 + np.outer(shift_mm, shift_mm)

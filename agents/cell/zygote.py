@@ -49,7 +49,8 @@ GRACE_S = 5.0
 
 
 def _say(out: int, message: dict[str, object]) -> None:
-    os.write(out, (json.dumps(message) + "\n").encode())
+    with contextlib.suppress(BrokenPipeError):  # the launcher has gone: nobody is left to tell
+        os.write(out, (json.dumps(message) + "\n").encode())
 
 
 def _run_child(request: dict[str, object], keep: tuple[int, ...]) -> None:
