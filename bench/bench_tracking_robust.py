@@ -10,13 +10,16 @@ on FIT_SEEDS). Measured (error / stated sigma per axis; 2D NEES, 2 when calibrat
 each view's mean of its 4 frames at a pose, with the figure the sensor unit states for it):
 
     set       object  frames  NEES  p99.7  >3sig   means  NEES  p99.7  >3sig
-    fitted    tool       660  1.50   2.97  0.30%     165  2.28   3.51  1.21%
-    fitted    target     672  2.00   4.05  2.53%     168  2.11   4.25  2.98%
-    held out  tool       264  1.69   2.67  0.00%      66  2.25   2.87  0.00%
+    fitted    tool      1320  1.29   3.04  0.42%     330  2.30   4.10  1.52%
+    fitted    target    1344  1.69   3.90  1.71%     336  1.78   4.10  1.93%
+    held out  tool       264  1.34   3.15  1.14%      66  2.29   5.15  1.52%
     held out  target     287  1.84   4.84  0.87%      72  2.00   4.53  1.39%
 
-(The target's centre is its filled outline's; weighted by contrast, as before, it was 0.60 px RMS
-off in u against 0.46 filled, over 40 held-out views.)
+(The ball's centre is fitted to its outline's steepest colour fall along rays, not to the colour
+mask's outline, which the ball's shading moved: 0.55 px RMS in v over 180 held-out frames, 0.36
+refined, its mean -0.16 px, -0.10 refined. The target's centre is its filled outline's; weighted
+by contrast, as before, it was 0.60 px RMS off in u against 0.46 filled, over 40 held-out views.
+The target's constants were fitted on rigs 0-13.)
 
 Before (the fit's guessed factor; the unit's target figure its spread floored at 0.3 px, shrunk
 by the square root of the frames averaged): tool frames NEES 5.15, p99.7 6.79, 8.9 % beyond
@@ -236,7 +239,7 @@ def calibration_samples(seeds: range, frames: int = 4,
     return out
 
 
-FIT_SEEDS = range(14)
+FIT_SEEDS = range(28)
 """The rigs the stated error's constants were fitted on (agents.vision.circle_fit,
 agents.vision.view_tracker)."""
 HELD_OUT_SEEDS = range(100, 106)

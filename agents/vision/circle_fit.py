@@ -30,22 +30,34 @@ FRAME_NOISE_SCALE = 1.6
 """A still ball's centre varies from frame to frame (pixel noise moves its outline) by this
 times the least-squares 1-sigma of independent rim points (`CircleFit.fit_sigma_px`): the RMS
 ratio over the views of the fitted set below. Neighbouring outline points share their error."""
-EDGE_BIAS_PER_PX = (0.12, 0.14)
-"""(b0, b1) of the centre's repeating error, per axis: edge_px^2 (b0 + b1 h^2) px, h the hidden
-over the seen share of the rim. Blur moves where the outline crosses the colour threshold by an
-amount that depends on what lies beyond it (background, occluder, shading), unevenly round the
-rim; a short arc turns more of that into a shift of its centre. Fitted (maximum likelihood of
-the mean of each view's frames) once, over 14 rigs of 4 views drawn by `sim.rigs` (seeds
-0-13, blur 0-2 px, pixel noise 0-6 grey levels) with the ball at 3 poses, 4 frames each: 412
-tracked frames in 103 views (`bench/bench_tracking_robust.py --calibrate`): 2D NEES 1.48 per
-frame (99.7th percentile of error / sigma per axis 2.99), 2.08 for a view's mean of 4 frames;
-on 6 rigs held out, 1.37 and 1.84."""
+EDGE_BIAS_PER_PX = (0.060, 0.13)
+"""(b0, b1) of the centre's repeating error, per axis: b0 edge_px^2 + b1 h^2 px, h the hidden
+over the seen share of the rim. Blur leaves the outline's place uncertain by an amount that
+depends on what lies beyond it (background, occluder, shading), unevenly round the rim; a short
+arc turns what error its ends have into a shift of its centre, blurred or not. Fitted (maximum
+likelihood of the mean of each view's frames; this form fits them better than
+edge_px^2 (b0 + b1 h^2) with as many constants) once, with the edges refined
+(`refine_on_edges`), over 28 rigs of 4 views drawn by `sim.rigs` (seeds 0-27, blur 0-2 px,
+pixel noise 0-6 grey levels) with the ball at 3 poses, 4 frames each; the figures on the fitted
+set and on 6 rigs held out are in `bench/bench_tracking_robust.py` (`--calibrate`)."""
 DEFAULT_EDGE_PX = 2.0
 """The blur assumed where the ball is too small to read it: above every width measured there."""
 ARC_BIN_PX = 2.0
 """The visible share counts arcs of this length that hold a rim point (an outline pixel steps
 by 1 to 1.4 px along the arc)."""
 ITERATIONS = 12
+RAY_SPACING_PX = 1.0
+"""Rays for the edge refinement, one per this much of the circumference."""
+RAY_REACH_PX = 4.0
+"""How far each ray reaches either side of the mask's circle: the mask's outline lies inside the
+true edge by up to about 2.5 px at the blur a rig draws (half a pixel for the outline pixels'
+centres, the rest the blur below the colour threshold)."""
+RAY_STEP_PX = 0.25
+SMOOTH_PX = 1.0
+"""The Gaussian (1-sigma) the colour plane is smoothed with before the rays read it."""
+MIN_FALL_SHARE = 0.3
+"""A ray counts where its steepest fall is at least this share of the rays' median: weaker ones
+cross background that looks like the ball."""
 
 
 @dataclass(frozen=True)
@@ -134,6 +146,54 @@ def fit_visible_circle(mask: np.ndarray, radius_hint: float | None = None) -> Ci
     if radius_hint is not None and not 0.5 * radius_hint < r < 2.0 * radius_hint:
         a, b = points.mean(axis=0)
         r = radius_hint
+    return _fit_points(points, a, b, r)
+
+
+def refine_on_edges(fit: CircleFit, plane: np.ndarray, mask: np.ndarray) -> CircleFit | None:
+    """The circle fitted again to where the ball's outline really is: along each ray through a
+    stretch of the rim the mask saw, the steepest fall of `plane` (float32, the ball's colour
+    against its surroundings, high on the ball), to a sub-pixel by a parabola through its peak.
+
+    A colour threshold cuts a blurred edge where the contrast falls below its level, and the
+    contrast falls off round the ball with its shading: the shaded side's outline recedes, and
+    the centre moves towards the lit side (0.5 px at 1.8 px blur). The steepest fall of a
+    blurred step lies on the step whatever its height. Rays only cross rim the mask saw, so an
+    occluder's edge stays out; None where too few rays find an edge (keep `fit` then)."""
+    cx, cy = fit.centre
+    points = outline_points(mask)
+    rim = np.abs(np.hypot(points[:, 0] - cx, points[:, 1] - cy) - fit.radius) <= BAND_PX
+    n_rays = max(MIN_RIM_POINTS, round(2 * np.pi * fit.radius / RAY_SPACING_PX))
+    rays = np.unique(((np.arctan2(points[rim, 1] - cy, points[rim, 0] - cx) + np.pi)
+                      / (2 * np.pi) * n_rays).astype(int) % n_rays)
+    if len(rays) < MIN_RIM_POINTS:
+        return None
+    theta = (rays + 0.5) / n_rays * 2 * np.pi - np.pi
+    t = np.arange(-RAY_REACH_PX, RAY_REACH_PX + RAY_STEP_PX / 2, RAY_STEP_PX)
+    radius = fit.radius + t[None, :]
+    xs = (cx + radius * np.cos(theta)[:, None]).astype(np.float32)
+    ys = (cy + radius * np.sin(theta)[:, None]).astype(np.float32)
+    # Smoothing a blurred step keeps its steepest fall in place and quiets the sensor's noise,
+    # which a derivative would raise.
+    smooth = cv2.GaussianBlur(plane, (0, 0), SMOOTH_PX)
+    profile = cv2.remap(smooth, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    fall = (profile[:, :-2] - profile[:, 2:]) / (2 * RAY_STEP_PX)  # central differences at t[1:-1]
+    k = np.argmax(fall, axis=1)
+    row = np.arange(len(k))
+    peak = fall[row, k]
+    ok = (k > 0) & (k < fall.shape[1] - 1) & (peak > MIN_FALL_SHARE * max(float(np.median(peak)), 1e-9))
+    row, k = row[ok], k[ok]
+    before, at, after = fall[row, k - 1], fall[row, k], fall[row, k + 1]
+    curve = before - 2 * at + after
+    shift = np.where(curve < 0, 0.5 * (before - after) / np.where(curve < 0, curve, -1.0), 0.0)
+    edge = fit.radius + t[1:-1][k] + np.clip(shift, -0.5, 0.5) * RAY_STEP_PX
+    found = np.c_[cx + edge * np.cos(theta[ok]), cy + edge * np.sin(theta[ok])]
+    if len(found) < MIN_RIM_POINTS:
+        return None
+    return _fit_points(found, cx, cy, fit.radius)
+
+
+def _fit_points(points: np.ndarray, a: float, b: float, r: float) -> CircleFit | None:
+    """The one-sided fit from the seed circle (a, b, r) and what supports it, or None."""
     for _ in range(ITERATIONS):
         dx, dy = points[:, 0] - a, points[:, 1] - b
         dist = np.maximum(np.hypot(dx, dy), 1e-9)
@@ -198,6 +258,6 @@ def stated_error(fit: CircleFit, edge_px: float | None) -> StatedError:
     edge = DEFAULT_EDGE_PX if edge_px is None else edge_px
     hidden = (1.0 - fit.visible_share) / max(fit.visible_share, 1e-3)
     b0, b1 = EDGE_BIAS_PER_PX
-    bias = edge * edge * (b0 + b1 * hidden * hidden)
+    bias = b0 * edge * edge + b1 * hidden * hidden
     noise = FRAME_NOISE_SCALE * fit.fit_sigma_px
     return StatedError(math.hypot(bias, noise), bias)

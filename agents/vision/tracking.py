@@ -17,7 +17,13 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from agents.vision.circle_fit import CircleFit, edge_width_px, fit_visible_circle, stated_error
+from agents.vision.circle_fit import (
+    CircleFit,
+    edge_width_px,
+    fit_visible_circle,
+    refine_on_edges,
+    stated_error,
+)
 
 TrackStatus = Literal["ok", "lost"]
 
@@ -306,7 +312,9 @@ NO_BLOB = "no blob of the colour"
 
 class BallTracker(_WindowedTracker):
     """A ball's image centre from the circle through the part of its outline that borders the
-    background (`agents.vision.circle_fit`), so that whatever hides part of it does not move the point.
+    background (`agents.vision.circle_fit`), so that whatever hides part of it does not move the point;
+    that outline is found on the colour mask, then where the ball's colour falls steepest across it
+    (`refine_on_edges`), so that its shading does not move the point either.
 
     quality is the share of the circle's circumference seen as rim; `noise_px` and `bias_px`
     are the centre's stated error (`agents.vision.circle_fit.stated_error`), which grows with the blur
@@ -344,9 +352,12 @@ class BallTracker(_WindowedTracker):
         if at_window:
             return _Hit(Track.lost(TrackCode.CROSSES_WINDOW, "blob crosses the search window"), retry=True)
         fit = fit_visible_circle(mask, self.radius_px)
-        self.last_fit = fit
         if fit is None:
+            self.last_fit = None
             return _Hit(Track.lost(TrackCode.TOO_LITTLE_RIM, "too little of the ball's rim is visible"))
+        plane = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2Lab)[:, :, 1].astype(np.float32)
+        fit = refine_on_edges(fit, plane, mask) or fit  # red against the greys round it: Lab a*
+        self.last_fit = fit
         self._last_radius = fit.radius
         self.last_edge_px = edge_width_px(image[y0:y1, x0:x1], mask)
         cx, cy = fit.centre

@@ -45,7 +45,7 @@ MARKER_BIAS = (0.33, 0.40)
 """(t0, t1) of the marker centre's repeating error, per axis: t0 + t1 (1 - quality) r px, r the
 radius of a disc of the marker's area and quality its contrast mass against the first: what
 hides part of the rim (the arm passing over it) moves the centre by up to its size. Fitted
-(maximum likelihood of single frames) over the set that fitted the ball's
+(maximum likelihood of single frames) over rigs 0-13 of those that fitted the ball's
 (`agents.vision.circle_fit.EDGE_BIAS_PER_PX`), with the centre of the filled outline: 672
 tracked frames in 168 views; 2D NEES 2.00 per frame (99.7th percentile of error / sigma per axis
 4.05: heavier tails than a Gaussian's, from views that see the rim obliquely through blur), 2.11
