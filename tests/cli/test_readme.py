@@ -100,6 +100,8 @@ NOT_RUN: dict[str, str] = {
     "netfusion experiment --scenario tests/scenarios/pybullet_spare.yaml --runs 4 --seed 1 --fault "
     "cam0:FAULT@2": "32 rendered cells (8 faults x 4 runs); tests/agents/cell/test_experiment.py runs "
                     "the verb",
+    "netfusion experiment --scenario pybullet --runs 64 --seed 1 --jobs 2": "64 whole rendered "
+    "cells, two at once; tests/agents/cell/test_experiment.py runs two cells at once",
     "netfusion experiment --scenario pybullet --views random:4 --runs 8 --seed 1":
         "8 whole rendered cells on drawn views",
     "netfusion up RUN/scenario.yaml": "needs an experiment's run folder; `netfusion up FILE` is run "
