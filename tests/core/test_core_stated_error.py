@@ -131,6 +131,29 @@ def test_a_located_point_is_as_far_off_as_its_covariance_says() -> None:
     assert 2.4 < np.mean(nees) < 4.5
 
 
+def test_a_located_points_covariance_splits_into_the_fits_and_the_pixels_shares() -> None:
+    """`Located.fit_cov_mm2` is the fits' share of the placement's covariance: without pixel
+    error it is all of it, with it it is less by a positive semi-definite part, and the pixels'
+    share grows with their covariance."""
+    rng = np.random.default_rng(7)
+    target = np.array([550.0, 100.0, 60.0])
+    above = target + np.array([0.0, 0.0, 130.0])
+    eyes = ((1800, -900, 700), (1900, 800, 900), (900, 1400, 500))
+    cams = [camera_model_at(eye, above) for eye in eyes]
+    points = above + rng.uniform(-50.0, 50.0, (30, 3))
+    fits = [fit_projective(points, c.project(points) + rng.normal(0.0, 0.3, (30, 2)), **FIT) for c in cams]
+    pixels = np.array([c.project(target) for c in cams])
+    exact = locate(fits, pixels, np.zeros((3, 2, 2)))
+    assert np.allclose(exact.fit_cov_mm2, exact.cov_mm2, rtol=1e-9, atol=1e-12)
+    shares = []
+    for var in (0.01, 0.25):
+        where = locate(fits, pixels, np.array([var * np.eye(2)] * 3))
+        rest = where.cov_mm2 - where.fit_cov_mm2
+        assert np.linalg.eigvalsh(rest).min() > -1e-9 * np.trace(where.cov_mm2)
+        shares.append(np.trace(rest) / np.trace(where.cov_mm2))
+    assert 0 < shares[0] < shares[1] < 1, shares
+
+
 def camera_model_at(eye: tuple[float, float, float], look_at: np.ndarray):
     from netfusion.cameras import PinholeCamera
 

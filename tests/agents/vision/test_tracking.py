@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from agents.vision.circle_fit import fit_visible_circle
 from agents.vision.frames import Seen, Sigma, measure, sigma_of, stated_noise_px
 from agents.vision.motion_detect import MotionDetectionError, detect_moving_object
 from agents.vision.tracking import (
@@ -134,6 +135,25 @@ def test_ball_accuracy_with_directional_shading() -> None:
         make=lambda centre, i: draw_disc(blank(), centre, 11.0, TOOL_BGR, shading="x"),
     )
     assert rms(errors) < 0.2
+
+
+def test_a_shaded_blurred_ball_is_found_at_its_edge_not_at_its_threshold() -> None:
+    """Shaded along x and blurred by 1.5 px, the ball's colour mask recedes on its dark side and
+    its circle moves towards the lit one; the circle fitted again where the colour falls
+    steepest does not. Measured on these 30 frames: 0.31 px RMS from the mask's outline, 0.16 px
+    refined."""
+    rng = np.random.default_rng(3)
+    from_mask, refined = [], []
+    for _ in range(30):
+        centre = (float(rng.uniform(100, 540)), float(rng.uniform(100, 380)))
+        image = cv2.GaussianBlur(draw_disc(blank(), centre, 11.0, TOOL_BGR, shading="x"), (0, 0), 1.5)
+        track = BallTracker(TOOL_SPEC).update(image, predicted=(centre[0] + 3.0, centre[1] - 2.0))
+        assert track.ok, track.reason
+        refined.append(math.dist(track.position_px, centre))
+        fit = fit_visible_circle(TOOL_SPEC.mask_bgr(image))
+        assert fit is not None
+        from_mask.append(math.dist(fit.centre, centre))
+    assert rms(refined) < 0.2 and rms(refined) < 0.6 * rms(from_mask), (rms(refined), rms(from_mask))
 
 
 def barrel(
