@@ -168,7 +168,7 @@ class Located:
     cov_mm2: np.ndarray
     chi2: float
     dof: int
-    fit_cov_mm2: np.ndarray | None = None
+    fit_cov_mm2: np.ndarray
     """The part of `cov_mm2` that comes from the fits' own image covariances, not from the
     pixels': an error the pixels share with any other use of them is not the fits' to answer for."""
 

@@ -681,7 +681,7 @@ class FusionServo:
         # own image error places either goal alike (both servo to the tracked target), so only
         # the fits' part of the placement's error counts against them.
         shift_mm = self._D @ self._goal_shift(with_pinhole - parallel, usable)
-        placement = np.trace(where.cov_mm2 if where.fit_cov_mm2 is None else where.fit_cov_mm2)
+        placement = np.trace(where.fit_cov_mm2)
         before = self._goal_offset_images(parallel)
         if float(shift_mm @ shift_mm) - placement <= placement:
             self._goal_cov = where.cov_mm2 + np.outer(shift_mm, shift_mm)

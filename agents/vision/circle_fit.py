@@ -113,12 +113,17 @@ def _span(angles: np.ndarray) -> float:
     return float(2 * np.pi - gaps.max())
 
 
-def edge_width_px(bgr: np.ndarray, mask: np.ndarray) -> float | None:
+def colour_plane(bgr: np.ndarray) -> np.ndarray:
+    """The ball's colour against the greys around it: Lab a* (float32), high on the red ball."""
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2Lab)[:, :, 1].astype(np.float32)
+
+
+def edge_width_px(plane: np.ndarray, mask: np.ndarray) -> float | None:
     """The 1-sigma (px) of the blur across the ball's outline, read from the pixels: a step of
     contrast C blurred by a Gaussian of sigma s has its steepest slope C / (s sqrt(2 pi)). The
-    ball's colour is measured along Lab a* (red against the greys around it); None where the
-    blob is too small to have an inside and an outside."""
-    a = cv2.cvtColor(bgr, cv2.COLOR_BGR2Lab)[:, :, 1].astype(np.float32)
+    ball's colour is measured on its `colour_plane`; None where the blob is too small to have an
+    inside and an outside."""
+    a = plane
     kernel = np.ones((3, 3), np.uint8)
     inside = cv2.erode(mask, kernel, iterations=2) > 0
     outside = (cv2.dilate(mask, kernel, iterations=4) > 0) & ~(cv2.dilate(mask, kernel, iterations=2) > 0)
@@ -136,7 +141,11 @@ def edge_width_px(bgr: np.ndarray, mask: np.ndarray) -> float | None:
 def fit_visible_circle(mask: np.ndarray, radius_hint: float | None = None) -> CircleFit | None:
     """The circle of a partly hidden ball from its mask (uint8), or None where its visible rim
     is too short or not round. `radius_hint` (px, from earlier frames) only seeds the fit."""
-    points = outline_points(mask)
+    return fit_outline(outline_points(mask), radius_hint)
+
+
+def fit_outline(points: np.ndarray, radius_hint: float | None = None) -> CircleFit | None:
+    """`fit_visible_circle` from the mask's `outline_points`."""
     if len(points) < MIN_RIM_POINTS:
         return None
     seed = _hull_points(points)
@@ -149,10 +158,10 @@ def fit_visible_circle(mask: np.ndarray, radius_hint: float | None = None) -> Ci
     return _fit_points(points, a, b, r)
 
 
-def refine_on_edges(fit: CircleFit, plane: np.ndarray, mask: np.ndarray) -> CircleFit | None:
+def refine_on_edges(fit: CircleFit, plane: np.ndarray, points: np.ndarray) -> CircleFit | None:
     """The circle fitted again to where the ball's outline really is: along each ray through a
-    stretch of the rim the mask saw, the steepest fall of `plane` (float32, the ball's colour
-    against its surroundings, high on the ball), to a sub-pixel by a parabola through its peak.
+    stretch of the rim the mask saw (its `outline_points`), the steepest fall of `plane` (the
+    ball's `colour_plane`), to a sub-pixel by a parabola through its peak.
 
     A colour threshold cuts a blurred edge where the contrast falls below its level, and the
     contrast falls off round the ball with its shading: the shaded side's outline recedes, and
@@ -160,7 +169,6 @@ def refine_on_edges(fit: CircleFit, plane: np.ndarray, mask: np.ndarray) -> Circ
     blurred step lies on the step whatever its height. Rays only cross rim the mask saw, so an
     occluder's edge stays out; None where too few rays find an edge (keep `fit` then)."""
     cx, cy = fit.centre
-    points = outline_points(mask)
     rim = np.abs(np.hypot(points[:, 0] - cx, points[:, 1] - cy) - fit.radius) <= BAND_PX
     n_rays = max(MIN_RIM_POINTS, round(2 * np.pi * fit.radius / RAY_SPACING_PX))
     rays = np.unique(((np.arctan2(points[rim, 1] - cy, points[rim, 0] - cx) + np.pi)

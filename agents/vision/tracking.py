@@ -19,8 +19,10 @@ import numpy as np
 
 from agents.vision.circle_fit import (
     CircleFit,
+    colour_plane,
     edge_width_px,
-    fit_visible_circle,
+    fit_outline,
+    outline_points,
     refine_on_edges,
     stated_error,
 )
@@ -351,15 +353,16 @@ class BallTracker(_WindowedTracker):
             return _Hit(Track.lost(TrackCode.AT_IMAGE_BORDER, "blob touches the image border"))
         if at_window:
             return _Hit(Track.lost(TrackCode.CROSSES_WINDOW, "blob crosses the search window"), retry=True)
-        fit = fit_visible_circle(mask, self.radius_px)
+        points = outline_points(mask)
+        fit = fit_outline(points, self.radius_px)
         if fit is None:
             self.last_fit = None
             return _Hit(Track.lost(TrackCode.TOO_LITTLE_RIM, "too little of the ball's rim is visible"))
-        plane = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2Lab)[:, :, 1].astype(np.float32)
-        fit = refine_on_edges(fit, plane, mask) or fit  # red against the greys round it: Lab a*
+        plane = colour_plane(image[y0:y1, x0:x1])
+        fit = refine_on_edges(fit, plane, points) or fit
         self.last_fit = fit
         self._last_radius = fit.radius
-        self.last_edge_px = edge_width_px(image[y0:y1, x0:x1], mask)
+        self.last_edge_px = edge_width_px(plane, mask)
         cx, cy = fit.centre
         error = stated_error(fit, self.last_edge_px)
         return _Hit(Track((cx + x0, cy + y0), fit.visible_share, "ok", noise_px=error.sigma_px,
