@@ -41,15 +41,16 @@ def filled_outline(mask: np.ndarray) -> np.ndarray:
     return filled
 
 
-MARKER_BIAS = (0.33, 0.40)
+MARKER_BIAS = (0.25, 0.30)
 """(t0, t1) of the marker centre's repeating error, per axis: t0 + t1 (1 - quality) r px, r the
 radius of a disc of the marker's area and quality its contrast mass against the first: what
 hides part of the rim (the arm passing over it) moves the centre by up to its size. Fitted
-(maximum likelihood of single frames) over rigs 0-13 of those that fitted the ball's
-(`agents.vision.circle_fit.EDGE_BIAS_PER_PX`), with the centre of the filled outline: 672
-tracked frames in 168 views; 2D NEES 2.00 per frame (99.7th percentile of error / sigma per axis
-4.05: heavier tails than a Gaussian's, from views that see the rim obliquely through blur), 2.11
-for a view's mean; on 6 rigs held out 1.84 and 2.00 (99.7th percentile 4.84 per frame)."""
+(maximum likelihood of single frames) over the rigs that fitted the ball's
+(`agents.vision.circle_fit.EDGE_BIAS_PER_PX`, bench FIT_SEEDS), with the centre refined along
+its unforeshortened axis (`edge_centre`): 1344 tracked frames in 336 views; 2D NEES 1.99 per
+frame (99.7th percentile of error / sigma per axis 4.00: heavier tails than a Gaussian's, from
+views that see the rim obliquely through blur), 2.22 for a view's mean; on the 6 rigs held out
+2.69 and 3.16 (99.7th percentile 6.40 per frame)."""
 MARKER_FRAME_NOISE_PX = 0.15
 """The marker centre's frame-to-frame 1-sigma per axis: measured 0.06 RMS, 0.16 at the 99th
 percentile of views, over that set; the sensor unit takes its own spread where it is larger."""
@@ -211,11 +212,70 @@ def marker_contrast(window: np.ndarray, direction: np.ndarray) -> Marker | None:
         return None
     # The centre is the filled outer outline's, unweighted: weighing by contrast drew it towards
     # the rim's inner wall seen through the opening and towards its better lit sides (0.60 px RMS
-    # across the image, 0.46 filled, over 40 held-out drawn views).
+    # across the image, 0.46 filled, over 40 held-out drawn views); then refined across the
+    # marker's unforeshortened sides by their outer edges (0.45 -> 0.29 px RMS in u, 672 frames).
     m = cv2.moments(filled_outline(blob.astype(np.uint8) * 255), binaryImage=True)
     ys, xs = np.nonzero(blob)
     bbox = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
-    return Marker((m["m10"] / m["m00"], m["m01"] / m["m00"]), mass, int(blob.sum()), bbox)
+    centre = np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
+    reach = EDGE_REACH * max(bbox[2] - bbox[0], bbox[3] - bbox[1]) + EDGE_MARGIN_PX
+    edge = edge_centre(top, centre, reach)
+    if edge is not None:
+        axis = across_sides(m)
+        centre = centre + axis * float((edge - centre) @ axis)
+    return Marker((float(centre[0]), float(centre[1])), mass, int(blob.sum()), bbox)
+
+
+EDGE_RAYS = 72
+"""Rays from the outline's centre along which the marker's outer edge is found (`edge_centre`)."""
+EDGE_STEP_PX = 0.25
+"""Sampling step along a ray (bilinear)."""
+EDGE_REACH = 0.75
+EDGE_MARGIN_PX = 3.0
+"""A ray reaches EDGE_REACH of the blob's larger side plus EDGE_MARGIN_PX: past its outer edge
+from a centre anywhere in the opening."""
+
+
+def edge_centre(top: np.ndarray, centre: np.ndarray, reach_px: float) -> np.ndarray | None:
+    """The centroid of the marker's outer edge, found on each ray from `centre` where the top-hat
+    falls to half of that ray's own peak (sub-pixel, linear between samples); None where a ray
+    has no peak or no fall within `reach_px`.
+
+    Half of the ray's own peak, not of the marker's: a rim a few pixels wide is drawn thicker or
+    thinner by a pixel as it falls on the pixel grid, and blur lowers its thin sides' peaks, so
+    that one threshold for the whole marker cuts its sides unequally (the outline's centre was
+    0.45 px RMS off across the image in 672 frames of 14 drawn rigs; 0.29 by the rays)."""
+    theta = np.arange(EDGE_RAYS) * (2.0 * np.pi / EDGE_RAYS)
+    t = np.arange(0.0, reach_px, EDGE_STEP_PX)
+    cos, sin = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    xs, ys = (centre[0] + cos * t).astype(np.float32), (centre[1] + sin * t).astype(np.float32)
+    profile = cv2.remap(top.astype(np.float32), xs, ys, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    rows = np.arange(EDGE_RAYS)
+    at = np.argmax(profile, axis=1)
+    half = 0.5 * profile[rows, at]
+    beyond = (np.arange(t.size)[None, :] > at[:, None]) & (profile <= half[:, None])
+    if np.any(half <= 0) or not np.all(beyond.any(axis=1)):
+        return None
+    j = np.argmax(beyond, axis=1)  # the first sample at or below half past the peak
+    inner, outer = profile[rows, j - 1], profile[rows, j]
+    r = t[j - 1] + (inner - half) / np.maximum(inner - outer, 1e-9) * EDGE_STEP_PX
+    polygon = np.column_stack([centre[0] + r * cos[:, 0], centre[1] + r * sin[:, 0]]).astype(np.float32)
+    moments = cv2.moments(polygon)
+    if moments["m00"] <= 0:
+        return None
+    return np.array([moments["m10"] / moments["m00"], moments["m01"] / moments["m00"]])
+
+
+def across_sides(moments: dict[str, float]) -> np.ndarray:
+    """The unit image direction along the outline's longer axis: the one across the marker's
+    unforeshortened sides, which look alike (same width, same blur), so that their edges at
+    half their own peaks centre it. Along the shorter axis the near side is foreshortened and the
+    far one shows the opening's inner wall, so edges found alike there are not alike: the
+    rays' centre sat 0.27 px towards the near side on average (319 views, 28 drawn rigs), the filled
+    outline's 0.13. There the outline's centre is kept."""
+    cov = np.array([[moments["mu20"], moments["mu11"]], [moments["mu11"], moments["mu02"]]])
+    return np.linalg.eigh(cov)[1][:, 1]
 
 
 class PointTracker(Protocol):
