@@ -183,7 +183,9 @@ def marker_contrast(window: np.ndarray, direction: np.ndarray) -> Marker | None:
     the red tool, scores low), and the white top-hat of that: what stands above its surroundings
     in a structure smaller than CONTRAST_SE_PX. The centroid of the filled outer outline of the
     top-hat's half-peak blob around its maximum (`filled_outline`): blur spreads the marker's
-    colour but keeps its centre; its mass is the top-hat's sum over the blob."""
+    colour but keeps its centre. That centre is then refined by the marker's outer edge
+    (`edge_centre`), along the outline's longer axis and, where the outline is near round, along
+    the shorter one too (`refinement`). Its mass is the top-hat's sum over the blob."""
     bgr = window.astype(np.float32)
     chroma = bgr - bgr.mean(axis=2, keepdims=True)
     along = chroma @ direction.astype(np.float32)
@@ -221,8 +223,7 @@ def marker_contrast(window: np.ndarray, direction: np.ndarray) -> Marker | None:
     reach = EDGE_REACH * max(bbox[2] - bbox[0], bbox[3] - bbox[1]) + EDGE_MARGIN_PX
     edge = edge_centre(top, centre, reach)
     if edge is not None:
-        axis = across_sides(m)
-        centre = centre + axis * float((edge - centre) @ axis)
+        centre = centre + refinement(m) @ (edge - centre)
     return Marker((float(centre[0]), float(centre[1])), mass, int(blob.sum()), bbox)
 
 
@@ -247,6 +248,8 @@ def edge_centre(top: np.ndarray, centre: np.ndarray, reach_px: float) -> np.ndar
     0.45 px RMS off across the image in 672 frames of 14 drawn rigs; 0.29 by the rays)."""
     theta = np.arange(EDGE_RAYS) * (2.0 * np.pi / EDGE_RAYS)
     t = np.arange(0.0, reach_px, EDGE_STEP_PX)
+    if t.size < 2:
+        return None
     cos, sin = np.cos(theta)[:, None], np.sin(theta)[:, None]
     xs, ys = (centre[0] + cos * t).astype(np.float32), (centre[1] + sin * t).astype(np.float32)
     profile = cv2.remap(top.astype(np.float32), xs, ys, cv2.INTER_LINEAR,
@@ -267,15 +270,28 @@ def edge_centre(top: np.ndarray, centre: np.ndarray, reach_px: float) -> np.ndar
     return np.array([moments["m10"] / moments["m00"], moments["m01"] / moments["m00"]])
 
 
-def across_sides(moments: dict[str, float]) -> np.ndarray:
-    """The unit image direction along the outline's longer axis: the one across the marker's
-    unforeshortened sides, which look alike (same width, same blur), so that their edges at
-    half their own peaks centre it. Along the shorter axis the near side is foreshortened and the
-    far one shows the opening's inner wall, so edges found alike there are not alike: the
-    rays' centre sat 0.27 px towards the near side on average (319 views, 28 drawn rigs), the filled
-    outline's 0.13. There the outline's centre is kept."""
+ROUND_FROM = 0.7
+"""Ratio of the outline's second moments (shorter over longer axis) from which its shorter axis
+is refined too, all of it at 1 (round): a flat rim seen at elevation e has the ratio sin(e)^2,
+so 0.7 is about 57 degrees (the drawn rigs' views stand at most 45 degrees high)."""
+
+
+def refinement(moments: dict[str, float]) -> np.ndarray:
+    """The 2 x 2 share of the edge centre's offset that moves the outline's centre: all of it
+    along the outline's longer axis, across the marker's unforeshortened sides, which look alike
+    (same width, same blur), so that their edges at half their own peaks centre it. Along the
+    shorter axis the near side is foreshortened and the far one shows the opening's inner wall,
+    so edges found alike there are not alike (the rays' centre sat 0.27 px towards the near side
+    on average over 319 views of 28 drawn rigs, the filled outline's 0.13): none of it there
+    while the outline is elongated, rising to all of it as the outline turns round (ROUND_FROM).
+    A rim seen head-on has no near or far side, and the axes of a near-round outline swing with
+    a pixel; the share must not."""
     cov = np.array([[moments["mu20"], moments["mu11"]], [moments["mu11"], moments["mu02"]]])
-    return np.linalg.eigh(cov)[1][:, 1]
+    values, vectors = np.linalg.eigh(cov)
+    ratio = values[0] / values[1] if values[1] > 0 else 1.0
+    share = float(np.clip((ratio - ROUND_FROM) / (1.0 - ROUND_FROM), 0.0, 1.0))
+    longer, shorter = vectors[:, 1], vectors[:, 0]
+    return np.outer(longer, longer) + share * np.outer(shorter, shorter)
 
 
 class PointTracker(Protocol):
