@@ -123,14 +123,13 @@ def edge_width_px(plane: np.ndarray, mask: np.ndarray) -> float | None:
     contrast C blurred by a Gaussian of sigma s has its steepest slope C / (s sqrt(2 pi)). The
     ball's colour is measured on its `colour_plane`; None where the blob is too small to have an
     inside and an outside."""
-    a = plane
     kernel = np.ones((3, 3), np.uint8)
     inside = cv2.erode(mask, kernel, iterations=2) > 0
     outside = (cv2.dilate(mask, kernel, iterations=4) > 0) & ~(cv2.dilate(mask, kernel, iterations=2) > 0)
     if inside.sum() < 4 or outside.sum() < 4:
         return None
-    contrast = float(np.median(a[inside]) - np.median(a[outside]))
-    gx, gy = cv2.Sobel(a, cv2.CV_32F, 1, 0) / 8.0, cv2.Sobel(a, cv2.CV_32F, 0, 1) / 8.0
+    contrast = float(np.median(plane[inside]) - np.median(plane[outside]))
+    gx, gy = cv2.Sobel(plane, cv2.CV_32F, 1, 0) / 8.0, cv2.Sobel(plane, cv2.CV_32F, 0, 1) / 8.0
     edge = mask.astype(bool) & ~(cv2.erode(mask, kernel) > 0)
     slope = float(np.percentile(np.hypot(gx, gy)[edge], 90))
     if contrast <= 0 or slope <= 0:

@@ -252,7 +252,7 @@ def edge_centre(top: np.ndarray, centre: np.ndarray, reach_px: float) -> np.ndar
         return None
     cos, sin = np.cos(theta)[:, None], np.sin(theta)[:, None]
     xs, ys = (centre[0] + cos * t).astype(np.float32), (centre[1] + sin * t).astype(np.float32)
-    profile = cv2.remap(top.astype(np.float32), xs, ys, cv2.INTER_LINEAR,
+    profile = cv2.remap(top.astype(np.float32, copy=False), xs, ys, cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
     rows = np.arange(EDGE_RAYS)
     at = np.argmax(profile, axis=1)
