@@ -7,6 +7,7 @@ and tracked by PID; every one is signalled by its PID alone.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import signal
 import socket
@@ -29,6 +30,8 @@ Child = subprocess.Popen[bytes] | ForkedProcess
 """A process of the cell: started fresh, or forked from the zygote."""
 _PROJECT_ROOT = Path(__file__).resolve().parents[2]
 """Folder holding the top-level packages, put on the children's PYTHONPATH."""
+RESIGNAL_S = 0.5
+"""While a process asked to end has not, SIGTERM goes again this often (s)."""
 
 
 class CellError(RuntimeError):
@@ -140,12 +143,7 @@ def wait_listening(
 
 def terminate(process: Child, grace_s: float) -> int:
     """SIGTERM by PID, wait up to `grace_s`, then SIGKILL; returns the exit code."""
-    if process.poll() is None:
-        os.kill(process.pid, signal.SIGTERM)
-        try:
-            return process.wait(grace_s)
-        except subprocess.TimeoutExpired:
-            os.kill(process.pid, signal.SIGKILL)
+    _end_together([process], grace_s)
     return process.wait()
 
 
@@ -349,14 +347,27 @@ def _exit_on_sigterm(signum: int, frame: object) -> None:
 
 
 def _end_together(processes: Sequence[Child], grace_s: float) -> None:
-    """SIGTERM all by PID at once so they wind down in parallel, then SIGKILL the stragglers."""
+    """SIGTERM all by PID at once so they wind down in parallel, then SIGKILL the stragglers.
+
+    SIGTERM goes again every `RESIGNAL_S` to those still running: a signal can be lost (one
+    that reaches a process while a debugger or profiler holds it stopped is dropped), and a
+    recorder killed for a lost SIGTERM leaves its recording without an index. A second
+    SIGTERM is harmless: the agents' handler only sets their stop event.
+    """
     running = [p for p in processes if p.poll() is None]
-    for process in running:
-        os.kill(process.pid, signal.SIGTERM)
     deadline = time.monotonic() + grace_s
+    while running:
+        for process in running:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(process.pid, signal.SIGTERM)
+        until = min(deadline, time.monotonic() + RESIGNAL_S)
+        for process in running:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                process.wait(max(0.0, until - time.monotonic()))
+        running = [p for p in running if p.poll() is None]
+        if time.monotonic() >= deadline:
+            break
     for process in running:
-        try:
-            process.wait(max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
             os.kill(process.pid, signal.SIGKILL)
-            process.wait()
+        process.wait()
