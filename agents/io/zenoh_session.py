@@ -367,6 +367,11 @@ def install_signal_handlers() -> threading.Event:
 
     def _handle(signum: int, frame: object) -> None:
         stop.set()
+        if signum == signal.SIGTERM:
+            # Asked once is enough. A cell's launcher asks again while a process winds down (a
+            # SIGTERM can be lost), and the interpreter, once it is finalizing, would take a
+            # later one with the default action: killed mid-close, a recording left unindexed.
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, _handle)
