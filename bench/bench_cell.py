@@ -6,7 +6,9 @@ recording: the measure round trip (all units asked at once; the sensor waits for
 than the last move, which the sim publishes right after executing it), fusion (from the last
 measurement reply to the move request), the move round trip, and the rest of the loop (telemetry
 and bookkeeping). When the task has ended, the floor is measured in the same run, through the
-same router: `get` round trips from this process to the echo process of bench_zenoh.
+same router: `get` and `put` round trips from this process to the echo process of bench_zenoh.
+The floor of one iteration is what it cannot do without: a move get, a frame put (half a put
+round trip) and the measure gets, all units asked at once.
 
     python bench/bench_cell.py [--runs 1] [--gets 1000] [--pacing-ms 0] [--fusion central]
 """
@@ -14,6 +16,7 @@ same router: `get` round trips from this process to the echo process of bench_ze
 from __future__ import annotations
 
 import argparse
+import queue
 import statistics
 import sys
 import tempfile
@@ -119,7 +122,8 @@ def split_iterations(
 
 
 def get_floor(cell: Cell, watcher: Watcher, gets: int, limit_s: float) -> dict[str, list[float]]:
-    """After the task: raw get round trips via the cell's router, one at a time and three at once."""
+    """After the task: raw round trips via the cell's router: a get, three gets at once, and a
+    put answered by a put."""
     watcher.done.wait(limit_s)
     cell.start_command("echo", [sys.executable, bench_zenoh.__file__, "--echo"])
     with open_session(cell.net) as session:
@@ -129,6 +133,9 @@ def get_floor(cell: Cell, watcher: Watcher, gets: int, limit_s: float) -> dict[s
         while not list(session.liveliness().get(k.alive_role(bench_zenoh.ECHO_ROLE))):
             time.sleep(0.05)
         key, payload = f"{k.root}/echo", bytes(64)
+        pongs: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        session.declare_subscriber(f"{k.root}/pong", lambda s: pongs.put(b""))
+        ping = session.declare_publisher(f"{k.root}/ping")
 
         def one() -> None:
             if not list(session.get(key, payload=payload, timeout=5.0)):
@@ -140,8 +147,12 @@ def get_floor(cell: Cell, watcher: Watcher, gets: int, limit_s: float) -> dict[s
             if not all(list(h) for h in handlers):
                 raise SystemExit("echo did not answer a get")
 
+        def put() -> None:
+            ping.put(payload)
+            pongs.get(timeout=5.0)
+
         floors = {}
-        for name, once in (("get", one), ("3 gets at once", three)):
+        for name, once in (("get", one), ("3 gets at once", three), ("put -> put", put)):
             bench_zenoh._timed(gets // 5, once)
             floors[name] = bench_zenoh._timed(gets, once)
         return floors
@@ -209,9 +220,12 @@ def main() -> int:
     for name, ms in floors.items():
         print(f"  raw {name:<30} {_median(ms):8.3f}   (n={len(ms)})")
     get = _median(floors["get"])
+    floor = get + _median(floors["put -> put"]) / 2 + _median(floors["3 gets at once"])
     overhead = _median(parts["iteration network overhead"])
+    print(f"  floor: move get + frame put (half a round trip) + 3 gets at once {floor:8.3f}")
     print("ratios:")
-    print(f"  iteration overhead / get          {overhead / get:6.2f}  (aim: within 3x)")
+    print(f"  iteration overhead / floor        {overhead / floor:6.2f}  (aim: within 3x)")
+    print(f"  iteration overhead / get          {overhead / get:6.2f}")
     print(f"  iteration overhead / (2 x get)    {overhead / (2 * get):6.2f}  (it holds two round trips)")
     measure = _median(parts["measure round trip (all units)"])
     print(f"  measure / 3 gets at once          {measure / _median(floors['3 gets at once']):6.2f}")

@@ -54,9 +54,6 @@ def check_recording(path: Path) -> CheckReport:
     servos: dict[tuple[str, str], FusionServo] = {}
     centrals: dict[tuple[str, str], FusionServo] = {}  # each task's twin, fusing centrally
     incompatible: set[tuple[str, str]] = set()
-    # Each observation a step fused must be in a recorded Inform. The QueryLogs that hold the
-    # Informs are logged off the asker's critical path, so a step can be recorded before them.
-    fused: list[tuple[int, str, tuple[float, float]]] = []
     for rec in read_records(path):
         if rec.message_encoding != "json":
             continue
@@ -91,14 +88,16 @@ def check_recording(path: Path) -> CheckReport:
         if servo is None:
             report.mismatches.append(f"step {msg.step} of {task} comes before its TaskStart")
             continue
-        fused.extend((msg.step, o.camera_id, o.tool_px) for o in msg.observations)
+        for o in msg.observations:
+            if (o.camera_id, o.tool_px) not in report.informs:
+                report.mismatches.append(
+                    f"step {msg.step}: {o.camera_id}'s observation is not in any recorded Inform"
+                )
         command, mismatch = follow(servo, msg)
         if mismatch:
             report.mismatches.append(mismatch)
         _against_central(centrals[task], msg, command, servo, report)
         report.steps += 1
-    report.mismatches += [f"step {step}: {camera}'s observation is not in any recorded Inform"
-                          for step, camera, tool_px in fused if (camera, tool_px) not in report.informs]
     return report
 
 

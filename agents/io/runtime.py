@@ -5,17 +5,15 @@ bad input with a logged, counted reason), answer queries, ask queries and log th
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections.abc import Callable
-from typing import Any, NamedTuple, TypeVar
+from typing import Any, TypeVar
 
 import zenoh
 
 from agents.io.clock import steady_ns
 from protocol import Keys, Message, ProtocolError, QueryLog, QueryReply, Stamper
-from protocol.base import build
 from protocol.codec import decode, encode, payload_as_json
 from protocol.key_rules import RateGate, refusal, size_refusal
 
@@ -58,8 +56,6 @@ class AgentIO:
         self._lock = threading.Lock()
         self._declared: list[Any] = []
         self._unsent_kinds: set[str] = set()
-        self._logs: queue.Queue[_PendingLog | None] = queue.Queue()
-        self._logger: threading.Thread | None = None
 
     # --- outgoing ---------------------------------------------------------------------------
     def make(self, cls: type[M], **fields: Any) -> M:
@@ -209,85 +205,35 @@ class AgentIO:
         answers: list[list[tuple[str, Any, int]]] = []
         for key, payload, handler in pending:
             got: list[tuple[str, Any, int]] = []
-            raw_replies: list[tuple[str, bool, bytes]] = []
+            log: list[QueryReply] = []
             for reply in handler:
                 arrived = steady_ns()
                 sample = reply.ok if reply.ok is not None else reply.err
                 raw = sample.payload.to_bytes()
                 where = str(reply.ok.key_expr) if reply.ok is not None else key
-                raw_replies.append((where, reply.ok is not None, raw))
+                log.append(QueryReply(key=where, ok=reply.ok is not None, payload=payload_as_json(raw)))
                 if reply.ok is not None and (msg := self.decode(raw, replies, where, reply=True)) is not None:
                     got.append((where, msg, arrived))
-            self._log_query(key, payload, raw_replies, (time.perf_counter() - t0) * 1e3, topic)
+            self._log_query(key, payload, log, (time.perf_counter() - t0) * 1e3, topic)
             answers.append(got)
         return answers
 
-    def _log_query(self, key: str, payload: bytes, replies: list[tuple[str, bool, bytes]], ms: float,
-                   topic: str) -> None:
-        """Hand one exchange to the log thread, its header taken now: its seq and stamp say when
-        the query ended, among the agent's other messages. Building the QueryLog (the request
-        and every reply as JSON, a model of them) costs about 0.15 ms a query, which the asker,
-        going on with its answers, need not wait for."""
-        with self._lock:
-            seq, stamp = self.stamper.next_seq, self.stamper.clock()
-            self.stamper.next_seq += 1
-            if self._logger is None:
-                self._logger = threading.Thread(target=self._write_logs, name="query-log", daemon=True)
-                self._logger.start()
-        self._logs.put(_PendingLog(seq, stamp, key, payload, tuple(replies), ms, topic))
-
-    def _write_logs(self) -> None:
-        while (item := self._logs.get()) is not None:
-            try:
-                self.session.put(self.keys.log(self.id, item.topic), encode(self._query_log(item)))
-            except Exception as e:  # a closed session, a log that cannot be built: the agent goes on
-                self.log.warning("could not log query on %s: %s", item.key, getattr(e, "reason", e))
-            finally:
-                self._logs.task_done()
-        self._logs.task_done()
-
-    def _query_log(self, item: _PendingLog) -> QueryLog:
-        header = dict(sender=self.id, seq=item.seq, stamp_ns=item.stamp_ns)
-        replies = tuple(QueryReply(key=where, ok=ok, payload=payload_as_json(raw))
-                        for where, ok, raw in item.replies)
+    def _log_query(self, key: str, payload: bytes, replies: list[QueryReply], ms: float, topic: str) -> None:
         try:
-            return build(QueryLog, **header, key=item.key, request=payload_as_json(item.payload),
-                         replies=replies, elapsed_ms=item.elapsed_ms)
+            msg = self.make(
+                QueryLog, key=key, request=payload_as_json(payload), replies=tuple(replies), elapsed_ms=ms
+            )
+            self.session.put(self.keys.log(self.id, topic), encode(msg))
         except ProtocolError as e:
-            # Its seq is taken: a log without the exchange keeps the agent's seqs gap-free.
-            self.log.warning("could not log query on %s: %s", item.key, e.reason)
-            return build(QueryLog, **header, key=item.key, request=None, replies=(),
-                         elapsed_ms=item.elapsed_ms)
-
-    def flush_logs(self) -> None:
-        """Wait until every exchange asked so far is logged (put on the session)."""
-        self._logs.join()
+            self.log.warning("could not log query on %s: %s", key, e.reason)
 
     def close(self) -> None:
-        """Log what is still queued and end the log thread, then undeclare every entity."""
-        if self._logger is not None:
-            self._logs.put(None)
-            self._logger.join()
-            self._logger = None
         for entity in reversed(self._declared):
             try:
                 entity.undeclare()
             except Exception:  # closing goes on whatever one entity says
                 self.log.debug("undeclare failed", exc_info=True)
         self._declared.clear()
-
-
-class _PendingLog(NamedTuple):
-    """One exchange waiting for the log thread: its header, the query and the raw replies
-    (replying key, ok, payload)."""
-
-    seq: int
-    stamp_ns: int
-    key: str
-    payload: bytes
-    replies: tuple[tuple[str, bool, bytes], ...]
-    elapsed_ms: float
-    topic: str
 
 
 def _guarded(log: logging.Logger, handle: Callable[..., None], *args: Any) -> None:
