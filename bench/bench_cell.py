@@ -16,7 +16,6 @@ round trip) and the measure gets, all units asked at once.
 from __future__ import annotations
 
 import argparse
-import queue
 import statistics
 import sys
 import tempfile
@@ -133,9 +132,6 @@ def get_floor(cell: Cell, watcher: Watcher, gets: int, limit_s: float) -> dict[s
         while not list(session.liveliness().get(k.alive_role(bench_zenoh.ECHO_ROLE))):
             time.sleep(0.05)
         key, payload = f"{k.root}/echo", bytes(64)
-        pongs: queue.SimpleQueue[bytes] = queue.SimpleQueue()
-        session.declare_subscriber(f"{k.root}/pong", lambda s: pongs.put(b""))
-        ping = session.declare_publisher(f"{k.root}/ping")
 
         def one() -> None:
             if not list(session.get(key, payload=payload, timeout=5.0)):
@@ -147,10 +143,7 @@ def get_floor(cell: Cell, watcher: Watcher, gets: int, limit_s: float) -> dict[s
             if not all(list(h) for h in handlers):
                 raise SystemExit("echo did not answer a get")
 
-        def put() -> None:
-            ping.put(payload)
-            pongs.get(timeout=5.0)
-
+        put = bench_zenoh.put_round_trip(session, k.root, payload)
         floors = {}
         for name, once in (("get", one), ("3 gets at once", three), ("put -> put", put)):
             bench_zenoh._timed(gets // 5, once)

@@ -17,6 +17,8 @@ import time
 from collections.abc import Callable
 from importlib.metadata import version
 
+import zenoh
+
 from agents.cell.launcher import Cell
 from agents.io.zenoh_session import (
     install_signal_handlers,
@@ -39,6 +41,19 @@ def _echo() -> None:
         # An unreferenced token is dropped at once: hold it while serving.
         with session.liveliness().declare_token(net.keys.alive(ECHO_ROLE, "bench")):
             stop.wait()
+
+
+def put_round_trip(session: zenoh.Session, root: str, payload: bytes) -> Callable[[], None]:
+    """One put to the echo process, answered by its put back: call it to time a round trip."""
+    pongs: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+    session.declare_subscriber(f"{root}/pong", lambda s: pongs.put(b""))
+    ping = session.declare_publisher(f"{root}/ping")
+
+    def once() -> None:
+        ping.put(payload)
+        pongs.get(timeout=5.0)
+
+    return once
 
 
 def _timed(n: int, once: Callable[[], None]) -> list[float]:
@@ -65,14 +80,8 @@ def _bench(n: int, size: int, warmup: int) -> None:
             root = cell.net.root
             while not list(session.liveliness().get(cell.net.keys.alive_role(ECHO_ROLE))):
                 time.sleep(0.05)
-            pongs: queue.SimpleQueue[bytes] = queue.SimpleQueue()
-            session.declare_subscriber(f"{root}/pong", lambda s: pongs.put(b""))
-            ping = session.declare_publisher(f"{root}/ping")
             payload = bytes(size)
-
-            def put_round_trip() -> None:
-                ping.put(payload)
-                pongs.get(timeout=5.0)
+            put = put_round_trip(session, root, payload)
 
             def get_round_trip() -> None:
                 replies = list(session.get(f"{root}/echo", payload=payload, timeout=5.0))
@@ -80,7 +89,7 @@ def _bench(n: int, size: int, warmup: int) -> None:
                     raise SystemExit("echo did not answer a get")
 
             for name, once in (
-                (f"put -> put ({size} B)", put_round_trip),
+                (f"put -> put ({size} B)", put),
                 (f"get -> reply ({size} B)", get_round_trip),
             ):
                 _timed(warmup, once)

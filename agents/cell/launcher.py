@@ -351,8 +351,8 @@ def _end_together(processes: Sequence[Child], grace_s: float) -> None:
 
     SIGTERM goes again every `RESIGNAL_S` to those still running: a signal can be lost (one
     that reaches a process while a debugger or profiler holds it stopped is dropped), and a
-    recorder killed for a lost SIGTERM leaves its recording without an index. A second
-    SIGTERM is harmless: the agents' handler only sets their stop event.
+    recorder killed for a lost SIGTERM leaves its recording without an index. Asking again is
+    harmless: an agent ignores every SIGTERM after its first (`install_signal_handlers`).
     """
     running = [p for p in processes if p.poll() is None]
     deadline = time.monotonic() + grace_s

@@ -7,56 +7,63 @@ its first SIGTERM on purpose, as such a process would have.
 
 from __future__ import annotations
 
+import selectors
 import signal
+import subprocess
 import sys
 import time
-from pathlib import Path
 
-from agents.cell.launcher import spawn_command, terminate
+from agents.cell.launcher import terminate
 
 CHILD = """
-import signal, sys, time
-from pathlib import Path
+import signal, sys
 seen = []
 def on_term(signum, frame):
     seen.append(signum)
-    if len(seen) >= int(sys.argv[2]):
+    if len(seen) >= int(sys.argv[1]):
         sys.exit(0)
 signal.signal(signal.SIGTERM, on_term)
-Path(sys.argv[1]).write_text("ready")
+print("ready", flush=True)
 while True:
-    time.sleep(0.01)
+    signal.pause()
 """
 
 
-def _started(tmp_path: Path, terms_to_end: int):
-    ready = tmp_path / "ready"
-    process = spawn_command([sys.executable, "-c", CHILD, str(ready), str(terms_to_end)])
-    deadline = time.monotonic() + 20.0
-    while not ready.exists():
-        assert process.poll() is None, "the child ended before it was ready"
-        assert time.monotonic() < deadline, "the child never got ready"
-        time.sleep(0.01)
+def _started(terms_to_end: int) -> subprocess.Popen[bytes]:
+    """The child, once its handler is installed (it says so on its stdout)."""
+    process = subprocess.Popen([sys.executable, "-c", CHILD, str(terms_to_end)], stdout=subprocess.PIPE)
+    assert process.stdout is not None
+    with selectors.DefaultSelector() as selector:
+        selector.register(process.stdout, selectors.EVENT_READ)
+        if not selector.select(timeout=30.0):
+            _end(process)
+            raise AssertionError("the child never got ready")
+    assert process.stdout.readline() == b"ready\n"
     return process
 
 
-def test_a_lost_sigterm_is_sent_again_before_any_kill(tmp_path: Path) -> None:
-    process = _started(tmp_path, terms_to_end=2)  # the first SIGTERM is "lost"
+def test_a_lost_sigterm_is_sent_again_before_any_kill() -> None:
+    process = _started(terms_to_end=2)  # the first SIGTERM is "lost"
     try:
         assert terminate(process, grace_s=10.0) == 0
     finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
+        _end(process)
 
 
-def test_a_process_that_never_ends_is_killed_after_the_grace(tmp_path: Path) -> None:
-    process = _started(tmp_path, terms_to_end=10**9)
+def test_a_process_that_never_ends_is_killed_after_the_grace() -> None:
+    process = _started(terms_to_end=10**9)
     try:
         t0 = time.monotonic()
         assert terminate(process, grace_s=1.2) == -signal.SIGKILL
         assert time.monotonic() - t0 >= 1.2
     finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
+        _end(process)
+
+
+def _end(process: subprocess.Popen[bytes]) -> None:
+    """Whatever the test saw: the child ended by its PID and its pipe closed."""
+    if process.poll() is None:
+        process.kill()
+        process.wait()
+    if process.stdout is not None:
+        process.stdout.close()
