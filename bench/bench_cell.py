@@ -10,12 +10,17 @@ same router: `get` and `put` round trips from this process to the echo process o
 The floor of one iteration is what it cannot do without: a move get, a frame put (half a put
 round trip) and the measure gets, all units asked at once.
 
+Beside the times, the CPU that every process of the cell (and this one, which watches it) used
+from the task's first telemetry to its result, from Linux's per-thread accounting: the cores it
+kept busy say whether the loop waits on the network or on the machine.
+
     python bench/bench_cell.py [--runs 1] [--gets 1000] [--pacing-ms 0] [--fusion central]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -151,21 +156,80 @@ def get_floor(cell: Cell, watcher: Watcher, gets: int, limit_s: float) -> dict[s
         return floors
 
 
+def cpu_ns(pids: dict[str, int]) -> dict[str, int]:
+    """CPU time (ns) each process has used so far, all its threads, by name (Linux's schedstat:
+    time on a CPU, not ticks); a process gone or a system without /proc counts nothing."""
+    out = {}
+    for name, pid in pids.items():
+        total = 0
+        try:
+            tids = os.listdir(f"/proc/{pid}/task")
+        except OSError:
+            continue
+        for tid in tids:
+            try:
+                with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+                    total += int(f.read().split()[0])
+            except (OSError, ValueError, IndexError):  # a thread that ended meanwhile
+                continue
+        out[name] = total
+    return out
+
+
+@dataclass
+class CpuWindow:
+    """CPU used by each process (ns, by role) over `wall_ns` of a task."""
+
+    wall_ns: int = 0
+    used_ns: dict[str, int] | None = None
+
+    def add(self, before: dict[str, int], after: dict[str, int], wall_ns: int) -> None:
+        self.used_ns = self.used_ns or {}
+        self.wall_ns += wall_ns
+        for name, ns in after.items():
+            if name in before:
+                role = _role(name)
+                self.used_ns[role] = self.used_ns.get(role, 0) + ns - before[name]
+
+
+def _role(name: str) -> str:
+    """A process's role from its name in the cell: every sensor unit counts as 'sensor units'."""
+    return "sensor units" if name.startswith("sensor") else name
+
+
+def _cell_pids(cell: Cell) -> dict[str, int]:
+    pids = {name: cell.process(name).pid for name in cell.names}
+    pids["bench (watcher)"] = os.getpid()
+    return pids
+
+
 def _median(values: list[float]) -> float:
     return statistics.median(values) if values else float("nan")
 
 
 def run_once(
-    scenario: Scenario, run_dir: Path, gets: int
+    scenario: Scenario, run_dir: Path, gets: int, cpu: CpuWindow
 ) -> tuple[CellOutcome, list[IterationTimes], dict[str, list[float]]]:
-    """One cell with the floor measured after its task; its outcome, iterations and floors."""
+    """One cell with the floor measured after its task; its outcome, iterations and floors.
+    The CPU its processes used from the first telemetry (the first move made) to the result
+    is added to `cpu`."""
     floors: dict[str, list[float]] = {}
     limit = scenario.contracts.task_deadline_s + 30.0
+    started: list[tuple[int, dict[str, int]]] = []
+    pids: dict[str, int] = {}
+
+    def on_telemetry(_msg: object) -> None:
+        if not started and pids:  # read on the watcher's thread, once
+            started.append((time.monotonic_ns(), cpu_ns(pids)))
 
     def during(cell: Cell, watcher: Watcher) -> None:
+        pids.update(_cell_pids(cell))
+        if watcher.done.wait(limit) and started:
+            t0, before = started[0]
+            cpu.add(before, cpu_ns(pids), time.monotonic_ns() - t0)
         floors.update(get_floor(cell, watcher, gets, limit))
 
-    outcome = run_cell(scenario, run_dir, root="benchcell", during=during)
+    outcome = run_cell(scenario, run_dir, root="benchcell", during=during, on_telemetry=on_telemetry)
     if outcome.recording is None:
         raise SystemExit("the cell wrote no recording")
     steps = split_iterations(read_json(outcome.recording), Keys("benchcell"))
@@ -182,9 +246,10 @@ def main() -> int:
     scenario = paced_scenario(args.pacing_ms, args.fusion)
     steps: list[IterationTimes] = []
     floors: dict[str, list[float]] = {}
+    cpu = CpuWindow()
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.runs):
-            outcome, got, floor = run_once(scenario, Path(tmp, f"run{r}"), args.gets)
+            outcome, got, floor = run_once(scenario, Path(tmp, f"run{r}"), args.gets, cpu)
             print(
                 f"run {r}: {'success' if outcome.success else 'FAILED'} ({outcome.reason}), "
                 f"{outcome.iterations} iterations, {len(got)} moves, {outcome.wall_time_s:.1f} s"
@@ -223,7 +288,22 @@ def main() -> int:
     measure = _median(parts["measure round trip (all units)"])
     print(f"  measure / 3 gets at once          {measure / _median(floors['3 gets at once']):6.2f}")
     print(f"  move / get                        {_median(parts['move round trip']) / get:6.2f}")
+    print_cpu(cpu)
     return 0
+
+
+def print_cpu(cpu: CpuWindow) -> None:
+    """Cores each process kept busy during the tasks, and all of them against the machine's."""
+    if not cpu.used_ns or not cpu.wall_ns:
+        print("CPU: not measured (no per-thread accounting in /proc here)")
+        return
+    cores = os.cpu_count() or 1
+    total = sum(cpu.used_ns.values()) / cpu.wall_ns
+    print(f"CPU from each task's first move to its result ({cpu.wall_ns / 1e9:.2f} s of tasks), "
+          f"in cores kept busy:")
+    for role, ns in sorted(cpu.used_ns.items(), key=lambda kv: -kv[1]):
+        print(f"  {role:<34} {ns / cpu.wall_ns:6.2f}")
+    print(f"  {'all':<34} {total:6.2f}  of {cores} cores ({100 * total / cores:.0f} %)")
 
 
 if __name__ == "__main__":
