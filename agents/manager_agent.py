@@ -144,6 +144,7 @@ class ManagerAgent:
         self.presence: LatestByKey[str, bool] = LatestByKey(MAX_PRESENCE)
         self.alive: set[str] = set()
         self.paused = threading.Event()  # set by a TaskControl: no new move until cleared
+        self.history = History()  # the task so far, for whoever joins it late (`_published`)
         self.begin(task_id)
 
     def begin(self, task_id: str, term: int = 0) -> None:
@@ -205,11 +206,6 @@ class ManagerAgent:
         )
         self.io.declare(self.io.session.liveliness().declare_token(k.alive("manager", self.io.id)))
         self.io.serve(k.manager_control(self.io.id), TaskControl, self._on_control)
-        # The task so far, for whoever joins it late: kept from what this manager published, as
-        # it was heard (its own samples come back to it).
-        self.history = History()
-        self.io.subscribe(k.manager_task(self.io.id), TaskStart, self.history.take)
-        self.io.subscribe(k.manager_fusion(self.io.id), FusionStep, self.history.take)
         self.io.serve(k.manager_history(self.io.id), HistoryRequest, self._on_history)
 
     def _on_history(self, request, msg: HistoryRequest) -> None:
@@ -563,7 +559,7 @@ class ManagerAgent:
         # Decentralised: the units' shares of the update, each at the prior its unit was sent.
         shares = {c: s for c, s in self._shares.items() if c in observations} if decentral else None
         command = self.servo.step(observations, executed_mm=executed, contributions=shares)
-        self.io.publish(
+        self._published(self.io.publish(
             self.io.keys.manager_fusion(self.io.id),
             FusionStep,
             manager_id=self.io.id,
@@ -572,7 +568,7 @@ class ManagerAgent:
             command_id=self.last_command,
             world_id=self.world_id or "",
             **step_record(self.servo, command, observations, executed, shares),
-        )
+        ))
         self.steps += 1
         return command
 
@@ -689,7 +685,7 @@ class ManagerAgent:
         return self._serve(deadline)
 
     def _publish_start(self) -> None:
-        self.io.publish(
+        self._published(self.io.publish(
             self.io.keys.manager_task(self.io.id),
             TaskStart,
             manager_id=self.io.id,
@@ -698,7 +694,13 @@ class ManagerAgent:
             servo_version=SERVO_VERSION,
             term=self.term,
             resumes=self.resumes,
-        )
+        ))
+
+    def _published(self, msg: TaskStart | FusionStep | None) -> None:
+        """The task so far, for whoever joins it late: what this manager published (a message
+        that could not be put is no part of it)."""
+        if msg is not None:
+            self.history.take(msg)
 
     def _serve(self, deadline: float) -> Outcome:
         """Tender, measure, fuse and move until the servo is done or the task fails."""
