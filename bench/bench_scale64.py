@@ -172,14 +172,19 @@ def main() -> int:
             listener.manager_pid = manager.pid
             busy_get: list[float] = []
             peak_rss: dict[str, float] = {}
-            while not listener.done.wait(0.5):
-                busy_get += raw_get_ms(s, k.sensor_describe(f"unit-{sc.cameras[-1].id}"), 5)
+
+            def sample_rss() -> None:
                 for n in cell.names:
                     if cell.process(n).poll() is None:
                         peak_rss[n] = max(peak_rss.get(n, 0.0), rss_mb(cell.process(n).pid))
+
+            while not listener.done.wait(0.5):
+                busy_get += raw_get_ms(s, k.sensor_describe(f"unit-{sc.cameras[-1].id}"), 5)
+                sample_rss()
                 if time.monotonic() - t_task > sc.contracts.task_deadline_s + 30.0:
                     break
             task_s = time.monotonic() - t_task
+            sample_rss()  # once more at the end: a task shorter than the period is sampled too
             for sub in subs:
                 sub.undeclare()
         with listener.lock:
