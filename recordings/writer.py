@@ -176,6 +176,9 @@ class Recorder:
         writer = Writer(self._stream, chunk_size=self._chunk_size, compression=self._compression)
         try:
             writer.start(profile="", library="netfusion.recordings")
+            # On disk at once: a recording being written can be recovered from its first
+            # moment, not only once its first chunk is flushed.
+            self._stream.flush()
         except OSError as exc:
             self._stream.close()
             self._stream = None

@@ -217,6 +217,24 @@ def test_sigkilled_recording_is_recovered(tmp_path: Path) -> None:
     assert not streams_with_gaps(find_gaps(sequence_triples(read_json(dst))))
 
 
+def test_a_recording_just_opened_can_be_recovered_at_once(tmp_path: Path) -> None:
+    """The header is on disk when `open` returns, before any message and any flush: a recording
+    being written is recoverable from its first moment (a watcher that polls it meets no
+    "not an MCAP file")."""
+    src = tmp_path / "new.mcap"
+    rec = Recorder(src, flush_interval_s=3600.0).open()  # no timer flush within the test
+    try:
+        report = recover(src, tmp_path / "at-open.mcap")
+        assert report.messages == 0 and not report.complete
+        rec.record("nf/robot/move", _move(Stamper("mgr"), 0), log_time_ns=T0)
+        # still buffered: only a flush hands it over
+        assert recover(src, tmp_path / "before-flush.mcap").messages == 0
+        rec.flush()
+        assert recover(src, tmp_path / "after-flush.mcap").messages == 1
+    finally:
+        rec.close()
+
+
 def test_recover_of_a_complete_file_keeps_everything(tmp_path: Path) -> None:
     src, dst = tmp_path / "full.mcap", tmp_path / "copy.mcap"
     stamper = Stamper("mgr")
