@@ -26,10 +26,11 @@ import sys
 import tempfile
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import bench_zenoh
+import proc_cpu
 
 from agents.cell.launcher import Cell
 from agents.cell.runner import CellOutcome, Watcher, run_cell
@@ -156,24 +157,9 @@ def get_floor(cell: Cell, watcher: Watcher, gets: int, limit_s: float) -> dict[s
         return floors
 
 
-def cpu_ns(pids: dict[str, int]) -> dict[str, int]:
-    """CPU time (ns) each process has used so far, all its threads, by name (Linux's schedstat:
-    time on a CPU, not ticks); a process gone or a system without /proc counts nothing."""
-    out = {}
-    for name, pid in pids.items():
-        total = 0
-        try:
-            tids = os.listdir(f"/proc/{pid}/task")
-        except OSError:
-            continue
-        for tid in tids:
-            try:
-                with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
-                    total += int(f.read().split()[0])
-            except (OSError, ValueError, IndexError):  # a thread that ended meanwhile
-                continue
-        out[name] = total
-    return out
+def cell_cpu_ns(pids: dict[str, int]) -> dict[str, int]:
+    """CPU time (ns) each process has used so far, by name; a process gone counts nothing."""
+    return {name: ns for name, pid in pids.items() if (ns := proc_cpu.cpu_ns(pid)) is not None}
 
 
 @dataclass
@@ -181,10 +167,9 @@ class CpuWindow:
     """CPU used by each process (ns, by role) over `wall_ns` of a task."""
 
     wall_ns: int = 0
-    used_ns: dict[str, int] | None = None
+    used_ns: dict[str, int] = field(default_factory=dict)
 
     def add(self, before: dict[str, int], after: dict[str, int], wall_ns: int) -> None:
-        self.used_ns = self.used_ns or {}
         self.wall_ns += wall_ns
         for name, ns in after.items():
             if name in before:
@@ -220,13 +205,13 @@ def run_once(
 
     def on_telemetry(_msg: object) -> None:
         if not started and pids:  # read on the watcher's thread, once
-            started.append((time.monotonic_ns(), cpu_ns(pids)))
+            started.append((time.monotonic_ns(), cell_cpu_ns(pids)))
 
     def during(cell: Cell, watcher: Watcher) -> None:
         pids.update(_cell_pids(cell))
         if watcher.done.wait(limit) and started:
             t0, before = started[0]
-            cpu.add(before, cpu_ns(pids), time.monotonic_ns() - t0)
+            cpu.add(before, cell_cpu_ns(pids), time.monotonic_ns() - t0)
         floors.update(get_floor(cell, watcher, gets, limit))
 
     outcome = run_cell(scenario, run_dir, root="benchcell", during=during, on_telemetry=on_telemetry)

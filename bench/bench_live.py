@@ -28,6 +28,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the test client lives in tests/
 
+from proc_cpu import cpu_s
+
 from agents.cell.launcher import free_tcp_port, spawn, terminate, wait_listening
 from agents.cell.runner import run_tasks
 from agents.manager_agent import TaskSetUp
@@ -51,12 +53,6 @@ def intervals_by_task(recording: Path) -> dict[str, list[float]]:
                 continue
             times[step.task_id].append(rec.log_time_ns)
     return {task: [(b - a) / 1e6 for a, b in itertools.pairwise(t)] for task, t in times.items()}
-
-
-def cpu_s(pid: int) -> float:
-    """User plus system CPU seconds a process has used so far (Linux /proc)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 class Viewer:

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import math
-import os
 import statistics
 import tempfile
 import threading
@@ -26,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
+from proc_cpu import cpu_s
 
 from agents.cell.launcher import Cell
 from agents.cell.runner import write_scenario
@@ -50,17 +50,6 @@ def ring_scenario(cameras: int, max_contractors: int, fusion: str = "central") -
     base.update(cameras=ring, faults=[], name=f"ring{cameras}", fusion=fusion)
     base["contracts"] = {**base["contracts"], "max_contractors": max_contractors}
     return parse_scenario(base, f"ring of {cameras}")
-
-
-def cpu_s(pid: int | None) -> float:
-    """User plus system CPU time of a process so far (s), from the kernel's stat file."""
-    if pid is None:
-        return float("nan")
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return float("nan")
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def rss_mb(pid: int) -> float:
