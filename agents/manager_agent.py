@@ -195,6 +195,8 @@ class ManagerAgent:
         # A target named in one view: found in the others before the servo starts (`_find_target`).
         self.hint: TargetHint | None = self.scenario.target_hint
         self.target_known = self.hint is None
+        self.auditioning = False  # spares contracted too for the test moves (`_audition`)
+        self.first_awarded: tuple[str, ...] = ()  # the cameras contracted before the audition
 
     # --- plumbing ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -572,6 +574,33 @@ class ManagerAgent:
         self.steps += 1
         return command
 
+    def _audition(self) -> None:
+        """Before the servo's first step, contract the spares too (contracts.audition): every view
+        learns its projections from the test moves, and the best of them are kept after them."""
+        if self.terms.audition and not self.servo.cameras and not self.auditioning and self.book.spares:
+            self.first_awarded = tuple(sorted(camera for _, camera in self._active().values()))
+            self.auditioning = True
+            self.apply(self.book.audition(steady_ns()))
+
+    def _end_audition(self) -> None:
+        """The test moves are made: keep the max_contractors views whose fusion places the goal
+        best (the servo's `best_views`) and release the others to spares, saying by how much."""
+        self.auditioning = False
+        cameras = {camera: unit for unit, (_, camera) in self._active().items()}
+        if len(cameras) <= self.terms.max_contractors:
+            return
+        keep = self.servo.best_views(cameras, self.terms.max_contractors)
+        if not keep:
+            return
+        sigma = self.servo.fusion_sigma_mm
+        why = f"audition over: {', '.join(keep)} place the goal best ({sigma(keep):.2f} mm"
+        if keep != self.first_awarded:
+            why += f", against {sigma(self.first_awarded):.2f} mm with {', '.join(self.first_awarded)}"
+        why += ": 1-sigma of the move from one image of each)"
+        for camera, unit in sorted(cameras.items()):
+            if camera not in keep:
+                self.apply(self.book.release(unit, why, steady_ns()))
+
     def _drop_misfits(self) -> None:
         for unit, (_, camera) in self._active().items():
             if camera in self.servo.faulty and unit not in self.misfits_reported:
@@ -739,6 +768,7 @@ class ManagerAgent:
                 if ended is not None:
                     return self._end(False, *ended)
                 continue
+            self._audition()
             frames = self.scenario.frames_for(self.servo.phase)
             observations, failures = self._measure(frames)
             if len(observations) < MIN_CONTRACTORS:
@@ -757,6 +787,8 @@ class ManagerAgent:
             stalled_since = None
             command = self._fuse(observations)
             self._drop_misfits()
+            if self.auditioning and self.servo.phase != "test":
+                self._end_audition()
             if isinstance(command, Done):
                 self._telemetry(None)
                 if not command.converged:

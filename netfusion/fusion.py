@@ -77,3 +77,38 @@ def fusion_condition(F: np.ndarray, usable: np.ndarray) -> np.ndarray:
 def correction(xi: np.ndarray, D: np.ndarray, scale: float) -> np.ndarray:
     """Down-scaled Cartesian correction d = s (xi1 d1 + xi2 d2 + xi3 d3)."""
     return scale * np.einsum("ab,...b->...a", D, xi)
+
+
+def fusion_covariance_mm2(
+    F: np.ndarray, variance_px2: np.ndarray, D: np.ndarray, usable: np.ndarray
+) -> np.ndarray:
+    """Covariance (3 x 3, mm^2) of the move eq. (7) solves from one image of each usable view:
+    D (sum_j F_j' F_j / sigma_j^2)^-1 D', each view weighed by its image noise (infinite where
+    the usable views leave xi undetermined)."""
+    w = np.where(usable, 1.0 / np.maximum(np.asarray(variance_px2, dtype=float), 1e-12), 0.0)
+    info = np.einsum("j,jab,jac->bc", w, F, F)
+    if np.linalg.matrix_rank(info, tol=1e-9 * max(np.abs(info).max(), 1e-300)) < 3:
+        return np.full((3, 3), np.inf)
+    return D @ np.linalg.inv(info) @ D.T
+
+
+def best_views(F: np.ndarray, variance_px2: np.ndarray, D: np.ndarray, usable: np.ndarray,
+               keep: int) -> np.ndarray:
+    """The `keep` usable views (a J mask) whose fusion places the goal best: the least trace of
+    `fusion_covariance_mm2`, the mean squared 3D error one image of each gives. Views that look
+    along nearly the same direction leave the depth between them poorly known, however many
+    they are; one more apart does not. By backward elimination, the view whose loss costs least
+    going first (exact where one view goes; of views that cost alike the later goes). All usable views where
+    `keep` is not below their number."""
+    kept = np.asarray(usable, dtype=bool).copy()
+    if keep < 1:
+        raise ConfigError(f"keep must be at least 1, got {keep}")
+    while kept.sum() > keep:
+        costs = []
+        for j in np.flatnonzero(kept):
+            trial = kept.copy()
+            trial[j] = False
+            costs.append((float(np.trace(fusion_covariance_mm2(F, variance_px2, D, trial))), -j))
+        _, worst = min(costs)
+        kept[-worst] = False
+    return kept

@@ -36,7 +36,9 @@ from netfusion.estimators import (
 )
 from netfusion.fusion import (
     PAPER_TEST_MOVES_MM,
+    best_views,
     fusion_condition,
+    fusion_covariance_mm2,
     fusion_equation,
     parallel_offset,
     test_move_matrix,
@@ -289,6 +291,31 @@ class FusionServo:
             if np.all(np.isfinite(image)):
                 out[cam] = (float(image[0]), float(image[1]))
         return out
+
+    def best_views(self, cameras: Iterable[str], keep: int) -> tuple[str, ...]:
+        """Of `cameras`, the `keep` whose fusion places the goal best (netfusion.fusion.best_views:
+        the least stated 3D error of eq. 7 from their learnt projections and noise), sorted;
+        cameras without learnt projections, or declared faulty, are never among them. Ask after
+        the test moves: before, no projection is learnt."""
+        usable = self._usable_of(cameras)
+        if not usable.any():
+            return ()
+        kept = best_views(self._views.fit.projections, self._views.noise.variance_px2, self._D,
+                          usable, keep)
+        return tuple(sorted(cam for cam, k in zip(self._ids, kept, strict=True) if k))
+
+    def fusion_sigma_mm(self, cameras: Iterable[str]) -> float:
+        """The 3D 1-sigma (mm, root of the trace) of the move eq. 7 solves from one image of each
+        of `cameras` (netfusion.fusion.fusion_covariance_mm2): inf where they leave it undetermined."""
+        usable = self._usable_of(cameras)
+        cov = fusion_covariance_mm2(self._views.fit.projections, self._views.noise.variance_px2,
+                                    self._D, usable)
+        return float(np.sqrt(np.trace(cov)))
+
+    def _usable_of(self, cameras: Iterable[str]) -> np.ndarray:
+        wanted = set(cameras)
+        offered = np.array([cam in wanted for cam in self._ids], dtype=bool)
+        return self._views.usable(offered) if self._ids else offered
 
     @property
     def estimate(self) -> FilterState | None:

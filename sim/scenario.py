@@ -152,6 +152,11 @@ class ContractSpec(_Model):
     """Contract Net parameters of the manager."""
 
     max_contractors: int = Field(3, ge=2)
+    audition: bool = Field(
+        True, description="contract the spares too for the test moves, then keep the "
+        "max_contractors views whose fusion places the goal best and release the others to "
+        "spares (netfusion.fusion.best_views); False: the first max_contractors awarded serve"
+    )
     bid_timeout_ms: int = Field(300, ge=10)
     award_timeout_ms: int = Field(300, ge=10)
     measure_timeout_ms: int = Field(

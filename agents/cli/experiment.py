@@ -52,8 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "when it sees the target and the tool's working box with a margin. The ranges are the "
         "scenario's random_views ones, else the defaults in sim/rigs.py. Each run's "
         "scenario.yaml holds its drawn cameras, so 'netfusion up --scenario RUN/scenario.yaml' "
-        "repeats it. The manager still contracts contracts.max_contractors of them (3: "
-        "random:4 keeps a spare)",
+        "repeats it. The manager contracts every view for the test moves and then keeps the "
+        "contracts.max_contractors (3) whose fusion places the goal best; random:4 then keeps "
+        "a spare (contracts.audition: false keeps the first three awarded)",
     )
     parser.add_argument(
         "--jitter-mm",

@@ -77,6 +77,8 @@ class Contract:
     status: ContractStatus
     agree_by_ns: int
     failures: int = 0
+    bid: Propose | None = None
+    """The bid it was awarded for: a unit released after an audition is a spare by it."""
 
 
 @dataclass(frozen=True)
@@ -251,6 +253,29 @@ class ContractBook:
                 book = book._award(bid, out, "spare from " + bid.conversation_id)
         return book._step(out, spares=tuple(remaining))
 
+    def audition(self, now_ns: int) -> Step:
+        """Award every remembered spare beyond the open places too, for a trial (the test moves):
+        the manager then keeps the views that serve best and `release`s the others. The bids
+        stay remembered, so a released unit is a spare again."""
+        out = self._outbox(now_ns)
+        book = self
+        for bid in self.spares:
+            if bid.unit_id not in book.contracts and not book._rests(bid.unit_id, now_ns):
+                book = book._award(bid, out, "audition, spare from " + bid.conversation_id)
+        return book._step(out)
+
+    def release(self, unit_id: str, reason: str, now_ns: int) -> Step:
+        """End an auditioned unit's contract for `reason` and keep it as a spare (its bid stays
+        remembered); a unit without a contract is left alone."""
+        held = self.contracts.get(unit_id)
+        if held is None:
+            return Step(self)
+        out = self._outbox(now_ns)
+        spares = self.spares
+        if held.bid is not None and all(b.unit_id != unit_id for b in spares):
+            spares = (*spares, held.bid)
+        return replace(self, spares=spares)._end(held, out, EventKind.SPARE, reason)
+
     # --- the award's answer --------------------------------------------------------------
 
     def on_agree(self, agree: Agree, now_ns: int) -> Step:
@@ -419,6 +444,7 @@ class ContractBook:
             conversation_id=bid.conversation_id,
             status=ContractStatus.AWARDED,
             agree_by_ns=out.now_ns + ms_to_ns(self.terms.agree_ms, "agree_ms"),
+            bid=bid,
         )
         return replace(self, awards=number, contracts={**self.contracts, bid.unit_id: held})
 

@@ -11,6 +11,7 @@ from netfusion import Done, FusionServo, Move, Observation
 from netfusion.cameras import ParallelCamera, PinholeCamera
 from netfusion.errors import ConfigError, ObservationError
 from netfusion.estimators import PaperFilterConfig
+from netfusion.fusion import best_views, fusion_covariance_mm2
 from netfusion.servo import ServoConfig
 from netfusion.termination import parse_criterion
 from tests.core_world import drive, observe, paper_parallels, paper_pinholes
@@ -195,3 +196,63 @@ def test_corrections_respect_the_step_limit_and_are_never_nan(
         tool = tool + d
     if servo.estimate is not None:
         assert np.all(np.isfinite(servo.estimate.xi)) and np.all(np.isfinite(servo.estimate.P))
+
+
+def _orbit(azimuth_deg: float, elevation_deg: float, distance_mm: float = 2000.0) -> PinholeCamera:
+    az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
+    eye = distance_mm * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    return PinholeCamera.looking_at(eye, np.zeros(3))
+
+
+def test_best_views_keep_the_view_apart_from_three_that_look_alike() -> None:
+    # Three views within 18 degrees of azimuth see the depth between them poorly however many
+    # they are (a drawn rig's run ended 4 mm off the hole's axis with such three); the fourth
+    # view, 70 degrees away, must be among the three kept.
+    cams = {"a": _orbit(-81, 33), "b": _orbit(-66, 17), "c": _orbit(-63, 12), "d": _orbit(2, 20)}
+    servo = FusionServo(ServoConfig(criterion=TIGHT))
+    tool = START.copy()
+    for _ in range(3):
+        move = servo.step(observe(cams, tool, TARGET, None))
+        assert isinstance(move, Move) and move.kind == "test"
+        tool = tool + np.asarray(move.displacement_mm)
+    servo.step(observe(cams, tool, TARGET, None))
+    kept = servo.best_views(cams, 3)
+    assert "d" in kept and len(kept) == 3
+    # ... and the three kept are stated to place the goal better than the three alike.
+    assert servo.fusion_sigma_mm(kept) < 0.7 * servo.fusion_sigma_mm(("a", "b", "c"))
+    assert servo.fusion_sigma_mm(cams) <= servo.fusion_sigma_mm(kept)
+    assert servo.fusion_sigma_mm(("a",)) == np.inf  # one view leaves the move undetermined
+
+
+def test_best_views_offer_only_learnt_views_and_all_where_few() -> None:
+    servo = FusionServo(ServoConfig(criterion=TIGHT))
+    assert servo.best_views(["xz", "yz"], 3) == ()  # nothing learnt before the test moves
+    cams = paper_pinholes()
+    tool = START.copy()
+    for _ in range(4):
+        move = servo.step(observe(cams, tool, TARGET, None))
+        tool = tool + np.asarray(move.displacement_mm)
+    assert servo.best_views(["xz", "yz", "xy", "never-seen"], 3) == ("xy", "xz", "yz")
+    assert len(servo.best_views(cams, 2)) == 2
+
+
+def test_fusion_covariance_is_infinite_where_the_views_leave_xi_undetermined() -> None:
+    F = np.array([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], [[2.0, 0.0, 0.0], [0.0, 3.0, 0.0]]])
+    cov = fusion_covariance_mm2(F, np.ones(2), np.eye(3), np.ones(2, bool))
+    assert np.all(np.isinf(cov))
+    with pytest.raises(ConfigError):
+        best_views(F, np.ones(2), np.eye(3), np.ones(2, bool), 0)
+
+
+def test_fusion_covariance_weighs_each_view_by_its_noise() -> None:
+    rng = np.random.default_rng(3)
+    F = rng.normal(size=(3, 2, 3))
+    var = np.array([0.5, 1.0, 4.0])
+    D = 50.0 * np.eye(3)
+    info = sum(F[j].T @ F[j] / var[j] for j in range(3))
+    expected = D @ np.linalg.inv(info) @ D.T
+    np.testing.assert_allclose(fusion_covariance_mm2(F, var, D, np.ones(3, bool)), expected, rtol=1e-12)
+    # A noisier view costs less to lose: of two alike but for noise, the noisier goes.
+    F4 = np.concatenate([F, F[2:3]])
+    var4 = np.array([0.5, 1.0, 1.0, 9.0])
+    assert best_views(F4, var4, D, np.ones(4, bool), 3).tolist() == [True, True, True, False]

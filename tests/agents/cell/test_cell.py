@@ -288,8 +288,13 @@ def test_blind_unit_refuses_spare_is_kept(tmp_path: Path) -> None:
     kinds = {(e["kind"], e["unit_id"]) for e in out.events}
     assert ("refuse", "unit-cam-blind") in kinds
     assert any(kind == "spare" for kind, _ in kinds), out.events
+    # The spare is auditioned too (contracts.audition): contracted for the test moves, then
+    # released as a spare again, with the figures that chose the two kept.
     accepts = [log["request"] for log in records(rec, "/log/manager/contract")]
-    assert len({a["unit_id"] for a in accepts if a["kind"] == "accept_proposal"}) == 2
+    assert len({a["unit_id"] for a in accepts if a["kind"] == "accept_proposal"}) == 3
+    released = [e for e in out.events if e["kind"] == "spare" and "audition over" in e["detail"]]
+    assert len(released) == 1 and "mm" in released[0]["detail"], out.events
+    assert released[0]["unit_id"] not in tel[-1]["contractors"]
     assert_recording_sound(rec)
 
 

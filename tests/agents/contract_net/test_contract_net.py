@@ -245,6 +245,37 @@ def test_unit_lost_cancels_then_spare_is_awarded_directly() -> None:
     assert net.book.contractors == ("u0", "u2")
 
 
+def test_an_audition_contracts_the_spares_and_a_release_makes_a_spare_again() -> None:
+    # Two places, four units: u2 and u1 win, u0 is kept as a spare (u3 cannot see the target).
+    net = Net(book(2), {s.unit_id: s for s in four_units()})
+    net.tender()
+    step = net.deliver(net.apply(net.book.audition(10 * MS)))
+    (accept,) = sent(step, AcceptProposal)
+    assert (accept.unit_id, accept.conversation_id) == ("u0", "mgr.r1")
+    assert net.book.contractors == ("u0", "u1", "u2") and not net.book.needs_tender()
+    assert net.units["u0"].contract is not None
+    # The audition over, the manager keeps u0 and u2: u1 is released, told so by a Cancel, and
+    # becomes the spare that fills the next open place without a new round.
+    released = net.deliver(net.apply(net.book.release("u1", "audition over", 20 * MS)))
+    (cancel,) = sent(released, Cancel)
+    assert (cancel.unit_id, cancel.reason) == ("u1", "audition over")
+    assert kinds(released) == [EventKind.SPARE] and net.units["u1"].contract is None
+    assert net.book.contractors == ("u0", "u2") and not net.book.needs_tender()
+    assert {b.unit_id for b in net.book.spares} == {"u0", "u1"}
+    assert net.book.award_spares(21 * MS).messages == ()  # no open place
+    net.apply(net.book.on_unit_lost("u2", 30 * MS))
+    step = net.deliver(net.apply(net.book.award_spares(31 * MS)))
+    (accept,) = sent(step, AcceptProposal)
+    assert accept.unit_id == "u1" and net.book.contractors == ("u0", "u1")
+    assert net.book.release("u9", "not held", 32 * MS).messages == ()
+
+
+def test_an_audition_without_spares_awards_nothing() -> None:
+    net = Net(book(3), {s.unit_id: s for s in four_units()})
+    net.tender()
+    assert net.book.spares == () and net.book.audition(10 * MS).messages == ()
+
+
 def test_lost_spare_is_not_awarded_and_a_lost_units_reply_is_late() -> None:
     net = Net(book(1), {s.unit_id: s for s in four_units()})
     net.tender()
