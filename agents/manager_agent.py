@@ -577,22 +577,27 @@ class ManagerAgent:
     def _audition(self) -> None:
         """Before the servo's first step, contract the spares too (contracts.audition): every view
         learns its projections from the test moves, and the best of them are kept after them."""
-        if self.terms.audition and not self.servo.cameras and not self.auditioning and self.book.spares:
+        # Not where the target is named in one view: the spares were not shown it (`_find_target`).
+        if (self.terms.audition and self.hint is None and not self.servo.cameras
+                and not self.auditioning and self.book.spares):
             self.first_awarded = tuple(sorted(camera for _, camera in self._active().values()))
             self.auditioning = True
             self.apply(self.book.audition(steady_ns()))
 
-    def _end_audition(self) -> None:
-        """The test moves are made: keep the max_contractors views whose fusion places the goal
-        best (the servo's `best_views`) and release the others to spares, saying by how much."""
+    def _end_audition(self, observations: dict[str, Observation]) -> dict[str, Observation]:
+        """Where `observations` complete the test moves: keep the max_contractors views whose
+        fusion places the goal best (the servo's `best_views`, on a `trial` of the step), release
+        the others to spares, saying by how much, and return the kept views' observations, the
+        only ones fused: a view released is not judged by the innovation test."""
+        trial = self.servo.trial(observations, executed_mm=self.executed)
+        if trial is None or trial.phase == "test":
+            return observations
         self.auditioning = False
         cameras = {camera: unit for unit, (_, camera) in self._active().items()}
-        if len(cameras) <= self.terms.max_contractors:
-            return
-        keep = self.servo.best_views(cameras, self.terms.max_contractors)
-        if not keep:
-            return
-        sigma = self.servo.fusion_sigma_mm
+        keep = trial.best_views(observations, self.terms.max_contractors)
+        if len(cameras) <= self.terms.max_contractors or not keep:
+            return observations
+        sigma = trial.fusion_sigma_mm
         why = f"audition over: {', '.join(keep)} place the goal best ({sigma(keep):.2f} mm"
         if keep != self.first_awarded:
             why += f", against {sigma(self.first_awarded):.2f} mm with {', '.join(self.first_awarded)}"
@@ -600,6 +605,7 @@ class ManagerAgent:
         for camera, unit in sorted(cameras.items()):
             if camera not in keep:
                 self.apply(self.book.release(unit, why, steady_ns()))
+        return {camera: o for camera, o in observations.items() if camera in keep}
 
     def _drop_misfits(self) -> None:
         for unit, (_, camera) in self._active().items():
@@ -785,10 +791,10 @@ class ManagerAgent:
                         return self._end(False, TaskCode.ROBOT_FAILED, error)
                 continue  # failures are counted; measure again (frames newer than the last move)
             stalled_since = None
+            if self.auditioning:
+                observations = self._end_audition(observations)
             command = self._fuse(observations)
             self._drop_misfits()
-            if self.auditioning and self.servo.phase != "test":
-                self._end_audition()
             if isinstance(command, Done):
                 self._telemetry(None)
                 if not command.converged:

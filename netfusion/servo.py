@@ -18,6 +18,7 @@ model of the test moves, as in the paper.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
@@ -303,6 +304,17 @@ class FusionServo:
         kept = best_views(self._views.fit.projections, self._views.noise.variance_px2, self._D,
                           usable, keep)
         return tuple(sorted(cam for cam, k in zip(self._ids, kept, strict=True) if k))
+
+    def trial(self, observations: Mapping[str, Observation], *,
+              executed_mm: Vec3 | None = None) -> FusionServo | None:
+        """A copy of this servo stepped with `observations` (None where the step refuses them);
+        this servo is left as it was: what it would learn from them, to decide which to feed it."""
+        trial = copy.deepcopy(self)
+        try:
+            trial.step(observations, executed_mm=executed_mm)
+        except ObservationError:
+            return None
+        return trial
 
     def fusion_sigma_mm(self, cameras: Iterable[str]) -> float:
         """The 3D 1-sigma (mm, root of the trace) of the move eq. 7 solves from one image of each

@@ -256,3 +256,20 @@ def test_fusion_covariance_weighs_each_view_by_its_noise() -> None:
     F4 = np.concatenate([F, F[2:3]])
     var4 = np.array([0.5, 1.0, 1.0, 9.0])
     assert best_views(F4, var4, D, np.ones(4, bool), 3).tolist() == [True, True, True, False]
+
+
+def test_a_trial_step_leaves_the_servo_as_it_was() -> None:
+    cams = paper_pinholes()
+    servo, twin = FusionServo(ServoConfig(criterion=TIGHT)), FusionServo(ServoConfig(criterion=TIGHT))
+    tool = START.copy()
+    for _ in range(5):
+        obs = observe(cams, tool, TARGET, None)
+        trial = servo.trial(obs)
+        command, same = servo.step(obs), twin.step(obs)
+        assert trial is not None and trial.phase == servo.phase
+        assert command == same
+        np.testing.assert_equal(trial.estimate_mm, servo.estimate_mm)  # nan alike before a fusion
+        tool = tool + np.asarray(command.displacement_mm)
+    bad = {"xz": Observation(tool_px=(float("nan"), 0.0), target_px=(0.0, 0.0))}
+    assert servo.trial(bad) is None
+    assert servo.step(observe(cams, tool, TARGET, None)) == twin.step(observe(cams, tool, TARGET, None))
