@@ -200,6 +200,9 @@ def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.
               f"cameras over {args.cameras})")
     for c in out.contractors:
         print(f"  from iteration {c['iteration']}: contractors {', '.join(c['ids']) or 'none'}")
+    for e in out.events:  # why a contract ended: what changed the contractors above
+        if " ended: " in e.get("detail", ""):
+            print(f"    {e.get('unit_id')} at iteration {e.get('iteration')}: {e['detail']}")
     for e in out.events:
         if e["kind"] == "takeover" and e.get("elapsed_ms") is not None:
             print(f"  taken over by the standby: {e['detail']} in {e['elapsed_ms']:.0f} ms")

@@ -298,6 +298,20 @@ def test_blind_unit_refuses_spare_is_kept(tmp_path: Path) -> None:
     assert_recording_sound(rec)
 
 
+def test_up_says_why_a_contract_ended(tmp_path: Path) -> None:
+    """`netfusion up` prints, under the contractors, why each contract ended: here the spare's
+    audition, released with the figures that chose the two kept."""
+    command = netfusion_command(
+        ["up", str(SCENARIOS / "four_one_blind.yaml"), "--run-dir", str(tmp_path / "run"),
+         "--quiet", "--no-record", "--port", str(free_tcp_port()), "--root", f"nf-{uuid.uuid4().hex[:8]}"]
+    )
+    done = subprocess.run(command, capture_output=True, text=True, timeout=180)
+    assert done.returncode == 0, done.stdout + done.stderr
+    ended = [line for line in done.stdout.splitlines() if " ended: audition over: " in line]
+    assert len(ended) == 1, done.stdout
+    assert ended[0].lstrip().startswith("unit-cam-") and " mm" in ended[0], ended[0]
+
+
 def test_run_folder_alone_repeats_the_run(up_runs: list[dict], tmp_path: Path) -> None:
     """A run folder holds everything to repeat the run: scenario, logs and a checkable file."""
     run = Path(up_runs[0]["run_dir"])
