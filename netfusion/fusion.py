@@ -98,17 +98,16 @@ def best_views(F: np.ndarray, variance_px2: np.ndarray, D: np.ndarray, usable: n
     `fusion_covariance_mm2`, the mean squared 3D error one image of each gives. Views that look
     along nearly the same direction leave the depth between them poorly known, however many
     they are; one more apart does not. By backward elimination, the view whose loss costs least
-    going first (exact where one view goes; of views that cost alike the later goes). All usable views where
-    `keep` is not below their number."""
-    kept = np.asarray(usable, dtype=bool).copy()
+    going first (exact where one view goes; of views that cost alike, the later goes). All the
+    usable views where they are `keep` or fewer."""
     if keep < 1:
         raise ConfigError(f"keep must be at least 1, got {keep}")
+    kept = np.asarray(usable, dtype=bool).copy()
     while kept.sum() > keep:
-        costs = []
+        cost = {}
         for j in np.flatnonzero(kept):
-            trial = kept.copy()
-            trial[j] = False
-            costs.append((float(np.trace(fusion_covariance_mm2(F, variance_px2, D, trial))), -j))
-        _, worst = min(costs)
-        kept[-worst] = False
+            without = kept.copy()
+            without[j] = False
+            cost[int(j)] = float(np.trace(fusion_covariance_mm2(F, variance_px2, D, without)))
+        kept[min(cost, key=lambda j: (cost[j], -j))] = False
     return kept
