@@ -589,13 +589,16 @@ class ManagerAgent:
         fusion places the goal best (the servo's `best_views`, on a `trial` of the step), release
         the others to spares, saying by how much, and return the kept views' observations, the
         only ones fused: a view released is not judged by the innovation test."""
+        cameras = {camera: unit for unit, (_, camera) in self._active().items()}
+        if len(cameras) <= self.terms.max_contractors:  # a unit lost meanwhile: none to release
+            self.auditioning = False
+            return observations
         trial = self.servo.trial(observations, executed_mm=self.executed)
         if trial is None or trial.phase == "test":
             return observations
         self.auditioning = False
-        cameras = {camera: unit for unit, (_, camera) in self._active().items()}
         keep = trial.best_views(observations, self.terms.max_contractors)
-        if len(cameras) <= self.terms.max_contractors or not keep:
+        if not keep:
             return observations
         sigma = trial.fusion_sigma_mm
         why = f"audition over: {', '.join(keep)} place the goal best ({sigma(keep):.2f} mm"

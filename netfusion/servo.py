@@ -298,11 +298,8 @@ class FusionServo:
         the least stated 3D error of eq. 7 from their learnt projections and noise), sorted;
         cameras without learnt projections, or declared faulty, are never among them. Ask after
         the test moves: before, no projection is learnt."""
-        usable = self._usable_of(cameras)
-        if not usable.any():
-            return ()
         kept = best_views(self._views.fit.projections, self._views.noise.variance_px2, self._D,
-                          usable, keep)
+                          self._usable_of(cameras), keep)
         return tuple(sorted(cam for cam, k in zip(self._ids, kept, strict=True) if k))
 
     def trial(self, observations: Mapping[str, Observation], *,
@@ -326,8 +323,7 @@ class FusionServo:
 
     def _usable_of(self, cameras: Iterable[str]) -> np.ndarray:
         wanted = set(cameras)
-        offered = np.array([cam in wanted for cam in self._ids], dtype=bool)
-        return self._views.usable(offered) if self._ids else offered
+        return self._views.usable(np.array([cam in wanted for cam in self._ids], dtype=bool))
 
     @property
     def estimate(self) -> FilterState | None:
