@@ -11,7 +11,7 @@ from protocol.base import (
     Vec3,
     build,
 )
-from protocol.codec import MAX_JSON_BYTES, decode, decode_as, encode, payload_as_json
+from protocol.codec import MAX_JSON_BYTES, decode, decode_as, encode, encode_query_log, payload_as_json
 from protocol.contract_net import (
     AcceptProposal,
     Agree,
@@ -178,6 +178,7 @@ __all__ = [
     "describe_params",
     "encode",
     "encode_image_frame",
+    "encode_query_log",
     "fault_params",
     "kind_of",
     "model_for_key",

@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from functools import reduce
 from operator import or_
-from typing import Annotated, Any, cast
+from typing import TYPE_CHECKING, Annotated, Any, NamedTuple, cast
 
 from pydantic import Field, JsonValue, TypeAdapter, ValidationError
 
-from protocol.base import M, Message, ProtocolError, reason_from
+from protocol.base import MAX_KEY_CHARS, M, Message, ProtocolError, clip_text, reason_from
 from protocol.registry import MESSAGE_TYPES
+
+if TYPE_CHECKING:
+    from protocol.telemetry import QueryLog
 
 MAX_JSON_BYTES = 1 << 20
 """Largest JSON message accepted either way; frames travel in the binary image codec."""
@@ -114,3 +118,43 @@ def payload_as_json(payload: bytes | bytearray | memoryview) -> JsonValue:
         except (ValueError, RecursionError):
             pass
     return text if len(text) <= LOGGED_TEXT_LIMIT else f"{text[:LOGGED_TEXT_LIMIT]}... <{len(data)} bytes>"
+
+
+class RawReply(NamedTuple):
+    """One reply to a query as it came: the replying key, whether it was an ok reply, its
+    payload, and whether that payload decoded as a message (so is JSON as a message must be)."""
+
+    key: str
+    ok: bool
+    payload: bytes
+    decoded: bool
+
+
+_NON_FINITE = (b"NaN", b"Infinity")
+
+
+def _logged_json(payload: bytes, valid: bool) -> bytes:
+    """The JSON a QueryLog keeps of a payload: the payload itself where it is known to be JSON
+    with finite numbers only (a message that decoded, and small enough), else the JSON of
+    `payload_as_json`. Same value either way; the first skips parsing it once more."""
+    if valid and len(payload) <= LOGGED_JSON_BYTES and not any(t in payload for t in _NON_FINITE):
+        return payload
+    return json.dumps(payload_as_json(payload), separators=(",", ":"), ensure_ascii=False).encode()
+
+
+def encode_query_log(log: QueryLog, request: bytes, replies: Sequence[RawReply]) -> bytes:
+    """`encode` of `log` with its `request` (a payload this process encoded) and `replies` put in
+    as the JSON they travelled as, instead of as values rebuilt and validated again: a manager
+    logs every reply it gets, and doing that through the values cost it more than the replies'
+    own decoding (the same message as `encode` of a QueryLog with `payload_as_json` of each)."""
+    head = log.model_dump_json(exclude={"request", "replies"}).encode()
+    parts = [head[:-1], b',"request":', _logged_json(request, True), b',"replies":[']
+    for i, r in enumerate(replies):
+        key = json.dumps(clip_text(r.key, MAX_KEY_CHARS), ensure_ascii=False).encode()
+        parts += [b"," if i else b"", b'{"key":', key, b',"ok":', b"true" if r.ok else b"false",
+                  b',"payload":', _logged_json(r.payload, r.decoded), b"}"]
+    parts.append(b"]}")
+    payload = b"".join(parts)
+    if len(payload) > MAX_JSON_BYTES:
+        raise ProtocolError(f"query_log message is {len(payload)} bytes (limit {MAX_JSON_BYTES})")
+    return payload

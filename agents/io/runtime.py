@@ -13,8 +13,8 @@ from typing import Any, TypeVar
 import zenoh
 
 from agents.io.clock import steady_ns
-from protocol import Keys, Message, ProtocolError, QueryLog, QueryReply, Stamper
-from protocol.codec import decode, encode, payload_as_json
+from protocol import Keys, Message, ProtocolError, QueryLog, Stamper
+from protocol.codec import RawReply, decode, encode, encode_query_log
 from protocol.key_rules import RateGate, refusal, size_refusal
 
 M = TypeVar("M", bound=Message)
@@ -205,25 +205,24 @@ class AgentIO:
         answers: list[list[tuple[str, Any, int]]] = []
         for key, payload, handler in pending:
             got: list[tuple[str, Any, int]] = []
-            log: list[QueryReply] = []
+            log: list[RawReply] = []
             for reply in handler:
                 arrived = steady_ns()
                 sample = reply.ok if reply.ok is not None else reply.err
                 raw = sample.payload.to_bytes()
                 where = str(reply.ok.key_expr) if reply.ok is not None else key
-                log.append(QueryReply(key=where, ok=reply.ok is not None, payload=payload_as_json(raw)))
-                if reply.ok is not None and (msg := self.decode(raw, replies, where, reply=True)) is not None:
+                msg = self.decode(raw, replies, where, reply=True) if reply.ok is not None else None
+                log.append(RawReply(where, reply.ok is not None, raw, msg is not None))
+                if msg is not None:
                     got.append((where, msg, arrived))
             self._log_query(key, payload, log, (time.perf_counter() - t0) * 1e3, topic)
             answers.append(got)
         return answers
 
-    def _log_query(self, key: str, payload: bytes, replies: list[QueryReply], ms: float, topic: str) -> None:
+    def _log_query(self, key: str, payload: bytes, replies: list[RawReply], ms: float, topic: str) -> None:
         try:
-            msg = self.make(
-                QueryLog, key=key, request=payload_as_json(payload), replies=tuple(replies), elapsed_ms=ms
-            )
-            self.session.put(self.keys.log(self.id, topic), encode(msg))
+            head = self.make(QueryLog, key=key, request=None, replies=(), elapsed_ms=ms)
+            self.session.put(self.keys.log(self.id, topic), encode_query_log(head, payload, replies))
         except ProtocolError as e:
             self.log.warning("could not log query on %s: %s", key, e.reason)
 

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 import protocol as p
 from protocol.base import MAX_KEY_CHARS, MAX_LABEL_CHARS, MAX_REASON_CHARS, clip_text
-from protocol.codec import LOGGED_JSON_BYTES, LOGGED_TEXT_LIMIT
+from protocol.codec import LOGGED_JSON_BYTES, LOGGED_TEXT_LIMIT, RawReply
 from protocol.faults import MAX_FAULT_PARAMS
 from protocol.telemetry import MAX_RESULT_EVENTS, MAX_TELEMETRY_EVENTS
 
@@ -653,3 +653,35 @@ def test_query_logs_keep_big_payloads_as_a_start_and_a_size() -> None:
     logged = p.payload_as_json(big)
     assert isinstance(logged, str) and logged.endswith(f"<{len(big)} bytes>")
     assert len(logged) < LOGGED_TEXT_LIMIT + 20
+
+
+def _query_log_by_values(request: bytes, replies: list[RawReply]) -> p.QueryLog:
+    """The QueryLog as built from each payload's value (`payload_as_json`), validated whole."""
+    return sample(p.QueryLog, request=p.payload_as_json(request), replies=tuple(
+        p.QueryReply(key=r.key, ok=r.ok, payload=p.payload_as_json(r.payload)) for r in replies))
+
+
+def test_a_query_log_encoded_from_the_raw_replies_is_the_one_built_from_their_values() -> None:
+    request = p.encode(sample(p.MeasureRequest))
+    big = p.encode(sample(p.QueryLog, request="r" * LOGGED_JSON_BYTES))
+    replies = [
+        RawReply("nf/sensor/cam-1/measure", True, p.encode(sample(p.Refuse)), True),
+        RawReply("nf/sensor/cam-2/measure", False, b"rejected: not JSON", False),
+        RawReply("nf/sensor/cam-3/measure", True, b"\xff\x00", False),
+        RawReply("nf/sensor/cam-4/measure", True, b'{"kind":"refuse","x":NaN}', True),  # never spliced
+        RawReply("nf/sensor/cam-5/measure", True, big, True),  # too big to keep whole
+        RawReply("k" * (MAX_KEY_CHARS + 5), True, b'{"a":[1,2.5e-7,"\\u00e9"]}', True),
+    ]
+    encoded = p.encode_query_log(sample(p.QueryLog, request=None, replies=()), request, replies)
+    assert p.decode(encoded) == _query_log_by_values(request, replies)
+    assert p.decode(p.encode_query_log(sample(p.QueryLog), request, [])).replies == ()
+
+
+@relaxed
+@given(st.lists(st.tuples(st.text(max_size=40), st.booleans(), st.binary(max_size=64)), max_size=4))
+def test_any_replies_that_did_not_decode_are_logged_as_their_values(
+        got: list[tuple[str, bool, bytes]]) -> None:
+    replies = [RawReply(key, ok, payload, False) for key, ok, payload in got]
+    request = p.encode(sample(p.MeasureRequest))
+    encoded = p.encode_query_log(sample(p.QueryLog, request=None, replies=()), request, replies)
+    assert p.decode(encoded) == _query_log_by_values(request, replies)
