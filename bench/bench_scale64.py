@@ -5,17 +5,21 @@ Cameras are generated on a ring around the scene. Units start in batches (the ma
 two cores), each batch waited for by its liveliness tokens before the next one starts.
 
     python bench/bench_scale64.py [--cameras 64] [--contractors 8] [--batch 8]
-        [--fusion central|decentralised]
+        [--fusion central|decentralised] [--tasks 1]
 
 The manager's CPU time per iteration (user + system, from the kernel's accounting, between its
 first and last telemetry of the servo phases) says whether its work grows with the units fused:
-with `--contractors` equal to `--cameras` every unit is fused.
+with `--contractors` equal to `--cameras` every unit is fused. With 64 views a task takes
+5-7 iterations, too few for the figure to settle: `--tasks N` runs N tasks in turn on the same
+cell (the robot reset to its start before each, as an experiment's shared cell does) and sums
+their servo phases.
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import json
 import math
 import statistics
 import tempfile
@@ -68,8 +72,10 @@ class Listener:
         self.query_ms: dict[str, list[float]] = {}
         self.telemetry: list[Telemetry] = []
         self.manager_pid: int | None = None
-        self.manager_cpu: list[float] = []  # the manager's CPU time at each telemetry heard
-        self.result: TaskResult | None = None
+        self.manager_cpu: list[tuple[float, float]] = []  # its CPU time at each telemetry heard,
+        # all threads and the main thread alone
+        self.results: list[TaskResult] = []
+        self.tasks = 1
         self.done = threading.Event()
         self.lock = threading.Lock()
 
@@ -89,10 +95,12 @@ class Listener:
         with self.lock:
             if isinstance(msg, Telemetry):
                 self.telemetry.append(msg)
-                self.manager_cpu.append(cpu_s(self.manager_pid))
+                self.manager_cpu.append((cpu_s(self.manager_pid),
+                                         cpu_s(self.manager_pid, main_only=True)))
             else:
-                self.result = msg
-                self.done.set()
+                self.results.append(msg)
+                if len(self.results) >= self.tasks:
+                    self.done.set()
 
 
 def wait_for_keys(listener: Listener, keys: set[str], timeout_s: float) -> float:
@@ -130,12 +138,21 @@ def main() -> int:
     parser.add_argument("--batch", type=int, default=8, help="units started at once")
     parser.add_argument("--gets", type=int, default=200, help="raw get round trips to time")
     parser.add_argument("--fusion", choices=("central", "decentralised"), default="central")
+    parser.add_argument("--tasks", type=int, default=1, help="tasks run in turn on the cell")
     args = parser.parse_args()
+    if args.tasks < 1:
+        parser.error("--tasks must be at least 1")
     sc = ring_scenario(args.cameras, args.contractors, args.fusion)
     with tempfile.TemporaryDirectory(prefix="scale64-") as tmp:
         run = Path(tmp)
         path = str(write_scenario(sc, run))
         listener = Listener()
+        listener.tasks = args.tasks
+        manager_argv = ["manager", "--scenario", path]
+        if args.tasks > 1:
+            task_file = run / "tasks.json"
+            task_file.write_text(json.dumps([{"task_id": f"task{i:02d}"} for i in range(args.tasks)]))
+            manager_argv += ["--tasks", str(task_file)]
         with Cell({}, log_dir=run / "logs") as cell, open_session(cell.net) as s:
             k = cell.net.keys
             assert wait_connected(s, 10.0)
@@ -157,7 +174,7 @@ def main() -> int:
             idle_get = raw_get_ms(s, k.sensor_describe(f"unit-{sc.cameras[0].id}"), args.gets)
             idle_rss = {n: rss_mb(cell.process(n).pid) for n in cell.names}
             t_task = time.monotonic()
-            manager = cell.start("manager", ["manager", "--scenario", path])
+            manager = cell.start("manager", manager_argv)
             listener.manager_pid = manager.pid
             busy_get: list[float] = []
             peak_rss: dict[str, float] = {}
@@ -170,34 +187,45 @@ def main() -> int:
             while not listener.done.wait(0.5):
                 busy_get += raw_get_ms(s, k.sensor_describe(f"unit-{sc.cameras[-1].id}"), 5)
                 sample_rss()
-                if time.monotonic() - t_task > sc.contracts.task_deadline_s + 30.0:
+                if time.monotonic() - t_task > args.tasks * sc.contracts.task_deadline_s + 30.0:
                     break
             task_s = time.monotonic() - t_task
             sample_rss()  # once more at the end: a task shorter than the period is sampled too
             for sub in subs:
                 sub.undeclare()
         with listener.lock:
-            tel, result, queries = list(listener.telemetry), listener.result, listener.query_ms
+            tel, results, queries = list(listener.telemetry), list(listener.results), listener.query_ms
             cpu = list(listener.manager_cpu)
-    stamps = [t.stamp_ns for t in tel if t.phase != "staffing"]
-    iteration_ms = [(b - a) / 1e6 for a, b in itertools.pairwise(stamps)]
-    servo_cpu = [c for t, c in zip(tel, cpu, strict=True) if t.phase != "staffing"]
-    cpu_ms = (1e3 * (servo_cpu[-1] - servo_cpu[0]) / (len(servo_cpu) - 1)
-              if len(servo_cpu) > 1 else float("nan"))
+    # Each task's servo phases alone (its staffing and the reset before it are not iterations).
+    iteration_ms: list[float] = []
+    servo_cpu_s, main_cpu_s, iterations = 0.0, 0.0, 0
+    for task in dict.fromkeys(t.task_id for t in tel):
+        phase = [(t.stamp_ns, c) for t, c in zip(tel, cpu, strict=True)
+                 if t.task_id == task and t.phase != "staffing"]
+        iteration_ms += [(b[0] - a[0]) / 1e6 for a, b in itertools.pairwise(phase)]
+        if len(phase) > 1:
+            servo_cpu_s += phase[-1][1][0] - phase[0][1][0]
+            main_cpu_s += phase[-1][1][1] - phase[0][1][1]
+            iterations += len(phase) - 1
+    cpu_ms = 1e3 * servo_cpu_s / iterations if iterations else float("nan")
+    main_ms = 1e3 * main_cpu_s / iterations if iterations else float("nan")
+    succeeded = sum(r.success for r in results)
     units = [n for n in peak_rss if n.startswith("sensor-")]
     print(f"{len(sc.cameras)} sensor units, max_contractors {args.contractors}, "
           f"started in batches of {args.batch} in {startup_s:.1f} s")
-    print(f"task: {'success' if result and result.success else 'FAILED'} "
-          f"({result.reason if result else 'no result'}), {result.iterations if result else 0} "
-          f"iterations, {task_s:.2f} s from manager start")
+    for r in results:
+        print(f"task {r.task_id}: {'success' if r.success else 'FAILED'} ({r.reason}), "
+              f"{r.iterations} iterations")
+    print(f"{succeeded} of {args.tasks} tasks succeeded ({len(results)} ended), {task_s:.2f} s from "
+          f"manager start")
     print("times (ms)")
     print(f"  raw get round trip, idle cell    {summary(idle_get)}")
     print(f"  raw get round trip, during task  {summary(busy_get)}")
     for topic in sorted(queries):
         print(f"  manager {topic:<8} exchange       {summary(queries[topic])}")
     print(f"  iteration (telemetry to telemetry) {summary(iteration_ms)}")
-    print(f"  manager CPU per iteration ({args.fusion} fusion, {len(servo_cpu) - 1} iterations): "
-          f"{cpu_ms:.2f} ms")
+    print(f"  manager CPU per iteration ({args.fusion} fusion, {iterations} iterations): "
+          f"{cpu_ms:.2f} ms (its main thread {main_ms:.2f} ms)")
     print("memory, RSS (MiB): idle -> peak during the task")
     for name in ("router", "sim", "manager"):
         print(f"  {name:<8} {idle_rss.get(name, float('nan')):7.1f} -> {peak_rss.get(name, 0):7.1f}")
@@ -205,7 +233,7 @@ def main() -> int:
     print(f"  sensor unit: median {statistics.median(unit_rss):.1f}, max {max(unit_rss):.1f}, "
           f"all {len(units)} together {sum(unit_rss):.0f}")
     print(f"  whole cell: {sum(peak_rss.values()):.0f} MiB")
-    return 0 if result is not None and result.success else 1
+    return 0 if succeeded == args.tasks else 1
 
 
 if __name__ == "__main__":

@@ -7,13 +7,14 @@ from __future__ import annotations
 import os
 
 
-def cpu_ns(pid: int | None) -> int | None:
-    """Nanoseconds on a CPU of process `pid` so far, summed over its threads; None where it is
-    gone or the system has no /proc (a thread that ends meanwhile is skipped)."""
+def cpu_ns(pid: int | None, *, main_only: bool = False) -> int | None:
+    """Nanoseconds on a CPU of process `pid` so far, summed over its threads (`main_only`: its
+    main thread's alone, where a Python agent does its own work and Zenoh's threads do not);
+    None where it is gone or the system has no /proc (a thread that ends meanwhile is skipped)."""
     if pid is None:
         return None
     try:
-        tids = os.listdir(f"/proc/{pid}/task")
+        tids = [str(pid)] if main_only else os.listdir(f"/proc/{pid}/task")
     except OSError:
         return None
     total = 0
@@ -26,7 +27,7 @@ def cpu_ns(pid: int | None) -> int | None:
     return total
 
 
-def cpu_s(pid: int | None) -> float:
+def cpu_s(pid: int | None, *, main_only: bool = False) -> float:
     """`cpu_ns` in seconds; NaN where it cannot be read."""
-    ns = cpu_ns(pid)
+    ns = cpu_ns(pid, main_only=main_only)
     return float("nan") if ns is None else ns / 1e9

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from functools import lru_cache
 
 from protocol.base import ID_PATTERN, ProtocolError
 
@@ -47,6 +48,15 @@ def _is_slot(chunk: str) -> bool:
     return chunk.startswith("{") and chunk.endswith("}")
 
 
+@lru_cache(maxsize=4096)
+def _filled(root: str, name: str, ids: tuple[tuple[str, str], ...]) -> str:
+    """Layout entry `name` under `root` with its slots filled by `ids`, each id checked. Kept:
+    a manager builds the same few keys for every unit on every round."""
+    given = dict(ids)
+    chunks = [check_id(given[c[1:-1]], c[1:-1]) if _is_slot(c) else c for c in LAYOUT[name].split("/")]
+    return "/".join([root, *chunks])
+
+
 @dataclass(frozen=True)
 class Keys:
     """Key expressions of one cell; every id is checked so no key carries a stray wildcard."""
@@ -58,10 +68,10 @@ class Keys:
             check_id(chunk, "root chunk")
 
     def _fill(self, name: str, **ids: str) -> str:
-        chunks = [
-            check_id(ids[c[1:-1]], c[1:-1]) if _is_slot(c) else c for c in LAYOUT[name].split("/")
-        ]
-        return "/".join([self.root, *chunks])
+        for what, value in ids.items():
+            if not isinstance(value, str):
+                check_id(value, what)  # refused as any bad id is, not as an unhashable key
+        return _filled(self.root, name, tuple(ids.items()))
 
     def pattern(self, name: str) -> str:
         """The layout entry `name` with every id slot replaced by the '*' wildcard."""
