@@ -89,6 +89,7 @@ NOT_RUN: dict[str, str] = {
     "python -m pytest -q": "the whole test suite, of which this test is a part (CI runs it)",
     "python -m pytest -q -m 'not cell'": "the suite without its cells, this module's quick tests "
                                          "among them (CI runs it)",
+    "python -m pytest -q tests/core": "the pure core's tests, a part of the suite (CI runs them)",
     "netfusion router": "names the verb; its default endpoint tcp/127.0.0.1:7447 may be another "
                         "cell's, so it is run as `netfusion router --listen tcp/0.0.0.0:PORT --insecure`",
     "netfusion montecarlo": "the paper's full tables, 1000 runs per configuration for both "
