@@ -56,6 +56,7 @@ class AgentIO:
         self._lock = threading.Lock()
         self._declared: list[Any] = []
         self._unsent_kinds: set[str] = set()
+        self._log_publishers: dict[str, Any] = {}
 
     # --- outgoing ---------------------------------------------------------------------------
     def make(self, cls: type[M], **fields: Any) -> M:
@@ -203,6 +204,7 @@ class AgentIO:
             )
             pending.append((key, payload, handler))
         answers: list[list[tuple[str, Any, int]]] = []
+        logs: list[bytes] = []
         for key, payload, handler in pending:
             got: list[tuple[str, Any, int]] = []
             log: list[RawReply] = []
@@ -215,16 +217,35 @@ class AgentIO:
                 log.append(RawReply(where, reply.ok is not None, raw, msg is not None))
                 if msg is not None:
                     got.append((where, msg, arrived))
-            self._log_query(key, payload, log, (time.perf_counter() - t0) * 1e3, topic)
+            if (entry := self._query_log(key, payload, log, (time.perf_counter() - t0) * 1e3)) is not None:
+                logs.append(entry)
             answers.append(got)
+        # Put once every reply is in: a put while the session's threads take in the other
+        # replies contends with them for the session (at 64 units it cost the asker 10 times
+        # what a put costs alone).
+        publisher = self._log_publisher(topic)
+        for entry in logs:
+            publisher.put(entry)
         return answers
 
-    def _log_query(self, key: str, payload: bytes, replies: list[RawReply], ms: float, topic: str) -> None:
+    def _query_log(self, key: str, payload: bytes, replies: list[RawReply], ms: float) -> bytes | None:
+        """The QueryLog of one query, stamped now that it has ended; None (logged) if it cannot be."""
         try:
             head = self.make(QueryLog, key=key, request=None, replies=(), elapsed_ms=ms)
-            self.session.put(self.keys.log(self.id, topic), encode_query_log(head, payload, replies))
+            return encode_query_log(head, payload, replies)
         except ProtocolError as e:
             self.log.warning("could not log query on %s: %s", key, e.reason)
+            return None
+
+    def _log_publisher(self, topic: str) -> Any:
+        """The publisher of this agent's query logs on `topic`, declared on first use: a few
+        topics, each logged on every round."""
+        with self._lock:
+            publisher = self._log_publishers.get(topic)
+            if publisher is None:
+                publisher = self.declare(self.session.declare_publisher(self.keys.log(self.id, topic)))
+                self._log_publishers[topic] = publisher
+            return publisher
 
     def close(self) -> None:
         for entity in reversed(self._declared):
