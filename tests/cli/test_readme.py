@@ -123,8 +123,8 @@ NOT_RUN: dict[str, str] = {
         "itself runs on rendered frames in tests/agents/vision/test_target_select.py",
     "python -m tests.agents.cell.test_standby --runs 4 --late": "4 cells in a row with the standby "
         "started late; the suite's one standby cell starts it late",
-    "python bench/bench_scale64.py --fusion central '|' decentralised": "64 unit processes (minutes, "
-        "GBs): a benchmark, not a test",
+    "python bench/bench_scale64.py --cameras N --contractors N --tasks 6 --fusion central '|' decentralised":
+        "64 unit processes (GBs of memory): a benchmark, not a test",
     "netfusion up --standby": "tests/agents/cell/test_standby.py runs run_cell(standby=True), as up "
                               "--standby does, and SIGKILLs the manager mid-task",
     "netfusion manager --standby manager --id manager-b --scenario S": "the standby's own command line: "
