@@ -223,9 +223,13 @@ class AgentIO:
         # Put once every reply is in: a put while the session's threads take in the other
         # replies contends with them for the session (at 64 units it cost the asker 10 times
         # what a put costs alone).
-        publisher = self._log_publisher(topic)
-        for entry in logs:
-            publisher.put(entry)
+        if logs:
+            try:
+                publisher = self._log_publisher(topic)
+                for entry in logs:
+                    publisher.put(entry)
+            except zenoh.ZError as e:  # the round's answers stand; only its record is lost
+                self.log.warning("could not log %d queries on %s: %s", len(logs), topic, e)
         return answers
 
     def _query_log(self, key: str, payload: bytes, replies: list[RawReply], ms: float) -> bytes | None:
