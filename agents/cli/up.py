@@ -198,7 +198,10 @@ def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.
     if out.iteration_s is not None:
         print(f"  {1 / out.iteration_s:.2f} iterations/s ({out.iteration_s * 1000:.0f} ms each, "
               f"cameras over {args.cameras})")
-    for c in out.contractors:
+    # A set replaced within the same iteration (none while the first tender ran) was never served.
+    served = [c for c, after in zip(out.contractors, [*out.contractors[1:], None], strict=True)
+              if after is None or after["iteration"] != c["iteration"]]
+    for c in served:
         print(f"  from iteration {c['iteration']}: contractors {', '.join(c['ids']) or 'none'}")
     for e in out.events:  # why a contract ended: what changed the contractors above
         if " ended: " in e.get("detail", ""):
