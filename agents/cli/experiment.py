@@ -51,7 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "view, resolution, barrel distortion k1, blur and sensor noise drawn too, and kept only "
         "when it sees the target and the tool's working box with a margin. The ranges are the "
         "scenario's random_views ones, else the defaults in sim/rigs.py. Each run's "
-        "scenario.yaml holds its drawn cameras, so 'netfusion up --scenario RUN/scenario.yaml' "
+        "scenario.yaml holds its drawn cameras, so 'netfusion up RUN/scenario.yaml' "
         "repeats it. The manager contracts every view for the test moves and then keeps the "
         "contracts.max_contractors (3) whose fusion places the goal best; random:4 then keeps "
         "a spare (contracts.audition: false keeps the first three awarded)",
@@ -101,7 +101,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="run N cells at once, each on its own port and key root (default 1: one after "
         "another). Runs of one rig are then cut into N consecutive shares, a cell each. A "
-        "rendered cell keeps about one core busy (its sim renders and steps the physics), so N "
+        "rendered cell keeps about 1.3 cores busy (its sim renders and steps the physics, the "
+        "units track), so N "
         "up to the number of cores shortens the experiment; each run's figures are those of a "
         "run on a machine that busy",
     )

@@ -40,6 +40,9 @@ if TYPE_CHECKING:
 
 KINDS = ", ".join(k.value for k in FaultKind)
 ASK_AGAIN_S = 0.1  # pause between asks that no process answered
+ASK_AT_MOST_S = 10.0
+"""The longest one ask waits: a query's timeout must be finite (Zenoh refuses `--wait inf`'s),
+and an ask that times out is asked again until the deadline."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -113,8 +116,9 @@ def ask_fault(session: zenoh.Session, keys: Keys, sender: str, key: str,
     try:
         # A query that no queryable matches ends at once with no answer: the target may still
         # be starting (a cell just up), so ask again until one answers or the deadline passes.
-        while not (answers := io.ask(key, msg, FaultAck, timeout_s=max(deadline - time.monotonic(), 0.05),
-                                     topic="fault")):
+        while not (answers := io.ask(
+                key, msg, FaultAck, timeout_s=min(max(deadline - time.monotonic(), 0.05), ASK_AT_MOST_S),
+                topic="fault")):
             if time.monotonic() >= deadline:
                 break
             time.sleep(ASK_AGAIN_S)

@@ -64,3 +64,24 @@ def test_a_round_of_queries_is_logged_reply_by_reply_as_the_replies_came(
         garbled.undeclare()
         unit.close()
         manager.close()
+
+
+def test_a_fault_asked_with_no_deadline_is_asked_and_answered(
+    net: NetworkConfig, router: str, session: zenoh.Session
+) -> None:
+    """`netfusion inject ... --wait inf`: each ask waits a finite time (a query's timeout must
+    be finite), and the exchange ends as soon as the target answers."""
+    from agents.cli.inject import ask_fault
+    from protocol import CameraFault, FaultAck, FaultCode, FaultLevel
+
+    keys = net.keys
+    sim = AgentIO(session, keys, "sim", "sim")
+    sim.serve(keys.cam_fault("cam-a"), CameraFault, lambda request, msg: sim.reply(
+        request, FaultAck, target="cam-a", fault=msg.fault, level=FaultLevel.IMAGE,
+        code=FaultCode.APPLIED))
+    try:
+        msg = sim.make(CameraFault, camera_id="cam-a", fault="dead")
+        answers = ask_fault(session, keys, "inject", keys.cam_fault("cam-a"), msg, float("inf"))
+        assert [(k, a.code) for k, a in answers] == [(keys.cam_fault("cam-a"), FaultCode.APPLIED)]
+    finally:
+        sim.close()
