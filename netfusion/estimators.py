@@ -127,7 +127,7 @@ class EstimatorConfig(BaseModel):
     """The configuration of an estimator: a subclass fixes `kind` (a Literal with a default),
     which registers it, and builds its estimator."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
     kind: str
     views: ViewsConfig = Field(
         default_factory=ViewsConfig, description="how each view's projections and noise are learnt"

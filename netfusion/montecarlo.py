@@ -28,9 +28,9 @@ DEFECTS: tuple[Defect, ...] = ("same", "constant", "noisy", "noisy-averaged", "d
 class MonteCarloConfig(BaseModel):
     """The simulation set-up of section 3; unreadable values of the paper are marked."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
     runs: int = Field(1000, ge=1, description="runs per configuration (paper: 1000)")
-    seed: int = Field(0, description="seed of the random generator (netfusion)")
+    seed: int = Field(0, ge=0, description="seed of the random generator (netfusion)")
     camera_model: Literal["pinhole", "parallel"] = Field(
         "pinhole", description="how images are made (paper: pinhole; the method assumes parallel)"
     )

@@ -71,7 +71,7 @@ parallel model's."""
 class ServoConfig(BaseModel):
     """Everything the servo needs; defaults follow the paper, with netfusion's estimator."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
     estimator: AnyEstimatorConfig = Field(
         default_factory=NetfusionFilterConfig, description="the estimator of xi, by its `kind`"
     )

@@ -17,7 +17,7 @@ from netfusion.errors import ConfigError
 class Criterion(BaseModel):
     """Stop when any part fires: d2 (px), d3 (mm), or the filter's own estimate (mm)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
     d2_px: float | None = Field(None, gt=0, description="tool moved less than this in every image")
     d3_mm: float | None = Field(None, gt=0, description="last three moves each shorter than this")
     estimate_mm: float | None = Field(

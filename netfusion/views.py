@@ -28,7 +28,7 @@ from netfusion.smallmatrix import inv, positive_definite_above
 class ViewsConfig(BaseModel):
     """How each view's projections and noise are learnt."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
     learnt_eigenvalue_moves2: float = Field(
         0.5, gt=0, description="smallest eigenvalue of a view's learnt motion (the sum of c c^T, c "
         "in test-move coefficients) from which its projections count as determined: about one "

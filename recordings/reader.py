@@ -376,9 +376,9 @@ def _is_message_index(view: mmap.mmap | bytes, pos: int, length: int) -> bool:
     return entries % 16 == 0 and length == 6 + entries
 
 
-def recover(src: str | Path, dst: str | Path) -> RecoveryReport:
+def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> RecoveryReport:
     """Rewrite every intact message of `src` (a recording cut short or damaged) into an
-    indexed `dst`.
+    indexed `dst` (an existing `dst` is refused unless `overwrite`).
 
     Reading goes record by record in file order with chunk CRCs checked. A torn or corrupt
     chunk is passed over: reading goes on at the next chunk whose CRC holds, and the report
@@ -395,7 +395,7 @@ def recover(src: str | Path, dst: str | Path) -> RecoveryReport:
             raise RecordingError(f"cannot read {src}: {exc}") from exc
         with view:
             try:
-                out = Path(dst).open("xb")  # noqa: SIM115 -- closed by the with below
+                out = Path(dst).open("wb" if overwrite else "xb")  # noqa: SIM115 -- closed below
             except OSError as exc:
                 raise RecordingError(f"cannot create {dst}: {exc}") from exc
             with out:

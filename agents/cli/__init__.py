@@ -19,6 +19,18 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_RUNTIME, EXIT_INTERRUPTED = 0, 1, 2, 3, 1
 EXIT_UNTAKEN = 4
 """Nothing in the cell answered within the deadline (e.g. a fault no process takes)."""
 
+
+def checked_id(value: str, option: str) -> str:
+    """An id given on the command line (an agent's, a task's), usable as one key chunk; else
+    ConfigError naming the option (exit 2), before any session opens."""
+    from protocol.base import ProtocolError
+    from protocol.keys import check_id
+
+    try:
+        return check_id(value, option)
+    except ProtocolError as e:
+        raise ConfigError(e.reason) from None
+
 # verb -> (module under agents.cli, one-line summary)
 VERBS: dict[str, tuple[str, str]] = {
     "up": ("up", "start a whole cell (router, recorder, sim, sensor units, manager) and run the task"),
@@ -79,8 +91,12 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INTERRUPTED
     except Exception as e:
         # imported here: a verb without a network must not pay for Zenoh
+        from agents.cell.launcher import CellError
         from agents.io.zenoh_session import NoRouterError, OpeningInterruptedError
 
+        if isinstance(e, CellError):  # a process of the cell did not start or come up
+            print(f"netfusion {args.verb}: the cell could not run: {e}", file=sys.stderr)
+            return EXIT_RUNTIME
         if isinstance(e, NoRouterError):
             print(f"netfusion {args.verb}: {e}", file=sys.stderr)
             return EXIT_RUNTIME

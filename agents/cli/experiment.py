@@ -61,7 +61,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=DEFAULT_JITTER_MM,
         metavar="X",
-        help=f"start and target uniform within +-X mm per axis (default {DEFAULT_JITTER_MM:g})",
+        help=f"start uniform within +-X mm per axis, target within +-X mm in x and y (its height "
+        f"is kept; default {DEFAULT_JITTER_MM:g})",
     )
     parser.add_argument(
         "--found-mm",
@@ -74,7 +75,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, metavar="PATH", help="write every run and the summary")
     parser.add_argument("--plot", type=Path, metavar="DIR", help="write end-point and view figures")
     parser.add_argument(
-        "--out", type=Path, metavar="DIR", help="folder of the run folders (default runs/NAME-TIME)"
+        "--out", type=Path, metavar="DIR",
+        help="folder of the run folders (default runs/experiment-NAME-TIME)",
     )
     parser.add_argument(
         "--fault",

@@ -35,9 +35,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from agents.cli import checked_id
     from agents.io.zenoh_session import install_signal_handlers, network_from_args
     from agents.manager_agent import load_tasks, run_manager
 
+    checked_id(args.id, "--id")
+    checked_id(args.task, "--task")
+    if args.standby is not None:
+        checked_id(args.standby, "--standby")
     scenario = load_scenario(args.scenario)
     tasks = None if args.tasks is None else load_tasks(args.tasks)
     stop = install_signal_handlers()

@@ -55,9 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_network_arguments(parser)
 
 
-def _recover(src: Path, dst: Path) -> int:
+def _recover(src: Path, dst: Path, overwrite: bool) -> int:
     try:
-        report = recover(src, dst)
+        report = recover(src, dst, overwrite=overwrite)
     except RecordingError as exc:
         print(f"netfusion record: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -82,7 +82,7 @@ def _recover(src: Path, dst: Path) -> int:
 
 def run(args: argparse.Namespace) -> int:
     if args.recover is not None:
-        return _recover(args.recover, args.out)
+        return _recover(args.recover, args.out, args.overwrite)
     net = network_from_args(args)
     stop = install_signal_handlers()
     try:

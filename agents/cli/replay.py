@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import threading
 from pathlib import Path
@@ -85,6 +86,10 @@ def run(args: argparse.Namespace) -> int:
         return _check(args.file)
     if not args.file.is_file():
         print(f"netfusion replay: no recording at {args.file}", file=sys.stderr)
+        return EXIT_USAGE
+    if not args.as_fast_as_possible and not (math.isfinite(args.speed) and args.speed > 0):
+        # before any wait for a router or a subscriber, and before a live view starts
+        print(f"netfusion replay: --speed must be above 0, got {args.speed}", file=sys.stderr)
         return EXIT_USAGE
     if args.live:
         from agents.live.launch import live_replay

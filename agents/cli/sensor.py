@@ -30,6 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from agents.cli import checked_id
     from agents.io.zenoh_session import install_signal_handlers, network_from_args
     from agents.sensor_agent import run_sensor
     from agents.sources.kinds import SourceKind, source_kind
@@ -44,6 +45,8 @@ def run(args: argparse.Namespace) -> int:
     if args.source is not None and not rendered and source_kind(args.source) is not SourceKind.ZENOH:
         raise ConfigError(f"--source {args.source}: the {scenario.backend} sim's cameras give tracked "
                           "points, not pictures; a picture source needs a rendered scenario")
+    if args.id is not None:
+        checked_id(args.id, "--id")
     stop = install_signal_handlers()
     return run_sensor(
         specs[args.camera],

@@ -14,7 +14,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--scenario", metavar="FILE|NAME", help="scenario file or shipped name (default: default)"
     )
     parser.add_argument("--id", default="sim", help="agent id (default sim)")
-    parser.add_argument("--frame-rate", type=float, default=20.0, help="frames per second per camera")
+    parser.add_argument("--frame-rate", type=float, default=20.0,
+                        help="frames per second per camera of a kinematic scenario (default 20); a "
+                        "rendered one renders at its render.idle_rate_hz while idle")
     parser.add_argument(
         "--http-cameras", type=int, metavar="PORT", nargs="?", const=0,
         help="also serve each rendered view as an HTTP MJPEG stream on 127.0.0.1:PORT "
@@ -25,9 +27,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import math
+
+    from agents.cli import checked_id
     from agents.io.zenoh_session import install_signal_handlers, network_from_args
     from agents.sim_agent import run_sim
+    from netfusion.errors import ConfigError
 
+    checked_id(args.id, "--id")
+    if not (math.isfinite(args.frame_rate) and args.frame_rate > 0):
+        raise ConfigError(f"--frame-rate must be above 0 frames per second, got {args.frame_rate}")
+    if args.http_cameras is not None and not 0 <= args.http_cameras <= 65535:
+        raise ConfigError(f"--http-cameras must be a TCP port from 0 (a free one) to 65535, "
+                          f"got {args.http_cameras}")
     stop = install_signal_handlers()
     return run_sim(
         load_scenario(args.scenario),

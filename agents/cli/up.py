@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
 import sys
 import time
@@ -21,6 +22,7 @@ from typing import TYPE_CHECKING
 
 from agents.cli import EXIT_FAILED, EXIT_OK
 from netfusion.errors import ConfigError
+from protocol.base import ProtocolError
 from sim.rigs import concrete
 from sim.scenario import Scenario, load_scenario, shipped_names
 
@@ -75,8 +77,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the live view's WebSocket port on 127.0.0.1 (default 8765)")
 
 
+def _check(args: argparse.Namespace) -> None:
+    """What would otherwise fail only once the cell is up, or after its task: exit 2 at once."""
+    from agents.cell.launcher import port_in_use
+    from protocol.keys import Keys
+
+    for name in ("port", "live_port"):
+        port = getattr(args, name)
+        if port is not None and not 1 <= port <= 65535:
+            raise ConfigError(f"--{name.replace('_', '-')} must be a TCP port from 1 to 65535, got {port}")
+    if args.port is not None and port_in_use("127.0.0.1", args.port):
+        raise ConfigError(f"--port {args.port}: a process holds it; leave --port out for a free one")
+    if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise ConfigError(f"--timeout must be above 0 seconds, got {args.timeout}")
+    try:
+        Keys(args.root)
+    except ProtocolError as e:
+        raise ConfigError(f"--root {args.root!r}: {e.reason}") from None
+    if args.json is not None:
+        if args.json.is_dir():
+            raise ConfigError(f"--json {args.json} is a folder")
+        if not args.json.parent.is_dir():
+            raise ConfigError(f"--json {args.json}: no folder {args.json.parent}")
+
+
 def run(args: argparse.Namespace) -> int:
-    scenario = load_scenario(args.scenario)
+    _check(args)
+    # A drawn rig first: a target named in one camera is placed in the cameras the cell runs.
+    scenario = concrete(load_scenario(args.scenario))
     if args.target_in:
         from agents.cell.experiment import named_at_truth
         from agents.cli.experiment import with_target_hint

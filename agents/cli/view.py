@@ -60,9 +60,11 @@ def run(args: argparse.Namespace) -> int:
         cameras = tuple(c.id for c in scenario.cameras)
         window_px = scenario.tracking.window_px if scenario.backend == "pybullet" else None
 
+    from agents.cli import checked_id
     from agents.io.zenoh_session import install_signal_handlers, network_from_args, open_session
     from agents.live.server import LiveServer
 
+    checked_id(args.id, "--id")
     net = network_from_args(args)
     stop = install_signal_handlers()
     with open_session(net) as session, LiveServer(

@@ -248,6 +248,11 @@ def test_recover_of_a_complete_file_keeps_everything(tmp_path: Path) -> None:
     assert list(read_records(dst)) == list(read_records(src))
     with pytest.raises(RecordingError, match="other than its source"):
         recover(src, src)
+    with pytest.raises(RecordingError, match="cannot create"):  # what is there is kept
+        recover(src, dst)
+    dst.write_bytes(b"an older file")
+    assert recover(src, dst, overwrite=True).complete  # unless told to replace it
+    assert list(read_records(dst)) == list(read_records(src))
 
 
 def test_gap_detection_over_a_recording(tmp_path: Path) -> None:

@@ -1,0 +1,81 @@
+"""Bad command-line values end a verb with exit 2 and a line naming the option, before any
+session opens, process starts or long job runs: none of them may end in a traceback, or only
+once the cell is up or its task is over."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import pytest
+
+from agents.cli import EXIT_USAGE, main
+from recordings import Recorder, recover
+
+BAD: list[tuple[list[str], str]] = [
+    (["up", "--port", "70000"], "--port must be a TCP port"),
+    (["up", "--port", "0"], "--port must be a TCP port"),
+    (["up", "--live-port", "99999"], "--live-port must be a TCP port"),
+    (["up", "--timeout", "0"], "--timeout must be above 0"),
+    (["up", "--timeout", "nan"], "--timeout must be above 0"),
+    (["up", "--timeout", "-3"], "--timeout must be above 0"),
+    (["up", "--root", "a b"], "--root 'a b'"),
+    (["up", "--json", "/nonexistent-folder/out.json"], "no folder"),
+    (["sim", "--id", "a b"], "bad --id"),
+    (["sim", "--frame-rate", "0"], "--frame-rate must be above 0"),
+    (["sim", "--http-cameras", "70000"], "--http-cameras must be a TCP port"),
+    (["sensor", "cam-xz", "--id", "x/y"], "bad --id"),
+    (["manager", "--id", "a*"], "bad --id"),
+    (["manager", "--task", "a b"], "bad --task"),
+    (["manager", "--id", "m2", "--standby", "q q"], "bad --standby"),
+    (["view", "--id", "a b"], "bad --id"),
+    (["montecarlo", "--runs", "2", "--seed", "-1"], "seed"),
+    (["montecarlo", "--runs", "2", "--focal-mm", "inf"], "focal_mm"),
+    (["montecarlo", "--runs", "2", "--nf-gate", "nan"], "gate"),
+]
+
+
+@pytest.mark.parametrize(("argv", "says"), BAD, ids=[" ".join(a) for a, _ in BAD])
+def test_a_bad_value_is_exit_2_naming_it(argv: list[str], says: str,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(argv) == EXIT_USAGE
+    assert says in capsys.readouterr().err
+
+
+def test_a_port_that_a_process_holds_is_refused_before_the_cell_starts(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        assert main(["up", "--port", str(port), "--run-dir", str(tmp_path / "run")]) == EXIT_USAGE
+    assert f"--port {port}: a process holds it" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_json_path_that_is_a_folder_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["up", "--json", str(tmp_path)]) == EXIT_USAGE
+    assert "is a folder" in capsys.readouterr().err
+
+
+def test_replay_refuses_a_speed_before_waiting_for_anything(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "r.mcap"
+    with Recorder(path):
+        pass
+    for speed in ("0", "-1", "nan"):
+        # --wait 0: were the speed checked only after the wait for a router, this would be exit 3
+        assert main(["replay", str(path), "--speed", speed, "--wait", "0"]) == EXIT_USAGE
+        assert "--speed must be above 0" in capsys.readouterr().err
+
+
+def test_record_recover_replaces_its_output_only_when_told(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    src, dst = tmp_path / "cut.mcap", tmp_path / "fixed.mcap"
+    with Recorder(src) as rec:
+        rec.record("nf/raw", b"\x01", log_time_ns=1)
+    dst.write_bytes(b"kept")
+    assert main(["record", "--recover", str(src), "--out", str(dst)]) == EXIT_USAGE
+    assert dst.read_bytes() == b"kept"
+    assert main(["record", "--recover", str(src), "--out", str(dst), "--overwrite"]) == 0
+    assert recover(dst, tmp_path / "again.mcap").messages == 1
