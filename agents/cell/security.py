@@ -14,6 +14,7 @@ import datetime
 import ipaddress
 import json
 import os
+import re
 import secrets
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -195,6 +196,24 @@ class TlsFiles:
     private_key: Path | None = None
 
 
+_HOST_LABEL = re.compile(r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)")
+MAX_CN_CHARS = 64
+"""X.509's upper bound on a common name: a TLS router's host name is its certificate's."""
+
+
+def _host_refusal(host: str, *, tls: bool) -> str:
+    """Why `host` cannot be a router's address ('' if it can): an IP literal, or a DNS name."""
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        labels = host.rstrip(".").split(".")
+        if not host or len(host) > 253 or not all(_HOST_LABEL.fullmatch(x) for x in labels):
+            return "not an IP address or a host name (letters, digits and '-' between dots)"
+    if tls and len(host) > MAX_CN_CHARS:
+        return f"a TLS router's host is its certificate's common name: at most {MAX_CN_CHARS} characters"
+    return ""
+
+
 @dataclass(frozen=True)
 class ProfileOptions:
     """What `netfusion secure init` is asked for."""
@@ -222,6 +241,9 @@ class ProfileOptions:
             raise ConfigError("--mutual needs --tls")
         if not 0 < self.port < 65536:
             raise ConfigError(f"port {self.port} is out of range")
+        for option, host in (("--host", self.host), ("--bind", self.bind)):
+            if host is not None and (why := _host_refusal(host, tls=self.tls)):
+                raise ConfigError(f"{option} {host!r}: {why}")
 
     @property
     def protocol(self) -> str:

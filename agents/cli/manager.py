@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from sim.rigs import concrete
 from sim.scenario import load_scenario
 
 
@@ -38,17 +39,19 @@ def run(args: argparse.Namespace) -> int:
     from agents.cli import checked_id
     from agents.io.zenoh_session import install_signal_handlers, network_from_args
     from agents.manager_agent import load_tasks, run_manager
+    from netfusion.errors import ConfigError
 
     checked_id(args.id, "--id")
     checked_id(args.task, "--task")
     if args.standby is not None:
         checked_id(args.standby, "--standby")
-    scenario = load_scenario(args.scenario)
+        if args.tasks is not None:
+            raise ConfigError("--standby takes over the task of the manager it stands by for; "
+                              "--tasks is for a manager that runs its own")
+    scenario = concrete(load_scenario(args.scenario))  # drawn views: the rig every process draws
     tasks = None if args.tasks is None else load_tasks(args.tasks)
     stop = install_signal_handlers()
     if args.standby is not None and args.standby == args.id:
-        from netfusion.errors import ConfigError
-
         raise ConfigError(f"--standby {args.standby}: a standby needs an --id of its own")
     return run_manager(
         scenario, network_from_args(args), stop, manager_id=args.id, task_id=args.task, tasks=tasks,

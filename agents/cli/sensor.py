@@ -6,6 +6,7 @@ import argparse
 
 from netfusion.errors import ConfigError
 from protocol.keys import default_unit_id
+from sim.rigs import concrete
 from sim.scenario import load_scenario
 
 
@@ -35,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from agents.sensor_agent import run_sensor
     from agents.sources.kinds import SourceKind, source_kind
 
-    scenario = load_scenario(args.scenario)
+    scenario = concrete(load_scenario(args.scenario))  # drawn views: the rig every process draws
     specs = {c.id: c for c in scenario.cameras}
     if args.camera not in specs:
         raise ConfigError(f"scenario {scenario.name!r} has no camera {args.camera!r} (has {sorted(specs)})")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from sim.rigs import concrete
 from sim.scenario import load_scenario
 
 
@@ -42,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
                           f"got {args.http_cameras}")
     stop = install_signal_handlers()
     return run_sim(
-        load_scenario(args.scenario),
+        concrete(load_scenario(args.scenario)),  # drawn views: the rig every process draws
         network_from_args(args),
         stop,
         agent_id=args.id,

@@ -54,9 +54,10 @@ def run(args: argparse.Namespace) -> int:
     cameras: tuple[str, ...] = ()
     window_px = None
     if args.scenario:
+        from sim.rigs import concrete
         from sim.scenario import load_scenario
 
-        scenario = load_scenario(args.scenario)
+        scenario = concrete(load_scenario(args.scenario))  # the rig the cell's processes draw
         cameras = tuple(c.id for c in scenario.cameras)
         window_px = scenario.tracking.window_px if scenario.backend == "pybullet" else None
 

@@ -79,3 +79,19 @@ def test_record_recover_replaces_its_output_only_when_told(
     assert dst.read_bytes() == b"kept"
     assert main(["record", "--recover", str(src), "--out", str(dst), "--overwrite"]) == 0
     assert recover(dst, tmp_path / "again.mcap").messages == 1
+
+
+@pytest.mark.parametrize("host", ["", "a b", "x" * 70, "a." * 40 + "example"])
+def test_secure_init_refuses_a_host_no_router_can_have_and_writes_nothing(
+        host: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    folder = tmp_path / "profile"
+    assert main(["secure", "init", str(folder), "--host", host, "--tls"]) == EXIT_USAGE
+    assert "--host" in capsys.readouterr().err
+    assert not folder.exists() or not any(folder.iterdir())
+
+
+def test_a_standby_manager_takes_no_task_list(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    tasks = tmp_path / "tasks.json"
+    tasks.write_text('[{"task_id": "a"}]')
+    assert main(["manager", "--id", "m2", "--standby", "manager", "--tasks", str(tasks)]) == EXIT_USAGE
+    assert "--tasks is for a manager that runs its own" in capsys.readouterr().err
