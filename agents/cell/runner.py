@@ -76,6 +76,8 @@ class CellOutcome:
     verified: bool = False
     iteration_s: float | None = None
     """Mean time between the servo's steps (measure, fuse, move), as the watcher heard them."""
+    crashed: list[str] = field(default_factory=list)
+    """The processes of the cell that ended on their own with an error, and how."""
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2)
@@ -443,6 +445,7 @@ def _outcome(watcher: Watcher, cell: _StandingCell, awaited: Awaited, timeout_s:
         sigma_mm=sigma,
         verified=verified,
         iteration_s=_mean_interval(watcher.step_times),
+        crashed=list(crashed),
     )
 
 

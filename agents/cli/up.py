@@ -20,13 +20,14 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from agents.cli import EXIT_FAILED, EXIT_OK
+from agents.cli import EXIT_FAILED, EXIT_OK, EXIT_RUNTIME
 from netfusion.errors import ConfigError
 from protocol.base import ProtocolError
 from sim.rigs import concrete
 from sim.scenario import Scenario, load_scenario, shipped_names
 
 if TYPE_CHECKING:
+    from agents.cell.runner import CellOutcome
     from agents.io.zenoh_session import CellEntry
 
 
@@ -241,4 +242,12 @@ def _run(args: argparse.Namespace, scenario: Scenario, registration: contextlib.
     if args.json:
         args.json.write_text(out.to_json(), encoding="utf-8")
         print(f"  outcome written to {args.json}")
-    return EXIT_OK if out.success else EXIT_FAILED
+    return exit_code(out)
+
+
+def exit_code(out: CellOutcome) -> int:
+    """0 the task succeeded; 3 no result came because a process of the cell died (the cell
+    failed, not the task); else 1."""
+    if out.success:
+        return EXIT_OK
+    return EXIT_RUNTIME if out.crashed and out.code is None else EXIT_FAILED

@@ -95,3 +95,18 @@ def test_a_standby_manager_takes_no_task_list(tmp_path: Path, capsys: pytest.Cap
     tasks.write_text('[{"task_id": "a"}]')
     assert main(["manager", "--id", "m2", "--standby", "manager", "--tasks", str(tasks)]) == EXIT_USAGE
     assert "--tasks is for a manager that runs its own" in capsys.readouterr().err
+
+
+def test_up_says_3_when_a_dead_process_left_no_result_and_1_when_the_task_failed() -> None:
+    from agents.cell.runner import CellOutcome
+    from agents.cli import EXIT_FAILED, EXIT_OK, EXIT_RUNTIME
+    from agents.cli.up import exit_code
+
+    def out(**kw: object) -> CellOutcome:
+        return CellOutcome(**{"success": False, "reason": "r", "iterations": 0,
+                              "final_distance_mm": None, "wall_time_s": 1.0, **kw})
+
+    assert exit_code(out(success=True, code="converged", crashed=["unit exited with code 1"])) == EXIT_OK
+    assert exit_code(out(crashed=["sim exited with code 1: broke"])) == EXIT_RUNTIME
+    assert exit_code(out(code="failed", crashed=["unit exited with code 1"])) == EXIT_FAILED
+    assert exit_code(out()) == EXIT_FAILED  # no result, nothing died: the task is what failed
