@@ -356,6 +356,16 @@ class Scenario(_Model):
         return self
 
 
+def _outside(hint: TargetHint, width: int, height: int) -> str:
+    """Why a hint's pixel or box is not within a width x height image ('' if it is)."""
+    if hint.pixel is not None and not (0 <= hint.pixel[0] <= width - 1 and 0 <= hint.pixel[1] <= height - 1):
+        return f"pixel {hint.pixel[0]:g},{hint.pixel[1]:g} is outside it"
+    if hint.box is not None:
+        x0, y0, x1, y1 = hint.box
+        if x0 < 0 or y0 < 0 or x1 > width or y1 > height:
+            return f"box {x0},{y0},{x1},{y1} is not within it"
+    return ""
+
 def refusals(s: Scenario) -> list[tuple[str, str]]:
     """What a process of the cell would refuse at start-up, or what makes the task impossible
     from its first move: (field, why) pairs, none for a scenario that can run."""
@@ -371,6 +381,9 @@ def refusals(s: Scenario) -> list[tuple[str, str]]:
         if s.target_hint.camera not in ids:
             out.append(("target_hint.camera", f"no camera {s.target_hint.camera!r} to name the "
                         f"target in (cameras: {', '.join(ids)})"))
+        named = next((c for c in s.cameras if c.id == s.target_hint.camera), None)
+        if named is not None and (why := _outside(s.target_hint, named.width, named.height)):
+            out.append(("target_hint", f"camera {named.id} is {named.width}x{named.height} px: {why}"))
         if s.backend != "pybullet":
             out.append(("target_hint", "a target named in one view is found by its template: "
                         "it needs a rendered (pybullet) world"))

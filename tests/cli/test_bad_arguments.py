@@ -32,6 +32,8 @@ BAD: list[tuple[list[str], str]] = [
     (["montecarlo", "--runs", "2", "--seed", "-1"], "seed"),
     (["montecarlo", "--runs", "2", "--focal-mm", "inf"], "focal_mm"),
     (["montecarlo", "--runs", "2", "--nf-gate", "nan"], "gate"),
+    (["up", "pybullet", "--target-in", "cam0:-5,-5"], "pixel -5,-5 is outside it"),
+    (["experiment", "--scenario", "pybullet", "--target-in", "cam0:900,10"], "is outside it"),
 ]
 
 
