@@ -289,10 +289,12 @@ def record_network(
     agent = RecorderAgent(
         recorder, net.keys, agent_id=agent_id, on_write_failure=lambda _reason: stop.set()
     )
+    attached = False
     try:
         with open_session(net) as session:
             try:
                 agent.attach(session)
+                attached = True
                 print(f"netfusion record: recording {net.keys.everything()} to {out}", flush=True)
                 stop.wait()
             finally:
@@ -300,4 +302,7 @@ def record_network(
     finally:
         with contextlib.suppress(WriteFailedError):
             recorder.close()  # a failure is in the summary: recorder.failure
+        if not attached:  # no router, or none that would have us: leave no empty recording behind
+            with contextlib.suppress(OSError):
+                Path(out).unlink()
     return agent.summary()

@@ -83,6 +83,9 @@ def _recover(src: Path, dst: Path, overwrite: bool) -> int:
 def run(args: argparse.Namespace) -> int:
     if args.recover is not None:
         return _recover(args.recover, args.out, args.overwrite)
+    from agents.cli import checked_id
+
+    checked_id(args.id, "--id")  # before the file is made
     net = network_from_args(args)
     stop = install_signal_handlers()
     try:

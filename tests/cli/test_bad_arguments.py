@@ -112,3 +112,17 @@ def test_up_says_3_when_a_dead_process_left_no_result_and_1_when_the_task_failed
     assert exit_code(out(crashed=["sim exited with code 1: broke"])) == EXIT_RUNTIME
     assert exit_code(out(code="failed", crashed=["unit exited with code 1"])) == EXIT_FAILED
     assert exit_code(out()) == EXIT_FAILED  # no result, nothing died: the task is what failed
+
+
+def test_a_recorder_that_reaches_no_router_leaves_no_file(tmp_path: Path) -> None:
+    import threading
+
+    from agents.cell.launcher import free_tcp_port
+    from agents.io.zenoh_session import NetworkConfig, NoRouterError
+    from agents.recorder_agent import record_network
+
+    out = tmp_path / "r.mcap"
+    net = NetworkConfig(connect=[f"tcp/127.0.0.1:{free_tcp_port()}"], router_wait_s=0.3)
+    with pytest.raises(NoRouterError):
+        record_network(net, out, threading.Event())
+    assert not out.exists()  # the next attempt needs no --overwrite
