@@ -605,15 +605,29 @@ def run_experiment(
                            out_dir / f"run{plan.index:03d}", judged=False))
 
         tasks_of = [task_of(p, derive_scenario(scenario, p).target_hint) for p in group]
-        outs = run_tasks(cell, cell_dir, tasks_of, port=_fresh_port(),
-                         root=f"nfx{uuid.uuid4().hex[:8]}", timeout_s=timeout_s, on_task=heard,
-                         cancel=cancel)
-        recorded, error = _recorded(outs[0].recording)
-        done = []
-        for i, (plan, out) in enumerate(zip(group, outs, strict=True)):
-            task = recorded.get(task_of(plan).task_id, RecordedTask())
-            run_dir = out_dir / f"run{plan.index:03d}"
-            done.append((record_of(plan, out, truths.get(i), task, error, run_dir), task))
+        done: list[tuple[RunRecord, RecordedTask]] = []
+        first, attempt = 0, 0
+        while first < len(group):
+            # A task without a result in time ends its cell; the runs after it go on in a
+            # fresh one (`cell007`, then `cell007-1`, ...) instead of ending without a result.
+            where = cell_dir if attempt == 0 else cell_dir.with_name(f"{cell_dir.name}-{attempt}")
+            offset = first
+            outs = run_tasks(cell, where, tasks_of[first:], port=_fresh_port(),
+                             root=f"nfx{uuid.uuid4().hex[:8]}", timeout_s=timeout_s,
+                             on_task=lambda i, out, truth, at=offset: heard(at + i, out, truth),
+                             cancel=cancel)
+            recorded, error = _recorded(outs[0].recording)
+            # A run is settled when it ended in its cell or its result came all the same (the
+            # manager goes on while the cell stops).
+            settled = [first + i in truths or o.code is not None for i, o in enumerate(outs)]
+            kept = runs_kept(settled, cancel.is_set(), attempt)
+            for i, out in enumerate(outs[:kept]):
+                plan = group[first + i]
+                task = recorded.get(task_of(plan).task_id, RecordedTask())
+                run_dir = out_dir / f"run{plan.index:03d}"
+                done.append((record_of(plan, out, truths.get(first + i), task, error, run_dir), task))
+            first += kept
+            attempt += 1
         return done
 
     def job(k: int) -> list[tuple[RunRecord, RecordedTask]]:
@@ -628,6 +642,20 @@ def run_experiment(
     summary = summarise(records, found_mm, time.monotonic() - t0)
     rv = None if scenario.random_views is None else scenario.random_views.model_dump(mode="json")
     return Experiment(scenario.name, seed, jitter_mm, records, tasks, summary, rv)
+
+
+MAX_CELL_RESTARTS = 3
+"""Fresh cells one group of runs may start after a run without a result ended its cell."""
+
+
+def runs_kept(settled: list[bool], cancelled: bool, restarts: int) -> int:
+    """How many of the runs a shared cell was given count as they are: those before the first
+    that is not `settled` (it neither ended in the cell nor has a result); the rest start
+    again in a fresh cell. All count where the first is not settled (the cell itself did not
+    come up: another would not either), where it was cancelled, or after MAX_CELL_RESTARTS."""
+    kept = next((i for i, done in enumerate(settled) if not done), len(settled))
+    again = 0 < kept < len(settled) and not cancelled and restarts < MAX_CELL_RESTARTS
+    return kept if again else len(settled)
 
 
 _T = TypeVar("_T")

@@ -332,3 +332,15 @@ def test_a_peg_inserted_after_done_counts_and_the_stated_error_is_judged() -> No
     s = summarise(records, 2.0, 2.0)
     assert (s.pegs_inserted, s.criterion_fired, s.unverified, s.beyond_3_sigma) == (2, 2, 1, 1)
     assert s.claimed_beyond_3mm == 0  # 3.0 mm is not more than 3 mm
+
+
+def test_the_runs_a_cell_never_reached_start_again_in_a_fresh_one() -> None:
+    from agents.cell.experiment import MAX_CELL_RESTARTS, runs_kept
+
+    y, n = True, False
+    assert runs_kept([y, y, y], cancelled=False, restarts=0) == 3  # every run settled
+    assert runs_kept([y, y, n, n, n], cancelled=False, restarts=0) == 2  # run 1 ended the cell
+    assert runs_kept([y, y, n, y, n], cancelled=False, restarts=0) == 2
+    assert runs_kept([n, n, n], cancelled=False, restarts=0) == 3  # the cell never came up
+    assert runs_kept([y, n, n], cancelled=True, restarts=0) == 3  # stopped by the user
+    assert runs_kept([y, n, n], cancelled=False, restarts=MAX_CELL_RESTARTS) == 3
