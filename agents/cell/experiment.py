@@ -33,7 +33,7 @@ from agents.cell.view_health import (
 )
 from agents.manager_agent import TaskSetUp
 from netfusion.errors import ConfigError
-from protocol import EventKind, FusionStep, ProtocolError, TaskResult, TaskStart, Truth
+from protocol import EventKind, FusionStep, ProtocolError, TaskCode, TaskResult, TaskStart, Truth
 from protocol.codec import decode
 from recordings import RecordingError, read_records
 from sim.rigs import pose_of, with_drawn_views
@@ -617,9 +617,10 @@ def run_experiment(
                              on_task=lambda i, out, truth, at=offset: heard(at + i, out, truth),
                              cancel=cancel)
             recorded, error = _recorded(outs[0].recording)
-            # A run is settled when it ended in its cell or its result came all the same (the
-            # manager goes on while the cell stops).
-            settled = [first + i in truths or o.code is not None for i, o in enumerate(outs)]
+            # A run is settled when it ended in its cell, or its result came all the same while
+            # the cell stopped (the manager goes on meanwhile), other than its being stopped.
+            settled = [first + i in truths or o.code not in (None, TaskCode.STOPPED)
+                       for i, o in enumerate(outs)]
             kept = runs_kept(settled, cancel.is_set(), attempt)
             for i, out in enumerate(outs[:kept]):
                 plan = group[first + i]

@@ -344,3 +344,4 @@ def test_the_runs_a_cell_never_reached_start_again_in_a_fresh_one() -> None:
     assert runs_kept([n, n, n], cancelled=False, restarts=0) == 3  # the cell never came up
     assert runs_kept([y, n, n], cancelled=True, restarts=0) == 3  # stopped by the user
     assert runs_kept([y, n, n], cancelled=False, restarts=MAX_CELL_RESTARTS) == 3
+
