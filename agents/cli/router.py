@@ -28,7 +28,7 @@ from netfusion.errors import ConfigError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_network_arguments(parser)
+    add_network_arguments(parser, router=True)
     parser.add_argument(
         "--credentials-file",
         type=Path,

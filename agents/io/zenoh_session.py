@@ -95,23 +95,31 @@ class NetworkConfig(BaseModel):
         return ", ".join(self.connect) + (f" ({self.origin})" if self.origin else "")
 
 
-def add_network_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add --connect/--listen/--root/--zenoh-config to a verb's parser."""
+def add_network_arguments(parser: argparse.ArgumentParser, *, router: bool = False) -> None:
+    """Add --connect/--listen/--root/--zenoh-config to a verb's parser (a router listens, a
+    client connects: each is told the other's option does nothing for it)."""
     group = parser.add_argument_group("network")
+    found = ("else, in this order, the --zenoh-config file's, NETFUSION_{0}'s, a cell's registered on "
+             "this machine, " + DEFAULT_ENDPOINT)
     group.add_argument(
         "--connect",
         action="append",
         metavar="ENDPOINT",
-        help=f"router endpoint to connect to, repeatable (default {DEFAULT_ENDPOINT})",
+        help="unused by a router, which others connect to" if router else
+        f"router endpoint to connect to, repeatable ({found.format('CONNECT')})",
     )
     group.add_argument(
         "--listen",
         action="append",
         metavar="ENDPOINT",
-        help=f"endpoint a router listens on, repeatable (default {DEFAULT_ENDPOINT})",
+        help="endpoint to listen on, repeatable (else, in this order, the --zenoh-config file's, "
+        f"NETFUSION_LISTEN's, {DEFAULT_ENDPOINT})" if router else
+        "unused by a client verb, which connects to a router",
     )
     group.add_argument(
-        "--root", metavar="ROOT", help="key-expression root of the cell (default nf)"
+        "--root", metavar="ROOT",
+        help="key-expression root of the cell (else, in this order, the --zenoh-config file's, "
+        + ("NETFUSION_ROOT's, nf)" if router else "NETFUSION_ROOT's, the registered cell's, nf)"),
     )
     group.add_argument(
         "--zenoh-config",
