@@ -42,12 +42,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"scenario file, or a shipped one: {', '.join(shipped_names())} (default: default)",
     )
     parser.add_argument("--runs", type=int, default=8, metavar="N", help="tasks to run (default 8)")
-    parser.add_argument("--seed", type=int, default=0, metavar="S", help="draws starts and targets")
+    parser.add_argument("--seed", type=int, default=0, metavar="S",
+                        help="draws starts and targets (default 0; 0 or more)")
     parser.add_argument(
         "--views",
         metavar="random:N",
-        help="draw N camera views per run instead of the scenario's cameras: each from a shell "
-        "around the scene (distance, elevation from low to steep, azimuth), with its field of "
+        help="draw N camera views per run (N from 2 to 16) instead of the scenario's cameras: each "
+        "from a shell around the scene (distance, elevation from low to steep, azimuth), with its field of "
         "view, resolution, barrel distortion k1, blur and sensor noise drawn too, and kept only "
         "when it sees the target and the tool's working box with a margin. The ranges are the "
         "scenario's random_views ones, else the defaults in sim/rigs.py. Each run's "
@@ -101,8 +102,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=1,
         metavar="N",
-        help="run N cells at once, each on its own port and key root (default 1: one after "
-        "another). Runs of one rig are then cut into N consecutive shares, a cell each. A "
+        help=f"run N cells at once (1 to {MAX_JOBS}), each on its own port and key root (default 1: "
+        "one after another). Runs of one rig are then cut into N consecutive shares, a cell each. A "
         "rendered cell keeps about 1.3 cores busy (its sim renders and steps the physics, the "
         "units track), so N "
         "up to the number of cores shortens the experiment; each run's figures are those of a "

@@ -53,7 +53,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("target", help="camera id (camera level) or unit id (sensor level)")
     parser.add_argument("fault", help=f"one of: {KINDS}")
     parser.add_argument("params", nargs="*", metavar="NAME=VALUE", help="numeric fault parameters")
-    parser.add_argument("--level", choices=("camera", "sensor"), default="camera")
+    parser.add_argument("--level", choices=("camera", "sensor"), default="camera",
+                        help="where the fault applies: at the camera, in the sim's images or "
+                        "features (default), or at the sensor unit, in its measurements")
     parser.add_argument(
         "--wait",
         type=float,

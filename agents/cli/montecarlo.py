@@ -88,8 +88,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     for name in MonteCarloConfig.model_fields:
         _field_flag(sim, MonteCarloConfig, name, name.replace("_", "-"))
     what = parser.add_argument_group("what to run")
-    what.add_argument("--estimators", default="paper,netfusion", help="comma list of: paper, netfusion")
-    what.add_argument("--cameras", default="2,3", help="comma list of camera counts (2 and 3 for Table 2)")
+    what.add_argument("--estimators", default="paper,netfusion",
+                      help="comma list of: paper, netfusion (default both)")
+    what.add_argument("--cameras", default="2,3",
+                      help="comma list of camera counts, 2 or 3 (default 2,3: Table 2)")
     what.add_argument(
         "--criteria",
         default=",".join(PAPER_CRITERIA),
@@ -98,12 +100,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     what.add_argument(
         "--own-criterion",
         default=OWN_CRITERION["netfusion"],
-        help="netfusion's criterion, shown as an extra column and used in its defect table",
+        help=f"netfusion's criterion, shown as an extra column and used in its defect table "
+        f"(default {OWN_CRITERION['netfusion']})",
     )
     what.add_argument(
         "--defects",
         default=",".join(DEFECTS),
-        help="comma list of camera defects run with 3 cameras ('' for none): " + ", ".join(DEFECTS),
+        help="comma list of camera defects run with 3 cameras ('' for none; default all): "
+        + ", ".join(DEFECTS),
     )
     what.add_argument(
         "--workers",
