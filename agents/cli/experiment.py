@@ -20,6 +20,7 @@ from pathlib import Path
 
 from agents.cli import EXIT_FAILED, EXIT_OK
 from netfusion.errors import ConfigError
+from sim.rigs import MAX_VIEWS
 from sim.scenario import (
     Scenario,
     ScriptedFault,
@@ -47,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--views",
         metavar="random:N",
-        help="draw N camera views per run (N from 2 to 16) instead of the scenario's cameras: each "
+        help=f"draw N camera views per run (N from 2 to {MAX_VIEWS}) instead of the scenario's cameras: each "
         "from a shell around the scene (distance, elevation from low to steep, azimuth), with its field of "
         "view, resolution, barrel distortion k1, blur and sensor noise drawn too, and kept only "
         "when it sees the target and the tool's working box with a margin. The ranges are the "
@@ -134,8 +135,6 @@ def _check(args: argparse.Namespace) -> None:
 
 def parse_views(text: str) -> int:
     """The N of `--views random:N`; ConfigError saying the form otherwise."""
-    from sim.rigs import MAX_VIEWS
-
     kind, _, n = text.partition(":")
     try:
         count = int(n)
