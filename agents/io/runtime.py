@@ -221,8 +221,8 @@ class AgentIO:
                 logs.append(entry)
             answers.append(got)
         # Put once every reply is in: a put while the session's threads take in the other
-        # replies contends with them for the session (at 64 units it cost the asker 10 times
-        # what a put costs alone).
+        # replies contends with them for the session (at 64 units about 100 us a put under a
+        # profiler, against 7 us so; bench/README.md).
         if logs:
             try:
                 publisher = self._log_publisher(topic)
@@ -258,6 +258,7 @@ class AgentIO:
             except Exception:  # closing goes on whatever one entity says
                 self.log.debug("undeclare failed", exc_info=True)
         self._declared.clear()
+        self._log_publishers.clear()
 
 
 def _guarded(log: logging.Logger, handle: Callable[..., None], *args: Any) -> None:
