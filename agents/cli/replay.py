@@ -56,7 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--live-port", type=int, default=8765, metavar="PORT",
                         help="the live view's WebSocket port on 127.0.0.1 (default 8765)")
-    add_network_arguments(parser)
+    add_network_arguments(parser, root_help="publish under this key root instead of the recorded "
+                          "one (without it, the keys as recorded; with --source-root alone, the root "
+                          "the network settings give: NETFUSION_ROOT's, the registered cell's, nf)")
 
 
 def _check(path: Path) -> int:

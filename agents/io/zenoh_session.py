@@ -95,9 +95,11 @@ class NetworkConfig(BaseModel):
         return ", ".join(self.connect) + (f" ({self.origin})" if self.origin else "")
 
 
-def add_network_arguments(parser: argparse.ArgumentParser, *, router: bool = False) -> None:
+def add_network_arguments(parser: argparse.ArgumentParser, *, router: bool = False,
+                          root_help: str | None = None) -> None:
     """Add --connect/--listen/--root/--zenoh-config to a verb's parser (a router listens, a
-    client connects: each is told the other's option does nothing for it)."""
+    client connects: each is told the other's option does nothing for it). `root_help`: what
+    --root means to a verb that gives it a meaning of its own."""
     group = parser.add_argument_group("network")
     found = ("else, in this order, the --zenoh-config file's, NETFUSION_{0}'s, a cell's registered on "
              "this machine, " + DEFAULT_ENDPOINT)
@@ -118,8 +120,8 @@ def add_network_arguments(parser: argparse.ArgumentParser, *, router: bool = Fal
     )
     group.add_argument(
         "--root", metavar="ROOT",
-        help="key-expression root of the cell (else, in this order, the --zenoh-config file's, "
-        + ("NETFUSION_ROOT's, nf)" if router else "NETFUSION_ROOT's, the registered cell's, nf)"),
+        help=root_help or "key-expression root of the cell (else, in this order, the --zenoh-config "
+        "file's, " + ("NETFUSION_ROOT's, nf)" if router else "NETFUSION_ROOT's, the registered cell's, nf)"),
     )
     group.add_argument(
         "--zenoh-config",
