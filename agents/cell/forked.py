@@ -28,6 +28,21 @@ def _exists(pid: int) -> bool:
     return stat.rpartition(")")[2].split()[:1] != ["Z"]
 
 
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
+"""Folder holding the top-level packages, put on the children's PYTHONPATH and sys.path."""
+
+
+def module_command(module: str, argv: Sequence[str] = ()) -> list[str]:
+    """`python -m module *argv` under this interpreter, with the project's folder put first on
+    the child's sys.path by the command itself: PYTHONPATH (`child_environment`) is not enough
+    where the interpreter does not take the environment as given (-E, a wrapper script that
+    sets PYTHONPATH its own way), and such a child could not import `agents`."""
+    boot = (f"import runpy, sys; sys.path.insert(0, {str(PROJECT_ROOT)!r}); "
+            f"runpy.run_module({module!r}, run_name='__main__', alter_sys=True)")
+    return [sys.executable, "-c", boot, *argv]
+
+
+
 class ZygoteError(RuntimeError):
     """The zygote could not start, or is gone."""
 
@@ -71,7 +86,7 @@ class Zygote:
 
     def __init__(self, env: Mapping[str, str], timeout_s: float = 60.0) -> None:
         self._process = subprocess.Popen(
-            [sys.executable, "-m", "agents.cell.zygote"], env=dict(env), stdin=subprocess.PIPE,
+            module_command("agents.cell.zygote"), env=dict(env), stdin=subprocess.PIPE,
             stdout=subprocess.PIPE, start_new_session=True,
         )
         assert self._process.stdin is not None and self._process.stdout is not None
@@ -117,8 +132,10 @@ class Zygote:
     def fork(self, command: Sequence[str], argv: Sequence[str], env: Mapping[str, str],
              log_path: str | Path, timeout_s: float = 10.0) -> ForkedProcess:
         """Fork `netfusion *argv` with exactly `env`, its output appended to `log_path`."""
+        # `ps` and `pkill -f` see what a fresh agent started by hand would show
+        title = " ".join([sys.executable, "-m", "agents.cli", *argv])
         request = json.dumps({"argv": list(argv), "env": dict(env), "log": str(log_path),
-                              "title": " ".join(command)})
+                              "title": title})
         with self._lock:
             if not self.alive:
                 raise ZygoteError("the zygote is gone")

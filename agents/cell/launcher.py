@@ -12,7 +12,6 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -20,7 +19,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, TYPE_CHECKING, Self
 
-from agents.cell.forked import ForkedProcess, ZygoteError, shared_zygote
+from agents.cell.forked import PROJECT_ROOT, ForkedProcess, ZygoteError, module_command, shared_zygote
 from agents.io.zenoh_session import NetworkConfig
 
 if TYPE_CHECKING:
@@ -28,8 +27,6 @@ if TYPE_CHECKING:
 
 Child = subprocess.Popen[bytes] | ForkedProcess
 """A process of the cell: started fresh, or forked from the zygote."""
-_PROJECT_ROOT = Path(__file__).resolve().parents[2]
-"""Folder holding the top-level packages, put on the children's PYTHONPATH."""
 RESIGNAL_S = 0.5
 """While a process asked to end has not, SIGTERM goes again this often (s)."""
 
@@ -75,14 +72,14 @@ def child_environment(env: Mapping[str, str] | None = None) -> dict[str, str]:
     # An agent's linear algebra is a few small matrices; OpenBLAS's worker threads only spin,
     # taking the cores from the other processes of the cell (0.1 s of CPU each at start-up).
     merged.setdefault("OPENBLAS_NUM_THREADS", "1")
-    paths = [str(_PROJECT_ROOT), *filter(None, merged.get("PYTHONPATH", "").split(os.pathsep))]
+    paths = [str(PROJECT_ROOT), *filter(None, merged.get("PYTHONPATH", "").split(os.pathsep))]
     merged["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
     return merged
 
 
 def netfusion_command(argv: Sequence[str]) -> list[str]:
     """The command line of `netfusion *argv` under this interpreter."""
-    return [sys.executable, "-m", "agents.cli", *argv]
+    return module_command("agents.cli", argv)
 
 
 def spawn_command(

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import math
 import os
 import sys
 from collections.abc import Iterable
@@ -18,6 +19,13 @@ from netfusion.errors import ConfigError
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_RUNTIME, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 EXIT_UNTAKEN = 4
 """Nothing in the cell answered within the deadline (e.g. a fault no process takes)."""
+
+
+def check_seconds(value: float | None, option: str) -> None:
+    """A time given on the command line (None: not given) must be above 0 and finite; else
+    ConfigError naming the option (exit 2)."""
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"{option} must be above 0 seconds, got {value}")
 
 
 def checked_id(value: str, option: str) -> str:

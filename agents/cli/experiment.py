@@ -13,12 +13,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
 
-from agents.cli import EXIT_FAILED, EXIT_OK
+from agents.cli import EXIT_FAILED, EXIT_OK, check_seconds
 from netfusion.errors import ConfigError
 from sim.rigs import MAX_VIEWS
 from sim.scenario import (
@@ -122,8 +121,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _check(args: argparse.Namespace) -> None:
     """What the experiment itself does not check (it checks runs, seed, jitter and distance)."""
-    if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
-        raise ConfigError(f"--timeout must be above 0 seconds, got {args.timeout}")
+    check_seconds(args.timeout, "--timeout")
     if not 1 <= args.jobs <= MAX_JOBS:
         raise ConfigError(f"--jobs must be 1 to {MAX_JOBS} cells at once, got {args.jobs}")
     for name in ("json", "plot"):

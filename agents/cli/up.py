@@ -13,14 +13,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import math
 import os
 import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from agents.cli import EXIT_FAILED, EXIT_OK, EXIT_RUNTIME
+from agents.cli import EXIT_FAILED, EXIT_OK, EXIT_RUNTIME, check_seconds
 from netfusion.errors import ConfigError
 from protocol.base import ProtocolError
 from sim.rigs import concrete
@@ -89,8 +88,7 @@ def _check(args: argparse.Namespace) -> None:
             raise ConfigError(f"--{name.replace('_', '-')} must be a TCP port from 1 to 65535, got {port}")
     if args.port is not None and port_in_use("127.0.0.1", args.port):
         raise ConfigError(f"--port {args.port}: a process holds it; leave --port out for a free one")
-    if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
-        raise ConfigError(f"--timeout must be above 0 seconds, got {args.timeout}")
+    check_seconds(args.timeout, "--timeout")
     try:
         Keys(args.root)
     except ProtocolError as e:

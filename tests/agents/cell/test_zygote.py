@@ -160,3 +160,18 @@ def test_a_child_outlives_a_killed_zygote_as_running_and_ends_by_its_pid(tmp_pat
     assert child.wait(15.0) == -signal.SIGKILL  # ended; its code went with the zygote
     assert not _exists(child.pid)  # gone, or a zombie left to an init that does not reap
     z.close()
+
+
+def test_a_child_finds_the_packages_whatever_its_interpreter_takes_from_outside(tmp_path: Path) -> None:
+    """The command a cell starts its agents with puts the project on sys.path itself: with
+    neither the environment nor site-packages (-E -S), `python -m agents.cli` finds no `agents`
+    (as where PYTHONPATH alone carried it), the cell's command does."""
+    command = netfusion_command(["--help"])
+    env = {"PATH": os.environ.get("PATH", "")}
+    bare = subprocess.run([sys.executable, "-E", "-S", "-m", "agents.cli", "--help"], cwd=tmp_path,
+                          env=env, capture_output=True, text=True, timeout=60)
+    assert bare.returncode != 0 and "agents" in bare.stderr
+    ours = subprocess.run([command[0], "-E", "-S", *command[1:]], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=60)
+    assert ours.returncode == 0, ours.stderr
+    assert "netfusion VERB --help" in ours.stdout
